@@ -1,0 +1,118 @@
+"""Checkpoints: the model's state dict plus everything needed to use it alone, written atomically
+and read back with ``weights_only=True`` (no pickled code runs on load)."""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+import reloc
+from reloc.datasets import Intrinsics
+from reloc.model import PoseNet
+from reloc.preprocess import PreprocessConfig, Preprocessor
+
+FORMAT = "reloc-posenet"
+FORMAT_VERSION = 1
+
+
+class CheckpointError(ValueError):
+    """A file that is missing, unreadable, or not a reloc checkpoint."""
+
+
+@dataclass
+class Checkpoint:
+    model: PoseNet
+    preprocess: PreprocessConfig
+    meta: dict = field(default_factory=dict)  # backbone, beta, units, dataset, epoch, train timing, ...
+    train_positions: np.ndarray | None = None  # training camera centres, for context in recordings
+    train_quaternions: np.ndarray | None = None
+    intrinsics: Intrinsics | None = None
+    mean_image: np.ndarray | None = None
+    train_features: np.ndarray | None = None  # 2048-d features of the training images (NN baseline)
+
+    def preprocessor(self) -> Preprocessor:
+        return Preprocessor(self.preprocess, self.mean_image)
+
+
+def _tensor(a):
+    return None if a is None else torch.as_tensor(np.asarray(a))
+
+
+def _array(t):
+    return None if t is None else t.numpy()
+
+
+def save_checkpoint(ckpt: Checkpoint, path: str | Path, extra: dict | None = None) -> Path:
+    """Write atomically (temp file + rename) so an interrupted save never leaves a broken model.pt."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    payload = {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "code_version": reloc.__version__,
+        "backbone": ckpt.model.backbone_name,
+        "state_dict": ckpt.model.state_dict(),
+        "preprocess": ckpt.preprocess.to_dict(),
+        "meta": ckpt.meta,
+        "train_positions": _tensor(ckpt.train_positions),
+        "train_quaternions": _tensor(ckpt.train_quaternions),
+        "intrinsics": None if ckpt.intrinsics is None else ckpt.intrinsics.to_dict(),
+        "mean_image": _tensor(None if ckpt.mean_image is None else ckpt.mean_image.astype(np.float16)),
+        "train_features": _tensor(None if ckpt.train_features is None else ckpt.train_features.astype(np.float16)),
+        "extra": extra or {},
+    }
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    os.close(fd)
+    try:
+        torch.save(payload, tmp)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return path
+
+
+def read_payload(path: str | Path) -> dict:
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"checkpoint not found: {path}")
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:
+        raise CheckpointError(f"{path} is not a reloc checkpoint (cannot be read as one: "
+                              f"{type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''})") from None
+    if not isinstance(payload, dict) or payload.get("format") != FORMAT:
+        raise CheckpointError(f"{path} is not a reloc checkpoint (no '{FORMAT}' format tag); "
+                              "train one with python -m reloc.train")
+    if payload.get("format_version", 0) > FORMAT_VERSION:
+        raise CheckpointError(f"{path} was written by a newer reloc (format {payload['format_version']})")
+    return payload
+
+
+def load_checkpoint(path: str | Path) -> Checkpoint:
+    payload = read_payload(path)
+    model = PoseNet(payload["backbone"], pretrained=False, dropout=payload["meta"].get("dropout", 0.0))
+    try:
+        model.load_state_dict(payload["state_dict"], strict=True)
+    except RuntimeError as e:
+        raise CheckpointError(f"{path}: weights do not match the {payload['backbone']} model: "
+                              f"{str(e).splitlines()[0]}") from None
+    model.eval()
+    intr = payload.get("intrinsics")
+    mean = payload.get("mean_image")
+    feats = payload.get("train_features")
+    return Checkpoint(
+        model=model,
+        preprocess=PreprocessConfig.from_dict(payload["preprocess"]),
+        meta=payload["meta"],
+        train_positions=_array(payload.get("train_positions")),
+        train_quaternions=_array(payload.get("train_quaternions")),
+        intrinsics=None if intr is None else Intrinsics.from_dict(intr),
+        mean_image=None if mean is None else mean.float().numpy(),
+        train_features=None if feats is None else feats.float().numpy(),
+    )

@@ -1,0 +1,89 @@
+"""PoseNet: backbone -> 2048-d "localization feature" -> affine 7-d regressor (xyz + quaternion).
+
+Positions are regressed in normalised scene coordinates: x = centre + scale * raw, with the per-axis
+``scale`` the training set's spread along that axis. This is the paper's initialisation of the
+position layer "with weight norms proportional to each axis's spatial extent", made exact and kept
+fixed, so the regressor starts in the right range whatever the scene's units.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from reloc.backbones.efficientnet_lite import efficientnet_lite0
+from reloc.backbones.googlenet import GoogLeNet
+
+BACKBONES = ("efficientnet_lite0", "googlenet")
+FEATURE_DIM = 2048
+AUX_WEIGHT = 0.3  # GoogLeNet's auxiliary losses, as in the paper
+
+
+class PoseRegressor(nn.Module):
+    """FC 2048 (the localization feature) followed by affine position and orientation outputs."""
+
+    def __init__(self, in_dim: int, dropout: float):
+        super().__init__()
+        self.fc = nn.Linear(in_dim, FEATURE_DIM)
+        self.dropout = nn.Dropout(dropout)
+        self.xyz = nn.Linear(FEATURE_DIM, 3)
+        self.wxyz = nn.Linear(FEATURE_DIM, 4)
+        nn.init.normal_(self.xyz.weight, std=0.01)
+        nn.init.zeros_(self.xyz.bias)
+        nn.init.normal_(self.wxyz.weight, std=0.01)
+        with torch.no_grad():
+            self.wxyz.bias.copy_(torch.tensor([1.0, 0.0, 0.0, 0.0]))
+
+    def feature(self, x: torch.Tensor) -> torch.Tensor:
+        return F.relu(self.fc(x))
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        f = self.feature(x)
+        h = self.dropout(f)
+        return self.xyz(h), self.wxyz(h), f
+
+
+class PoseNet(nn.Module):
+    def __init__(self, backbone: str = "efficientnet_lite0", pretrained: bool = True, dropout: float = 0.2,
+                 position_center=(0.0, 0.0, 0.0), position_scale=(1.0, 1.0, 1.0)):
+        super().__init__()
+        if backbone not in BACKBONES:
+            raise ValueError(f"unknown backbone {backbone!r}; expected one of {', '.join(BACKBONES)}")
+        self.backbone_name = backbone
+        if backbone == "efficientnet_lite0":
+            self.backbone = efficientnet_lite0(pretrained)
+            self.aux = nn.ModuleList()
+        else:
+            if pretrained:
+                raise ValueError("no GoogLeNet ImageNet weights exist here: googlenet trains from scratch "
+                                 "(pass pretrained=False / --no-pretrained)")
+            self.backbone = GoogLeNet()
+            self.aux = nn.ModuleList([PoseRegressor(GoogLeNet.aux_dim, 0.5) for _ in range(2)])
+        self.head = PoseRegressor(self.backbone.feature_dim, dropout)
+        self.register_buffer("position_center", torch.tensor(position_center, dtype=torch.float32))
+        self.register_buffer("position_scale", torch.tensor(position_scale, dtype=torch.float32))
+
+    def _denormalise(self, xyz: torch.Tensor) -> torch.Tensor:
+        return self.position_center + self.position_scale * xyz.float()
+
+    def forward(self, images: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Returns ``position`` (N,3) in scene units, ``quaternion`` (N,4; unit length outside training,
+        raw during it, as in the paper), ``feature`` (N,2048) and, for GoogLeNet in training, ``aux``."""
+        out = self.backbone(images)
+        feat, aux_feats = out if isinstance(out, tuple) else (out, [])
+        xyz, q, f = self.head(feat)
+        q = q.float()
+        result = {"position": self._denormalise(xyz), "quaternion": q if self.training else F.normalize(q, dim=-1),
+                  "feature": f.float()}
+        if aux_feats:
+            result["aux"] = [(self._denormalise(ax), aq.float()) for ax, aq, _ in
+                             (head(a) for head, a in zip(self.aux, aux_feats, strict=True))]
+        return result
+
+    def freeze_backbone_blocks(self, n: int) -> None:
+        if n <= 0:
+            return
+        if not hasattr(self.backbone, "freeze_first"):
+            raise ValueError(f"--freeze is only supported for efficientnet_lite0, not {self.backbone_name}")
+        self.backbone.freeze_first(n)

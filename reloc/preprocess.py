@@ -1,0 +1,132 @@
+"""The single place that turns an image into a network input; shared by train, evaluate and run.
+
+Paper recipe: rescale the short side to 256, take 224x224 crops (random in training, the centre or a
+dense grid at test), subtract a mean (per channel, or optionally a per-scene mean image), divide by std.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+
+class ImageReadError(ValueError):
+    """An image file that is missing or cannot be decoded."""
+
+
+@dataclass(frozen=True)
+class PreprocessConfig:
+    short_side: int = 256
+    crop_size: int = 224
+    mean: tuple[float, float, float] = (0.5, 0.5, 0.5)  # EfficientNet-Lite0 ImageNet normalisation
+    std: tuple[float, float, float] = (0.5, 0.5, 0.5)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "PreprocessConfig":
+        return cls(int(d["short_side"]), int(d["crop_size"]), tuple(d["mean"]), tuple(d["std"]))
+
+
+def load_rgb(path: str | Path) -> np.ndarray:
+    """Read an image file as RGB uint8 (H, W, 3)."""
+    path = Path(path)
+    if not path.is_file():
+        raise ImageReadError(f"image not found: {path}")
+    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise ImageReadError(f"cannot decode image: {path}")
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+def resize_short_side(rgb: np.ndarray, short_side: int) -> np.ndarray:
+    h, w = rgb.shape[:2]
+    s = short_side / min(h, w)
+    size = (max(short_side, round(w * s)), max(short_side, round(h * s)))
+    if size == (w, h):
+        return rgb
+    return cv2.resize(rgb, size, interpolation=cv2.INTER_AREA if s < 1 else cv2.INTER_LINEAR)
+
+
+def center_offset(shape: tuple[int, ...], crop: int) -> tuple[int, int]:
+    return (shape[0] - crop) // 2, (shape[1] - crop) // 2
+
+
+def dense_offsets(shape: tuple[int, ...], crop: int, n: int) -> list[tuple[int, int]]:
+    """About ``n`` crop origins spaced uniformly over the image (a grid matching its aspect ratio)."""
+    h, w = shape[0] - crop, shape[1] - crop
+    rows = max(1, round(np.sqrt(n * (h + 1) / (w + 1))))
+    cols = max(1, round(n / rows))
+    ys = np.linspace(0, h, rows).round().astype(int)
+    xs = np.linspace(0, w, cols).round().astype(int)
+    return [(int(y), int(x)) for y in ys for x in xs]
+
+
+def random_offset(shape: tuple[int, ...], crop: int, rng: np.random.Generator) -> tuple[int, int]:
+    return int(rng.integers(0, shape[0] - crop + 1)), int(rng.integers(0, shape[1] - crop + 1))
+
+
+class Preprocessor:
+    """Resize + crop + normalise, configured from a checkpoint so every caller does the same thing."""
+
+    def __init__(self, config: PreprocessConfig = PreprocessConfig(), mean_image: np.ndarray | None = None):
+        self.config = config
+        self.mean_image = None if mean_image is None else np.asarray(mean_image, dtype=np.float32)
+        self._mean = torch.tensor(config.mean, dtype=torch.float32).view(1, 3, 1, 1)
+        self._std = torch.tensor(config.std, dtype=torch.float32).view(1, 3, 1, 1)
+
+    def resize(self, rgb: np.ndarray) -> np.ndarray:
+        return resize_short_side(rgb, self.config.short_side)
+
+    def crops_to_tensor(self, resized: np.ndarray, offsets: list[tuple[int, int]]) -> torch.Tensor:
+        """Cut ``offsets`` crops from a resized uint8 image and normalise them: (N, 3, crop, crop)."""
+        c = self.config.crop_size
+        crops = np.stack([resized[y:y + c, x:x + c] for y, x in offsets])
+        return self.normalize(crops, resized.shape, offsets)
+
+    def normalize(self, crops: np.ndarray, resized_shape: tuple[int, ...],
+                  offsets: list[tuple[int, int]]) -> torch.Tensor:
+        """uint8 crops (N, c, c, 3) cut at ``offsets`` of a resized image -> normalised float (N, 3, c, c)."""
+        c = self.config.crop_size
+        x = torch.from_numpy(np.ascontiguousarray(crops)).permute(0, 3, 1, 2).float().div_(255.0)
+        if self.mean_image is not None:
+            mean = self._mean_image_for(resized_shape)
+            m = np.stack([mean[y:y + c, x_:x_ + c] for y, x_ in offsets])
+            x -= torch.from_numpy(m).permute(0, 3, 1, 2)
+        else:
+            x -= self._mean
+        return x.div_(self._std)
+
+    def _mean_image_for(self, shape: tuple[int, ...]) -> np.ndarray:
+        if self.mean_image.shape[:2] != shape[:2]:  # a source of another aspect ratio
+            return cv2.resize(self.mean_image, (shape[1], shape[0]), interpolation=cv2.INTER_LINEAR)
+        return self.mean_image
+
+    def center(self, rgb: np.ndarray) -> torch.Tensor:
+        resized = self.resize(rgb)
+        return self.crops_to_tensor(resized, [center_offset(resized.shape, self.config.crop_size)])
+
+    def dense(self, rgb: np.ndarray, n_crops: int = 128) -> torch.Tensor:
+        resized = self.resize(rgb)
+        return self.crops_to_tensor(resized, dense_offsets(resized.shape, self.config.crop_size, n_crops))
+
+    def __call__(self, rgb: np.ndarray, crops: str = "center", n_crops: int = 128) -> torch.Tensor:
+        if crops == "center":
+            return self.center(rgb)
+        if crops == "dense":
+            return self.dense(rgb, n_crops)
+        raise ValueError(f"unknown crop mode {crops!r}; expected 'center' or 'dense'")
+
+
+def mean_image(resized_images: list[np.ndarray]) -> np.ndarray:
+    """Per-scene mean image in [0, 1] (paper: subtracted from every input)."""
+    shape = resized_images[0].shape
+    acc = np.zeros(shape, dtype=np.float64)
+    for img in resized_images:
+        acc += (img if img.shape == shape else cv2.resize(img, (shape[1], shape[0]))) / 255.0
+    return (acc / len(resized_images)).astype(np.float32)

@@ -1,0 +1,325 @@
+"""Train PoseNet on a dataset folder: ``python -m reloc.train DATASET --out runs/NAME``.
+
+Data flow: dataset frames -> images resized once (short side 256) and kept in memory -> per step a
+random 224 crop + photometric jitter -> PoseNet -> beta (or learned) loss -> optimiser.
+The checkpoint ``OUT/model.pt`` is rewritten atomically after every epoch; ``--resume`` continues it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+import reloc
+from reloc.checkpoint import Checkpoint, CheckpointError, load_checkpoint, read_payload, save_checkpoint
+from reloc.datasets import Dataset, DatasetError, open_dataset
+from reloc.geometry import pose_errors
+from reloc.losses import make_loss
+from reloc.model import AUX_WEIGHT, BACKBONES, PoseNet
+from reloc.predict import Predictor, autocast
+from reloc.preprocess import ImageReadError, PreprocessConfig, Preprocessor, load_rgb, mean_image, random_offset
+
+
+@dataclass
+class TrainConfig:
+    backbone: str = "efficientnet_lite0"
+    pretrained: bool = True
+    epochs: int = 60
+    batch_size: int = 32
+    optimizer: str = "adam"  # or "sgd" (paper: momentum 0.9)
+    lr: float = 1e-3  # head; the backbone gets lr * backbone_lr_factor
+    backbone_lr_factor: float = 0.1
+    lr_step: int = 0  # divide the lr by 10 every lr_step epochs (paper: 80); 0 = at 2/3 and 9/10 of training
+    weight_decay: float = 1e-5
+    loss: str = "beta"  # or "learned" (Kendall & Cipolla 2017)
+    beta: float = 0.0  # 0 = derived from the scene: beta_per_unit_extent * spatial extent
+    beta_per_unit_extent: float = 3.0
+    freeze: int = 0  # freeze the stem and the first N of 16 MBConv blocks (efficientnet_lite0)
+    bf16: bool = False
+    dropout: float = 0.2
+    jitter: float = 0.2  # brightness/contrast/saturation jitter strength (0 = off)
+    mean_image: bool = False  # subtract the per-scene mean image (paper) instead of the ImageNet mean
+    short_side: int = 256
+    crop_size: int = 224
+    val_every: int = 5
+    seed: int = 0
+    max_steps: int = 0  # stop after this many steps (tests, smoke runs); 0 = no limit
+    threads: int = 0  # torch threads; 0 = torch's default
+
+
+# ----------------------------------------------------------------------------- data
+def load_images(dataset: Dataset, preprocessor: Preprocessor, desc: str) -> list[np.ndarray]:
+    """Resize once and keep uint8 images in memory (232 rooftop frames: ~80 MB)."""
+    return [preprocessor.resize(load_rgb(f.image_path)) for f in tqdm(dataset.frames, desc=desc, leave=False)]
+
+
+def photometric_jitter(crop: np.ndarray, strength: float, rng: np.random.Generator) -> np.ndarray:
+    """Random brightness, contrast and saturation (geometry untouched: flips or rotations change the pose)."""
+    if strength <= 0:
+        return crop
+    x = crop.astype(np.float32)
+    gray = x.mean(axis=2, keepdims=True)
+    x = gray + (x - gray) * rng.uniform(1 - strength, 1 + strength)  # saturation
+    x = x.mean() + (x - x.mean()) * rng.uniform(1 - strength, 1 + strength)  # contrast
+    x = x * rng.uniform(1 - strength, 1 + strength)  # brightness
+    return np.clip(x, 0, 255).astype(np.uint8)
+
+
+def make_batch(images, idx, preprocessor: Preprocessor, jitter: float, rng) -> torch.Tensor:
+    c = preprocessor.config.crop_size
+    tensors = []
+    for i in idx:
+        img = images[i]
+        y, x = random_offset(img.shape, c, rng)
+        crop = photometric_jitter(img[y:y + c, x:x + c], jitter, rng)
+        tensors.append(preprocessor.normalize(crop[None], img.shape, [(y, x)]))
+    return torch.cat(tensors)
+
+
+# ----------------------------------------------------------------------------- scene statistics
+def scene_statistics(positions: np.ndarray) -> dict:
+    center = positions.mean(0)
+    scale = np.maximum(positions.std(0), 1e-6 + 1e-3 * positions.std(0).max())
+    extent = float(np.linalg.norm(np.ptp(positions, axis=0)))
+    return {"center": center.tolist(), "scale": scale.tolist(), "extent": extent}
+
+
+def default_beta(cfg: TrainConfig, extent: float) -> float:
+    return cfg.beta if cfg.beta > 0 else cfg.beta_per_unit_extent * extent
+
+
+# ----------------------------------------------------------------------------- optimisation
+def make_optimizer(model: PoseNet, loss_fn: torch.nn.Module, cfg: TrainConfig) -> torch.optim.Optimizer:
+    backbone = [p for p in model.backbone.parameters() if p.requires_grad]
+    heads = list(model.head.parameters()) + list(model.aux.parameters()) + list(loss_fn.parameters())
+    factor = cfg.backbone_lr_factor if cfg.pretrained else 1.0  # from scratch: one learning rate
+    groups = [{"params": heads, "lr": cfg.lr}, {"params": backbone, "lr": cfg.lr * factor}]
+    if cfg.optimizer == "adam":
+        # fused Adam is ~3x faster on this CPU than the per-tensor loop
+        return torch.optim.AdamW(groups, lr=cfg.lr, weight_decay=cfg.weight_decay, fused=True)
+    if cfg.optimizer == "sgd":
+        return torch.optim.SGD(groups, lr=cfg.lr, momentum=0.9, weight_decay=cfg.weight_decay)
+    raise ValueError(f"unknown optimizer {cfg.optimizer!r}; expected 'adam' or 'sgd'")
+
+
+def lr_milestones(cfg: TrainConfig) -> list[int]:
+    if cfg.lr_step > 0:
+        return list(range(cfg.lr_step, cfg.epochs, cfg.lr_step))
+    return sorted({max(1, round(cfg.epochs * 2 / 3)), max(1, round(cfg.epochs * 0.9))})
+
+
+def training_loss(model, loss_fn, batch, pos_t, quat_t, cfg: TrainConfig):
+    with autocast(cfg.bf16):
+        out = model(batch)
+    loss, parts = loss_fn(out["position"], out["quaternion"], pos_t, quat_t)
+    for ax, aq in out.get("aux", []):  # GoogLeNet's auxiliary regressors, training only
+        aux_loss, _ = loss_fn(ax, aq, pos_t, quat_t)
+        loss = loss + AUX_WEIGHT * aux_loss
+    return loss, parts
+
+
+# ----------------------------------------------------------------------------- validation
+def validate(model, preprocessor, images, dataset: Dataset, bf16: bool) -> tuple[float, float]:
+    model.eval()
+    predictor = Predictor(model, preprocessor, bf16)
+    preds = []
+    for i in range(0, len(images), 32):
+        chunk = images[i:i + 32]
+        preds += predictor.predict_center(chunk)
+    model.train()
+    pos, rot = pose_errors([p.pose for p in preds], [f.pose for f in dataset.frames])
+    return float(np.median(pos)), float(np.median(rot))
+
+
+def compute_features(model, preprocessor, images, bf16: bool) -> np.ndarray:
+    predictor = Predictor(model, preprocessor, bf16)
+    feats = [p.feature for i in range(0, len(images), 32) for p in predictor.predict_center(images[i:i + 32])]
+    return np.stack(feats).astype(np.float32)
+
+
+# ----------------------------------------------------------------------------- main loop
+def train(dataset_path: str | Path, out_dir: str | Path, cfg: TrainConfig = TrainConfig(),
+          val_split: str | None = "test", resume: bool = False, quiet: bool = False) -> Path:
+    """Train and return the path of the checkpoint. Raises DatasetError/CheckpointError on bad input."""
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    out_dir = Path(out_dir)
+    ckpt_path = out_dir / "model.pt"
+    if cfg.backbone not in BACKBONES:
+        raise ValueError(f"unknown backbone {cfg.backbone!r}; expected one of {', '.join(BACKBONES)}")
+    if cfg.backbone == "googlenet" and cfg.pretrained:
+        raise ValueError("no GoogLeNet ImageNet weights exist here: use --no-pretrained with googlenet")
+
+    train_set = open_dataset(dataset_path, "train")
+    if len(train_set) < 2:
+        raise DatasetError(f"{dataset_path}: the train split has {len(train_set)} frame(s); need at least 2")
+    val_set = None
+    if val_split:
+        try:
+            val_set = open_dataset(dataset_path, val_split)
+        except DatasetError:
+            val_set = None  # no such split: train without validation
+
+    rng = np.random.default_rng(cfg.seed)
+    torch.manual_seed(cfg.seed)
+    pcfg = PreprocessConfig(cfg.short_side, cfg.crop_size)
+    images = load_images(train_set, Preprocessor(pcfg), "loading train images")
+    mean_img = mean_image(images) if cfg.mean_image else None
+    preprocessor = Preprocessor(pcfg, mean_img)
+    val_images = load_images(val_set, preprocessor, "loading val images") if val_set else None
+
+    stats = scene_statistics(train_set.positions)
+    beta = default_beta(cfg, stats["extent"])
+    model = PoseNet(cfg.backbone, cfg.pretrained, cfg.dropout, stats["center"], stats["scale"])
+    model.freeze_backbone_blocks(cfg.freeze)
+    loss_fn = make_loss(cfg.loss, beta, float(np.mean(stats["scale"])))
+    optimizer = make_optimizer(model, loss_fn, cfg)
+    scheduler = torch.optim.lr_scheduler.MultiStepLR(optimizer, lr_milestones(cfg), gamma=0.1)
+    start_epoch, history, train_seconds = 0, [], 0.0
+
+    state_path = out_dir / "train_state.pt"  # optimiser state for --resume, kept out of model.pt
+    if resume:
+        if not (ckpt_path.is_file() and state_path.is_file()):
+            raise CheckpointError(f"--resume: no {ckpt_path} with {state_path.name} beside it to continue")
+        state = read_payload(state_path)["extra"]
+        model.load_state_dict(load_checkpoint(ckpt_path).model.state_dict())
+        optimizer.load_state_dict(state["optimizer"])
+        scheduler.load_state_dict(state["scheduler"])
+        loss_fn.load_state_dict(state["loss"])
+        start_epoch, history, train_seconds = state["epoch"], json.loads(state["history"]), state["train_seconds"]
+
+    pos_all = torch.tensor(train_set.positions, dtype=torch.float32)
+    quat_all = torch.tensor(train_set.quaternions, dtype=torch.float32)
+    steps_per_epoch = int(np.ceil(len(images) / cfg.batch_size))
+    meta = {
+        "backbone": cfg.backbone, "config": asdict(cfg), "beta": beta, "units": train_set.units,
+        "dataset": str(dataset_path), "dataset_format": train_set.format, "n_train": len(train_set),
+        "scene": stats, "dropout": cfg.dropout, "reloc_version": reloc.__version__,
+    }
+    ckpt = Checkpoint(model, pcfg, meta, train_set.positions, train_set.quaternions, train_set.intrinsics, mean_img)
+    model.train()
+    step = start_epoch * steps_per_epoch
+    bar = tqdm(range(start_epoch, cfg.epochs), desc="epochs", disable=quiet, dynamic_ncols=True)
+    for epoch in bar:
+        t0 = time.perf_counter()
+        order = rng.permutation(len(images))
+        losses = []
+        for b in range(steps_per_epoch):
+            idx = order[b * cfg.batch_size:(b + 1) * cfg.batch_size]
+            if len(idx) < 2:  # a batch of one breaks BatchNorm statistics
+                continue
+            batch = make_batch(images, idx, preprocessor, cfg.jitter, rng)
+            loss, parts = training_loss(model, loss_fn, batch, pos_all[idx], quat_all[idx], cfg)
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+            losses.append(float(loss))
+            step += 1
+            if cfg.max_steps and step >= cfg.max_steps:
+                break
+        scheduler.step()
+        train_seconds += time.perf_counter() - t0
+        record = {"epoch": epoch + 1, "loss": float(np.mean(losses)) if losses else float("nan"), **parts,
+                  "seconds": train_seconds}
+        last = epoch + 1 == cfg.epochs or (cfg.max_steps and step >= cfg.max_steps)
+        if val_images and (last or (cfg.val_every and (epoch + 1) % cfg.val_every == 0)):
+            record["val_position_median"], record["val_rotation_median"] = validate(
+                model, preprocessor, val_images, val_set, cfg.bf16)
+        history.append(record)
+        bar.set_postfix({k: (f"{v:.3g}" if isinstance(v, float) else v) for k, v in record.items()
+                         if k in ("loss", "val_position_median", "val_rotation_median")})
+        meta.update(epoch=epoch + 1, train_seconds=train_seconds, history=history)
+        save_checkpoint(ckpt, ckpt_path)
+        save_checkpoint(ckpt, state_path, extra={
+            "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
+            "loss": loss_fn.state_dict(), "epoch": epoch + 1, "history": json.dumps(history),
+            "train_seconds": train_seconds})
+        if last:
+            break
+
+    # Features of the training images for the nearest-neighbour baseline (computed once, stored).
+    model.eval()
+    ckpt.train_features = compute_features(model, preprocessor, images, cfg.bf16)
+    save_checkpoint(ckpt, ckpt_path)
+    (out_dir / "history.json").write_text(json.dumps(history, indent=1))
+    return ckpt_path
+
+
+# ----------------------------------------------------------------------------- CLI
+def build_parser() -> argparse.ArgumentParser:
+    d = TrainConfig()
+    p = argparse.ArgumentParser(
+        prog="python -m reloc.train",
+        description="Train a PoseNet camera relocalizer on a dataset folder (nerfstudio transforms.json, "
+                    "Cambridge Landmarks, 7-Scenes or a COLMAP model). The defaults are the best general "
+                    "settings measured on the rooftop scene (see README).",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    p.add_argument("dataset", help="dataset folder")
+    p.add_argument("--out", required=True, help="output folder; the checkpoint is OUT/model.pt")
+    p.add_argument("--backbone", choices=BACKBONES, default=d.backbone,
+                   help="efficientnet_lite0 (ImageNet-pretrained) or googlenet, the paper's network, which "
+                        "has no pretrained weights here and always trains from scratch (needs --no-pretrained)")
+    p.add_argument("--no-pretrained", dest="pretrained", action="store_false",
+                   help="start from random weights (the transfer-learning comparison)")
+    p.add_argument("--epochs", type=int, default=d.epochs)
+    p.add_argument("--batch-size", type=int, default=d.batch_size)
+    p.add_argument("--optimizer", choices=("adam", "sgd"), default=d.optimizer,
+                   help="adam (AdamW) or the paper's SGD with momentum 0.9")
+    p.add_argument("--lr", type=float, default=d.lr, help="learning rate of the regression head")
+    p.add_argument("--backbone-lr-factor", type=float, default=d.backbone_lr_factor,
+                   help="backbone learning rate = lr * this (pretrained backbones only)")
+    p.add_argument("--lr-step", type=int, default=d.lr_step,
+                   help="divide the lr by 10 every N epochs (paper: 80); 0 = at 2/3 and 9/10 of training")
+    p.add_argument("--weight-decay", type=float, default=d.weight_decay)
+    p.add_argument("--loss", choices=("beta", "learned"), default=d.loss,
+                   help="beta: ||x-x'|| + beta*||q-q'|| (paper); learned: homoscedastic weighting, no beta")
+    p.add_argument("--beta", type=float, default=d.beta,
+                   help="orientation weight in scene units; 0 = beta-per-unit-extent * scene extent")
+    p.add_argument("--beta-per-unit-extent", type=float, default=d.beta_per_unit_extent)
+    p.add_argument("--freeze", type=int, default=d.freeze, help="freeze the first N of 16 backbone blocks")
+    p.add_argument("--bf16", action="store_true", help="bfloat16 autocast on the CPU")
+    p.add_argument("--dropout", type=float, default=d.dropout)
+    p.add_argument("--jitter", type=float, default=d.jitter, help="photometric augmentation strength")
+    p.add_argument("--mean-image", action="store_true",
+                   help="subtract the per-scene mean image (paper) instead of the ImageNet mean")
+    p.add_argument("--short-side", type=int, default=d.short_side)
+    p.add_argument("--crop-size", type=int, default=d.crop_size)
+    p.add_argument("--val-split", default="test", help="split shown as validation ('' = none); "
+                   "monitoring only, never used to pick a checkpoint")
+    p.add_argument("--val-every", type=int, default=d.val_every)
+    p.add_argument("--seed", type=int, default=d.seed)
+    p.add_argument("--max-steps", type=int, default=d.max_steps)
+    p.add_argument("--threads", type=int, default=d.threads)
+    p.add_argument("--resume", action="store_true", help="continue OUT/model.pt")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    names = {f.name for f in fields(TrainConfig)}
+    cfg = TrainConfig(**{k: v for k, v in vars(args).items() if k in names})
+    t0 = time.perf_counter()
+    try:
+        path = train(args.dataset, args.out, cfg, args.val_split or None, args.resume)
+    except (DatasetError, CheckpointError, ImageReadError, ValueError, FileNotFoundError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"\ninterrupted: the last finished epoch is saved in {Path(args.out) / 'model.pt'} "
+              "(continue with --resume)", file=sys.stderr)
+        return 130
+    print(f"saved {path} ({time.perf_counter() - t0:.0f} s)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
