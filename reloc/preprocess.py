@@ -24,13 +24,17 @@ class PreprocessConfig:
     crop_size: int = 224
     mean: tuple[float, float, float] = (0.5, 0.5, 0.5)  # EfficientNet-Lite0 ImageNet normalisation
     std: tuple[float, float, float] = (0.5, 0.5, 0.5)
+    # squash: resize to short_side x short_side ignoring the aspect ratio, so a 224 crop keeps the whole
+    # field of view (a centre crop of a 16:9 frame throws half of it away); paper: False.
+    squash: bool = False
 
     def to_dict(self) -> dict:
         return asdict(self)
 
     @classmethod
     def from_dict(cls, d: dict) -> "PreprocessConfig":
-        return cls(int(d["short_side"]), int(d["crop_size"]), tuple(d["mean"]), tuple(d["std"]))
+        return cls(int(d["short_side"]), int(d["crop_size"]), tuple(d["mean"]), tuple(d["std"]),
+                   bool(d.get("squash", False)))
 
 
 def load_rgb(path: str | Path) -> np.ndarray:
@@ -51,6 +55,13 @@ def resize_short_side(rgb: np.ndarray, short_side: int) -> np.ndarray:
     if size == (w, h):
         return rgb
     return cv2.resize(rgb, size, interpolation=cv2.INTER_AREA if s < 1 else cv2.INTER_LINEAR)
+
+
+def resize_square(rgb: np.ndarray, size: int) -> np.ndarray:
+    h, w = rgb.shape[:2]
+    if (h, w) == (size, size):
+        return rgb
+    return cv2.resize(rgb, (size, size), interpolation=cv2.INTER_AREA if min(h, w) > size else cv2.INTER_LINEAR)
 
 
 def center_offset(shape: tuple[int, ...], crop: int) -> tuple[int, int]:
@@ -81,6 +92,8 @@ class Preprocessor:
         self._std = torch.tensor(config.std, dtype=torch.float32).view(1, 3, 1, 1)
 
     def resize(self, rgb: np.ndarray) -> np.ndarray:
+        if self.config.squash:
+            return resize_square(rgb, self.config.short_side)
         return resize_short_side(rgb, self.config.short_side)
 
     def crops_to_tensor(self, resized: np.ndarray, offsets: list[tuple[int, int]]) -> torch.Tensor:

@@ -49,6 +49,7 @@ class TrainConfig:
     mean_image: bool = False  # subtract the per-scene mean image (paper) instead of the ImageNet mean
     short_side: int = 256
     crop_size: int = 224
+    squash: bool = False  # keep the whole field of view (see PreprocessConfig.squash)
     val_every: int = 5
     seed: int = 0
     max_steps: int = 0  # stop after this many steps (tests, smoke runs); 0 = no limit
@@ -170,7 +171,7 @@ def train(dataset_path: str | Path, out_dir: str | Path, cfg: TrainConfig = Trai
 
     rng = np.random.default_rng(cfg.seed)
     torch.manual_seed(cfg.seed)
-    pcfg = PreprocessConfig(cfg.short_side, cfg.crop_size)
+    pcfg = PreprocessConfig(cfg.short_side, cfg.crop_size, squash=cfg.squash)
     images = load_images(train_set, Preprocessor(pcfg), "loading train images")
     mean_img = mean_image(images) if cfg.mean_image else None
     preprocessor = Preprocessor(pcfg, mean_img)
@@ -293,6 +294,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="subtract the per-scene mean image (paper) instead of the ImageNet mean")
     p.add_argument("--short-side", type=int, default=d.short_side)
     p.add_argument("--crop-size", type=int, default=d.crop_size)
+    p.add_argument("--squash", action="store_true",
+                   help="resize to a square (ignoring the aspect ratio) so crops keep the whole field of view")
     p.add_argument("--val-split", default="test", help="split shown as validation ('' = none); "
                    "monitoring only, never used to pick a checkpoint")
     p.add_argument("--val-every", type=int, default=d.val_every)

@@ -1,0 +1,37 @@
+# Common jobs. `just` comes with the dev extras (PyPI: rust-just); every recipe is also a plain command.
+py := ".venv/bin/python"
+
+# create .venv and install reloc (torch pinned to the CPU build by constraints.txt)
+setup:
+    bash scripts/setup.sh
+
+# the whole test suite (what CI runs)
+test *ARGS:
+    bash scripts/test.sh {{ARGS}}
+
+lint:
+    {{py}} -m ruff check reloc tests pipelines
+
+# the no-argument demo: synthetic scene -> model -> recordings/demo.rrd
+demo:
+    {{py}} -m reloc.run
+
+# train + evaluate on ../shared/data/rooftop and print the README table
+bench-rooftop:
+    {{py}} pipelines/rooftop.py
+
+# streaming speed: rooftop video through the whole pipeline
+bench-run:
+    {{py}} pipelines/bench_run.py
+
+# Kalman filter on the rooftop test stretches: raw vs filtered
+bench-filter:
+    {{py}} pipelines/rooftop_filter.py
+
+# label the rooftop frames with pycolmap and compare to the reference poses
+bench-label:
+    {{py}} pipelines/rooftop_label.py
+
+# robustness table: corruptions x severities, PoseNet vs SIFT peer
+bench-robust:
+    {{py}} pipelines/rooftop_robust.py

@@ -1,0 +1,131 @@
+"""A few training steps lower the loss; checkpoints round-trip; evaluate and its CLI work; bad input."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from reloc import evaluate as evaluate_mod
+from reloc import train as train_mod
+from reloc.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from reloc.datasets import open_dataset
+from reloc.losses import make_loss
+from reloc.model import PoseNet
+from reloc.predict import Predictor
+from reloc.preprocess import PreprocessConfig, Preprocessor
+from reloc.train import TrainConfig, make_batch, make_optimizer, scene_statistics, training_loss
+
+TINY = dict(short_side=64, crop_size=56, batch_size=8, freeze=10, jitter=0.0, dropout=0.0)
+
+
+def test_a_few_steps_lower_the_loss(rooftop):
+    data = open_dataset(rooftop, "train")
+    frames = data.frames[:8]
+    pre = Preprocessor(PreprocessConfig(64, 56))
+    images = [pre.resize(np.asarray(train_mod.load_rgb(f.image_path))) for f in frames]
+    stats = scene_statistics(data.positions)
+    cfg = TrainConfig(**TINY, lr=3e-3)
+    torch.manual_seed(0)
+    model = PoseNet(pretrained=True, dropout=0.0, position_center=stats["center"], position_scale=stats["scale"])
+    model.freeze_backbone_blocks(cfg.freeze)
+    model.train()
+    loss_fn = make_loss("beta", 5.0, 1.0)
+    opt = make_optimizer(model, loss_fn, cfg)
+    rng = np.random.default_rng(0)
+    idx = np.arange(8)
+    batch = make_batch(images, idx, pre, 0.0, rng)
+    pos = torch.tensor(np.array([f.pose.position for f in frames]), dtype=torch.float32)
+    quat = torch.tensor(np.array([f.pose.quaternion for f in frames]), dtype=torch.float32)
+    losses = []
+    for _ in range(12):
+        loss, _ = training_loss(model, loss_fn, batch, pos, quat, cfg)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(float(loss))
+    assert losses[-1] < 0.6 * losses[0], losses
+
+
+@pytest.fixture(scope="module")
+def tiny_checkpoint(rooftop, tmp_path_factory):
+    out = tmp_path_factory.mktemp("run")
+    cfg = TrainConfig(**TINY, epochs=2, max_steps=3, val_every=1)
+    path = train_mod.train(rooftop, out, cfg, val_split="test", quiet=True)
+    return path
+
+
+def test_train_writes_a_self_contained_checkpoint(tiny_checkpoint, rooftop):
+    ckpt = load_checkpoint(tiny_checkpoint)
+    assert ckpt.meta["backbone"] == "efficientnet_lite0" and ckpt.meta["n_train"] == 232
+    assert ckpt.preprocess.crop_size == 56
+    assert ckpt.train_positions.shape == (232, 3) and ckpt.train_features.shape == (232, 2048)
+    assert ckpt.intrinsics.width == 480
+    history = json.loads((tiny_checkpoint.parent / "history.json").read_text())
+    assert "val_position_median" in history[-1]
+    assert (tiny_checkpoint.parent / "train_state.pt").is_file()
+
+
+def test_checkpoint_round_trip_gives_identical_predictions(tiny_checkpoint, tmp_path):
+    ckpt = load_checkpoint(tiny_checkpoint)
+    copy = save_checkpoint(ckpt, tmp_path / "copy.pt")
+    again = load_checkpoint(copy)
+    img = np.random.default_rng(0).integers(0, 255, (270, 480, 3), dtype=np.uint8)
+    a = Predictor(ckpt.model, ckpt.preprocessor()).predict_center([img])[0]
+    b = Predictor(again.model, again.preprocessor()).predict_center([img])[0]
+    np.testing.assert_allclose(a.pose.position, b.pose.position, atol=1e-6)
+    np.testing.assert_allclose(a.feature, b.feature, atol=1e-5)
+    assert again.meta == ckpt.meta
+
+
+def test_resume_continues_from_the_saved_epoch(tiny_checkpoint, rooftop, tmp_path):
+    import shutil
+
+    run = tmp_path / "resumed"
+    shutil.copytree(tiny_checkpoint.parent, run)
+    before = load_checkpoint(run / "model.pt").meta["epoch"]
+    cfg = TrainConfig(**TINY, epochs=before + 1, max_steps=0, val_every=0)
+    train_mod.train(rooftop, run, cfg, val_split=None, resume=True, quiet=True)
+    assert load_checkpoint(run / "model.pt").meta["epoch"] == before + 1
+
+
+def test_not_a_checkpoint_is_rejected_clearly(tmp_path):
+    bad = tmp_path / "model.pt"
+    bad.write_bytes(b"not a torch file")
+    with pytest.raises(CheckpointError, match="not a reloc checkpoint"):
+        load_checkpoint(bad)
+    torch.save({"some": torch.zeros(1)}, bad)
+    with pytest.raises(CheckpointError, match="not a reloc checkpoint"):
+        load_checkpoint(bad)
+    with pytest.raises(CheckpointError, match="not found"):
+        load_checkpoint(tmp_path / "missing.pt")
+
+
+def test_evaluate_cli_json_baseline_and_plot(tiny_checkpoint, sevenscenes, rooftop, tmp_path, capsys):
+    out = tmp_path / "eval.json"
+    plot = tmp_path / "cdf.png"
+    code = evaluate_mod.main([str(tiny_checkpoint), str(rooftop), "--split", "test", "--baseline", "nn",
+                              "--json", str(out), "--plot", str(plot)])
+    assert code == 0
+    result = json.loads(out.read_text())
+    for key in ("position_median", "rotation_median", "position_mean", "rotation_mean", "position_p90",
+                "rotation_p90", "fps", "n_frames", "frames"):
+        assert key in result
+    assert result["n_frames"] == 70 and len(result["frames"]) == 70
+    assert result["baseline_nn"]["position_median"] >= 0
+    assert plot.stat().st_size > 10_000
+    assert "nearest neighbour" in capsys.readouterr().out
+
+
+def test_evaluate_dense_crops(tiny_checkpoint, sevenscenes):
+    result = evaluate_mod.evaluate(tiny_checkpoint, sevenscenes, "test", crops="dense", n_crops=4, quiet=True)
+    assert result["n_frames"] == 6 and result["n_crops"] == 4
+
+
+def test_cli_errors_are_one_line(tmp_path, capsys):
+    assert train_mod.main([str(tmp_path / "nope"), "--out", str(tmp_path / "o")]) == 2
+    assert "error: dataset folder not found" in capsys.readouterr().err
+    bad = tmp_path / "bad.pt"
+    bad.write_text("x")
+    assert evaluate_mod.main([str(bad), str(tmp_path)]) == 2
+    assert "not a reloc checkpoint" in capsys.readouterr().err
