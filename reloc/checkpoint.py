@@ -96,7 +96,8 @@ def read_payload(path: str | Path) -> dict:
 
 def load_checkpoint(path: str | Path) -> Checkpoint:
     payload = read_payload(path)
-    model = PoseNet(payload["backbone"], pretrained=False, dropout=payload["meta"].get("dropout", 0.0))
+    model = PoseNet(payload["backbone"], pretrained=False, dropout=payload["meta"].get("dropout", 0.0),
+                    spatial_grid=payload["meta"].get("spatial_grid", 0))
     try:
         model.load_state_dict(payload["state_dict"], strict=True)
     except RuntimeError as e:

@@ -62,7 +62,7 @@ def evaluate(model_path: str | Path, dataset_path: str | Path, split: str = "tes
              n_crops: int = 128, baseline: str | None = None, bf16: bool = False, quiet: bool = False) -> dict:
     ckpt = load_checkpoint(model_path)
     dataset = open_dataset(dataset_path, split)
-    predictor = Predictor(ckpt.model, ckpt.preprocessor(), bf16)
+    predictor = Predictor.from_checkpoint(ckpt, bf16)
     truth = [f.pose for f in dataset.frames]
     preds, fps = predict_dataset(predictor, dataset, crops, n_crops, quiet=quiet)
     pos, rot = pose_errors([p.pose for p in preds], truth)

@@ -270,3 +270,20 @@ def umeyama_sim3(source: np.ndarray, target: np.ndarray) -> Sim3:
     var_s = (xs**2).sum() / len(src)
     scale = float(np.trace(np.diag(D) @ S) / var_s)
     return Sim3(scale, R, mu_d - scale * R @ mu_s)
+
+
+def pose_from_tum(row: np.ndarray) -> Pose:
+    """TUM trajectory row without timestamp (tx ty tz qx qy qz qw, camera-to-world): inverse of pose_to_tum."""
+    tx, ty, tz, qx, qy, qz, qw = np.asarray(row, dtype=np.float64).reshape(7)
+    return Pose([tx, ty, tz], [qw, qx, qy, qz])
+
+
+def crop_camera_rotation(dx: float, dy: float, fx: float, fy: float) -> np.ndarray:
+    """Quaternion (w, x, y, z) of the virtual camera that looks through a crop whose centre is (dx, dy)
+    pixels right/down of the image centre, expressed in the original camera's frame (R_orig_virtual).
+    A crop is nearly the view of that rotated camera, so R_cw(virtual) = R_cw(orig) @ R_orig_virtual."""
+    yaw = np.arctan2(dx, fx)  # about the camera's y axis: +z turns towards +x (right)
+    pitch = np.arctan2(dy, np.hypot(fx, dx) * fy / fx)  # about x: +z turns towards +y (down)
+    q_yaw = np.array([np.cos(yaw / 2), 0.0, np.sin(yaw / 2), 0.0])
+    q_pitch = np.array([np.cos(-pitch / 2), np.sin(-pitch / 2), 0.0, 0.0])
+    return quat_multiply(q_yaw, q_pitch)

@@ -44,9 +44,24 @@ class PoseRegressor(nn.Module):
         return self.xyz(h), self.wxyz(h), f
 
 
+class SpatialPool(nn.Module):
+    """1x1 conv to few channels, then average pooling to a small grid, flattened: unlike global pooling
+    it keeps *where* things are in the image, which carries the parallax that position depends on."""
+
+    def __init__(self, c_in: int, channels: int, grid: int):
+        super().__init__()
+        self.reduce = nn.Sequential(nn.Conv2d(c_in, channels, 1, bias=False), nn.BatchNorm2d(channels),
+                                    nn.ReLU(inplace=True))
+        self.grid = grid
+        self.out_dim = channels * grid * grid
+
+    def forward(self, fmap: torch.Tensor) -> torch.Tensor:
+        return torch.flatten(F.adaptive_avg_pool2d(self.reduce(fmap), self.grid), 1)
+
+
 class PoseNet(nn.Module):
     def __init__(self, backbone: str = "efficientnet_lite0", pretrained: bool = True, dropout: float = 0.2,
-                 position_center=(0.0, 0.0, 0.0), position_scale=(1.0, 1.0, 1.0)):
+                 position_center=(0.0, 0.0, 0.0), position_scale=(1.0, 1.0, 1.0), spatial_grid: int = 0):
         super().__init__()
         if backbone not in BACKBONES:
             raise ValueError(f"unknown backbone {backbone!r}; expected one of {', '.join(BACKBONES)}")
@@ -60,7 +75,14 @@ class PoseNet(nn.Module):
                                  "(pass pretrained=False / --no-pretrained)")
             self.backbone = GoogLeNet()
             self.aux = nn.ModuleList([PoseRegressor(GoogLeNet.aux_dim, 0.5) for _ in range(2)])
-        self.head = PoseRegressor(self.backbone.feature_dim, dropout)
+        self.spatial_grid = spatial_grid
+        if spatial_grid:
+            if backbone != "efficientnet_lite0":
+                raise ValueError("spatial_grid is only supported for efficientnet_lite0")
+            self.pool = SpatialPool(self.backbone.feature_dim, 64, spatial_grid)
+            self.head = PoseRegressor(self.pool.out_dim, dropout)
+        else:
+            self.head = PoseRegressor(self.backbone.feature_dim, dropout)
         self.register_buffer("position_center", torch.tensor(position_center, dtype=torch.float32))
         self.register_buffer("position_scale", torch.tensor(position_scale, dtype=torch.float32))
 
@@ -70,7 +92,10 @@ class PoseNet(nn.Module):
     def forward(self, images: torch.Tensor) -> dict[str, torch.Tensor]:
         """Returns ``position`` (N,3) in scene units, ``quaternion`` (N,4; unit length outside training,
         raw during it, as in the paper), ``feature`` (N,2048) and, for GoogLeNet in training, ``aux``."""
-        out = self.backbone(images)
+        if self.spatial_grid:
+            out = self.pool(self.backbone.feature_map(images))
+        else:
+            out = self.backbone(images)
         feat, aux_feats = out if isinstance(out, tuple) else (out, [])
         xyz, q, f = self.head(feat)
         q = q.float()

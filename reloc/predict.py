@@ -9,9 +9,10 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from reloc.geometry import Pose, average_quaternions
+from reloc.datasets import Intrinsics
+from reloc.geometry import Pose, average_quaternions, crop_camera_rotation, quat_conjugate, quat_multiply
 from reloc.model import PoseNet
-from reloc.preprocess import Preprocessor
+from reloc.preprocess import Preprocessor, crop_centre_shift, dense_offsets, focal_in_resized
 
 
 @dataclass
@@ -26,10 +27,19 @@ def autocast(enabled: bool):
 
 
 class Predictor:
-    def __init__(self, model: PoseNet, preprocessor: Preprocessor, bf16: bool = False):
+    def __init__(self, model: PoseNet, preprocessor: Preprocessor, bf16: bool = False,
+                 crop_intrinsics: Intrinsics | None = None):
+        """``crop_intrinsics``: set for models trained with rotation-consistent crops; a dense crop then
+        predicts the virtual camera looking through it, which is rotated back before averaging."""
         self.model = model.eval()
         self.preprocessor = preprocessor
         self.bf16 = bf16
+        self.crop_intrinsics = crop_intrinsics
+
+    @classmethod
+    def from_checkpoint(cls, ckpt, bf16: bool = False) -> "Predictor":
+        rotate = ckpt.meta.get("config", {}).get("crop_rotation", False)
+        return cls(ckpt.model, ckpt.preprocessor(), bf16, ckpt.intrinsics if rotate else None)
 
     @torch.inference_mode()
     def forward(self, batch: torch.Tensor) -> dict[str, np.ndarray]:
@@ -45,8 +55,18 @@ class Predictor:
 
     def predict_dense(self, image: np.ndarray, n_crops: int = 128) -> Prediction:
         """Average of the poses of ~n_crops uniformly spaced crops (quaternions averaged sign-invariantly)."""
-        out = self.forward(self.preprocessor.dense(image, n_crops))
-        pose = Pose(out["position"].mean(0), average_quaternions(out["quaternion"]))
+        resized = self.preprocessor.resize(image)
+        c = self.preprocessor.config.crop_size
+        offsets = dense_offsets(resized.shape, c, n_crops)
+        out = self.forward(self.preprocessor.crops_to_tensor(resized, offsets))
+        quats = out["quaternion"]
+        if self.crop_intrinsics is not None:
+            k = self.crop_intrinsics
+            fx, fy = focal_in_resized(k.fx, k.fy, k.width, k.height, resized.shape)
+            quats = np.stack([quat_multiply(q, quat_conjugate(crop_camera_rotation(*crop_centre_shift(o, resized.shape, c),
+                                                                                   fx, fy)))
+                              for q, o in zip(quats, offsets)])
+        pose = Pose(out["position"].mean(0), average_quaternions(quats))
         return Prediction(pose, out["feature"].mean(0))
 
     def predict(self, images: list[np.ndarray], crops: str = "center", n_crops: int = 128) -> list[Prediction]:

@@ -64,6 +64,17 @@ def resize_square(rgb: np.ndarray, size: int) -> np.ndarray:
     return cv2.resize(rgb, (size, size), interpolation=cv2.INTER_AREA if min(h, w) > size else cv2.INTER_LINEAR)
 
 
+def crop_centre_shift(offset: tuple[int, int], resized_shape: tuple[int, ...], crop: int) -> tuple[float, float]:
+    """(dx, dy) in pixels from the resized image's centre to the centre of the crop at ``offset``."""
+    y, x = offset
+    return x + crop / 2 - resized_shape[1] / 2, y + crop / 2 - resized_shape[0] / 2
+
+
+def focal_in_resized(fx: float, fy: float, width: int, height: int, resized_shape: tuple[int, ...]):
+    """Focal lengths in pixels of the resized image (squash scales x and y differently)."""
+    return fx * resized_shape[1] / width, fy * resized_shape[0] / height
+
+
 def center_offset(shape: tuple[int, ...], crop: int) -> tuple[int, int]:
     return (shape[0] - crop) // 2, (shape[1] - crop) // 2
 

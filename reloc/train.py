@@ -21,11 +21,20 @@ from tqdm import tqdm
 import reloc
 from reloc.checkpoint import Checkpoint, CheckpointError, load_checkpoint, read_payload, save_checkpoint
 from reloc.datasets import Dataset, DatasetError, open_dataset
-from reloc.geometry import pose_errors
+from reloc.geometry import crop_camera_rotation, pose_errors, quat_multiply
 from reloc.losses import make_loss
 from reloc.model import AUX_WEIGHT, BACKBONES, PoseNet
 from reloc.predict import Predictor, autocast
-from reloc.preprocess import ImageReadError, PreprocessConfig, Preprocessor, load_rgb, mean_image, random_offset
+from reloc.preprocess import (
+    ImageReadError,
+    PreprocessConfig,
+    Preprocessor,
+    crop_centre_shift,
+    focal_in_resized,
+    load_rgb,
+    mean_image,
+    random_offset,
+)
 
 
 @dataclass
@@ -45,11 +54,14 @@ class TrainConfig:
     freeze: int = 0  # freeze the stem and the first N of 16 MBConv blocks (efficientnet_lite0)
     bf16: bool = False
     dropout: float = 0.2
+    bn_momentum: float = 0.1
+    spatial_grid: int = 0  # 0 = global average pooling (paper); k = keep a k x k grid of the feature map
     jitter: float = 0.2  # brightness/contrast/saturation jitter strength (0 = off)
     mean_image: bool = False  # subtract the per-scene mean image (paper) instead of the ImageNet mean
     short_side: int = 256
     crop_size: int = 224
     squash: bool = False  # keep the whole field of view (see PreprocessConfig.squash)
+    crop_rotation: bool = False  # label off-centre crops with the rotated virtual camera (needs intrinsics)
     val_every: int = 5
     seed: int = 0
     max_steps: int = 0  # stop after this many steps (tests, smoke runs); 0 = no limit
@@ -74,15 +86,24 @@ def photometric_jitter(crop: np.ndarray, strength: float, rng: np.random.Generat
     return np.clip(x, 0, 255).astype(np.uint8)
 
 
-def make_batch(images, idx, preprocessor: Preprocessor, jitter: float, rng) -> torch.Tensor:
+def make_batch(images, idx, preprocessor: Preprocessor, jitter: float, rng) -> tuple[torch.Tensor, list]:
+    """Random crops with photometric jitter, and each crop's (dx, dy) shift from the image centre."""
     c = preprocessor.config.crop_size
-    tensors = []
+    tensors, shifts = [], []
     for i in idx:
         img = images[i]
         y, x = random_offset(img.shape, c, rng)
         crop = photometric_jitter(img[y:y + c, x:x + c], jitter, rng)
         tensors.append(preprocessor.normalize(crop[None], img.shape, [(y, x)]))
-    return torch.cat(tensors)
+        shifts.append(crop_centre_shift((y, x), img.shape, c))
+    return torch.cat(tensors), shifts
+
+
+def crop_rotation_targets(quats: np.ndarray, shifts: list, focal: tuple[float, float]) -> np.ndarray:
+    """Orientation labels of the virtual cameras that look through off-centre crops: a crop shifted
+    by dx pixels is (nearly) the view of the camera turned by atan(dx / f), so labelling it with the
+    original orientation would teach the network that a 10-degree turn changes nothing."""
+    return np.stack([quat_multiply(q, crop_camera_rotation(dx, dy, *focal)) for q, (dx, dy) in zip(quats, shifts)])
 
 
 # ----------------------------------------------------------------------------- scene statistics
@@ -98,9 +119,18 @@ def default_beta(cfg: TrainConfig, extent: float) -> float:
 
 
 # ----------------------------------------------------------------------------- optimisation
+def set_bn_momentum(model: torch.nn.Module, momentum: float) -> None:
+    """EfficientNet's BN momentum (0.01) is tuned for long ImageNet runs; fine-tuning for a few hundred
+    steps needs the running statistics to follow the changing weights faster."""
+    for m in model.modules():
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.momentum = momentum
+
+
 def make_optimizer(model: PoseNet, loss_fn: torch.nn.Module, cfg: TrainConfig) -> torch.optim.Optimizer:
     backbone = [p for p in model.backbone.parameters() if p.requires_grad]
-    heads = list(model.head.parameters()) + list(model.aux.parameters()) + list(loss_fn.parameters())
+    heads = [p for name, p in model.named_parameters() if not name.startswith("backbone.")]
+    heads += list(loss_fn.parameters())
     factor = cfg.backbone_lr_factor if cfg.pretrained else 1.0  # from scratch: one learning rate
     groups = [{"params": heads, "lr": cfg.lr}, {"params": backbone, "lr": cfg.lr * factor}]
     if cfg.optimizer == "adam":
@@ -179,8 +209,9 @@ def train(dataset_path: str | Path, out_dir: str | Path, cfg: TrainConfig = Trai
 
     stats = scene_statistics(train_set.positions)
     beta = default_beta(cfg, stats["extent"])
-    model = PoseNet(cfg.backbone, cfg.pretrained, cfg.dropout, stats["center"], stats["scale"])
+    model = PoseNet(cfg.backbone, cfg.pretrained, cfg.dropout, stats["center"], stats["scale"], cfg.spatial_grid)
     model.freeze_backbone_blocks(cfg.freeze)
+    set_bn_momentum(model, cfg.bn_momentum)
     loss_fn = make_loss(cfg.loss, beta, float(np.mean(stats["scale"])))
     optimizer = make_optimizer(model, loss_fn, cfg)
     scheduler = torch.optim.lr_scheduler.MultiStepLR(optimizer, lr_milestones(cfg), gamma=0.1)
@@ -197,13 +228,19 @@ def train(dataset_path: str | Path, out_dir: str | Path, cfg: TrainConfig = Trai
         loss_fn.load_state_dict(state["loss"])
         start_epoch, history, train_seconds = state["epoch"], json.loads(state["history"]), state["train_seconds"]
 
+    crop_focal = None
+    if cfg.crop_rotation:
+        k = train_set.intrinsics
+        if k is None:
+            raise DatasetError(f"{dataset_path}: --crop-rotation needs camera intrinsics, which this dataset lacks")
+        crop_focal = focal_in_resized(k.fx, k.fy, k.width, k.height, images[0].shape)
     pos_all = torch.tensor(train_set.positions, dtype=torch.float32)
     quat_all = torch.tensor(train_set.quaternions, dtype=torch.float32)
     steps_per_epoch = int(np.ceil(len(images) / cfg.batch_size))
     meta = {
         "backbone": cfg.backbone, "config": asdict(cfg), "beta": beta, "units": train_set.units,
         "dataset": str(dataset_path), "dataset_format": train_set.format, "n_train": len(train_set),
-        "scene": stats, "dropout": cfg.dropout, "reloc_version": reloc.__version__,
+        "scene": stats, "dropout": cfg.dropout, "spatial_grid": cfg.spatial_grid, "reloc_version": reloc.__version__,
     }
     ckpt = Checkpoint(model, pcfg, meta, train_set.positions, train_set.quaternions, train_set.intrinsics, mean_img)
     model.train()
@@ -217,8 +254,11 @@ def train(dataset_path: str | Path, out_dir: str | Path, cfg: TrainConfig = Trai
             idx = order[b * cfg.batch_size:(b + 1) * cfg.batch_size]
             if len(idx) < 2:  # a batch of one breaks BatchNorm statistics
                 continue
-            batch = make_batch(images, idx, preprocessor, cfg.jitter, rng)
-            loss, parts = training_loss(model, loss_fn, batch, pos_all[idx], quat_all[idx], cfg)
+            batch, shifts = make_batch(images, idx, preprocessor, cfg.jitter, rng)
+            quat_t = quat_all[idx]
+            if crop_focal is not None:
+                quat_t = torch.tensor(crop_rotation_targets(quat_t.numpy(), shifts, crop_focal), dtype=torch.float32)
+            loss, parts = training_loss(model, loss_fn, batch, pos_all[idx], quat_t, cfg)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
@@ -289,11 +329,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--freeze", type=int, default=d.freeze, help="freeze the first N of 16 backbone blocks")
     p.add_argument("--bf16", action="store_true", help="bfloat16 autocast on the CPU")
     p.add_argument("--dropout", type=float, default=d.dropout)
+    p.add_argument("--bn-momentum", type=float, default=d.bn_momentum)
+    p.add_argument("--spatial-grid", type=int, default=d.spatial_grid,
+                   help="0: global average pooling before the 2048-d layer (paper); k: keep a k x k grid")
     p.add_argument("--jitter", type=float, default=d.jitter, help="photometric augmentation strength")
     p.add_argument("--mean-image", action="store_true",
                    help="subtract the per-scene mean image (paper) instead of the ImageNet mean")
     p.add_argument("--short-side", type=int, default=d.short_side)
     p.add_argument("--crop-size", type=int, default=d.crop_size)
+    p.add_argument("--crop-rotation", action="store_true",
+                   help="label each random crop with the orientation of the virtual camera looking through it")
     p.add_argument("--squash", action="store_true",
                    help="resize to a square (ignoring the aspect ratio) so crops keep the whole field of view")
     p.add_argument("--val-split", default="test", help="split shown as validation ('' = none); "

@@ -125,3 +125,12 @@ def test_umeyama_recovers_similarity():
     sim = umeyama_sim3(src, dst)
     assert sim.scale == pytest.approx(2.5)
     np.testing.assert_allclose(sim.apply_points(src), dst, atol=1e-9)
+
+
+def test_crop_camera_rotation_points_the_virtual_axis_through_the_crop_centre():
+    from reloc.geometry import crop_camera_rotation
+
+    fx, fy, dx, dy = 400.0, 380.0, 100.0, -50.0
+    axis = quat_to_rotmat(crop_camera_rotation(dx, dy, fx, fy)) @ [0, 0, 1]
+    np.testing.assert_allclose(axis[:2] / axis[2] * [fx, fy], [dx, dy], atol=1e-9)  # projects to (dx, dy)
+    np.testing.assert_allclose(crop_camera_rotation(0, 0, fx, fy), [1, 0, 0, 0])

@@ -34,7 +34,7 @@ def test_a_few_steps_lower_the_loss(rooftop):
     opt = make_optimizer(model, loss_fn, cfg)
     rng = np.random.default_rng(0)
     idx = np.arange(8)
-    batch = make_batch(images, idx, pre, 0.0, rng)
+    batch, _ = make_batch(images, idx, pre, 0.0, rng)
     pos = torch.tensor(np.array([f.pose.position for f in frames]), dtype=torch.float32)
     quat = torch.tensor(np.array([f.pose.quaternion for f in frames]), dtype=torch.float32)
     losses = []
@@ -129,3 +129,14 @@ def test_cli_errors_are_one_line(tmp_path, capsys):
     bad.write_text("x")
     assert evaluate_mod.main([str(bad), str(tmp_path)]) == 2
     assert "not a reloc checkpoint" in capsys.readouterr().err
+
+
+def test_crop_rotation_targets_turn_towards_the_crop():
+    from reloc.geometry import Pose, quat_to_rotmat
+    from reloc.train import crop_rotation_targets
+
+    q = np.array([[1.0, 0, 0, 0]])
+    turned = crop_rotation_targets(q, [(50.0, 0.0)], (100.0, 100.0))[0]
+    forward = quat_to_rotmat(turned) @ [0, 0, 1]
+    assert forward[0] > 0.4 and abs(forward[1]) < 1e-9  # turned right (towards +x), no pitch
+    assert Pose([0, 0, 0], turned).quaternion[0] == pytest.approx(np.cos(np.arctan(0.5) / 2))

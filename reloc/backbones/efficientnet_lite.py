@@ -91,12 +91,15 @@ class EfficientNetLite0(nn.Module):
         self._bn1 = _bn(FEATURE_DIM)
         self._fc = nn.Linear(FEATURE_DIM, num_classes)
 
-    def features(self, x: torch.Tensor) -> torch.Tensor:
+    def feature_map(self, x: torch.Tensor) -> torch.Tensor:
+        """(N, 1280, H/32, W/32) map before global pooling."""
         x = F.relu6(self._bn0(self._conv_stem(x)))
         for block in self._blocks:
             x = block(x)
-        x = F.relu6(self._bn1(self._conv_head(x)))
-        return torch.flatten(F.adaptive_avg_pool2d(x, 1), 1)
+        return F.relu6(self._bn1(self._conv_head(x)))
+
+    def features(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.flatten(F.adaptive_avg_pool2d(self.feature_map(x), 1), 1)
 
     def classify(self, x: torch.Tensor) -> torch.Tensor:
         """ImageNet logits (used to check that the pretrained weights really loaded)."""
