@@ -41,18 +41,18 @@ from reloc.preprocess import (
 class TrainConfig:
     backbone: str = "efficientnet_lite0"
     pretrained: bool = True
-    epochs: int = 60
-    batch_size: int = 32
+    epochs: int = 100
+    batch_size: int = 16
     optimizer: str = "adam"  # or "sgd" (paper: momentum 0.9)
     lr: float = 1e-3  # head; the backbone gets lr * backbone_lr_factor
-    backbone_lr_factor: float = 0.1
+    backbone_lr_factor: float = 0.3
     lr_step: int = 0  # divide the lr by 10 every lr_step epochs (paper: 80); 0 = at 2/3 and 9/10 of training
     weight_decay: float = 1e-5
     loss: str = "beta"  # or "learned" (Kendall & Cipolla 2017)
     beta: float = 0.0  # 0 = derived from the scene: beta_per_unit_extent * spatial extent
-    beta_per_unit_extent: float = 3.0
-    freeze: int = 0  # freeze the stem and the first N of 16 MBConv blocks (efficientnet_lite0)
-    bf16: bool = False
+    beta_per_unit_extent: float = 0.6  # rooftop: extent 13.6 units -> beta 8
+    freeze: int = 8  # freeze the stem and the first N of 16 MBConv blocks (efficientnet_lite0)
+    bf16: bool = True  # bfloat16 autocast: 1.5x faster steps on this CPU (AMX)
     dropout: float = 0.2
     bn_momentum: float = 0.1
     spatial_grid: int = 0  # 0 = global average pooling (paper); k = keep a k x k grid of the feature map
@@ -60,7 +60,7 @@ class TrainConfig:
     mean_image: bool = False  # subtract the per-scene mean image (paper) instead of the ImageNet mean
     short_side: int = 256
     crop_size: int = 224
-    squash: bool = False  # keep the whole field of view (see PreprocessConfig.squash)
+    squash: bool = True  # keep the whole field of view (see PreprocessConfig.squash)
     crop_rotation: bool = False  # label off-centre crops with the rotated virtual camera (needs intrinsics)
     val_every: int = 5
     seed: int = 0
@@ -327,7 +327,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="orientation weight in scene units; 0 = beta-per-unit-extent * scene extent")
     p.add_argument("--beta-per-unit-extent", type=float, default=d.beta_per_unit_extent)
     p.add_argument("--freeze", type=int, default=d.freeze, help="freeze the first N of 16 backbone blocks")
-    p.add_argument("--bf16", action="store_true", help="bfloat16 autocast on the CPU")
+    p.add_argument("--bf16", action=argparse.BooleanOptionalAction, default=d.bf16,
+                   help="bfloat16 autocast on the CPU")
     p.add_argument("--dropout", type=float, default=d.dropout)
     p.add_argument("--bn-momentum", type=float, default=d.bn_momentum)
     p.add_argument("--spatial-grid", type=int, default=d.spatial_grid,
@@ -339,8 +340,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--crop-size", type=int, default=d.crop_size)
     p.add_argument("--crop-rotation", action="store_true",
                    help="label each random crop with the orientation of the virtual camera looking through it")
-    p.add_argument("--squash", action="store_true",
-                   help="resize to a square (ignoring the aspect ratio) so crops keep the whole field of view")
+    p.add_argument("--squash", action=argparse.BooleanOptionalAction, default=d.squash,
+                   help="resize to a square (ignoring the aspect ratio) so crops keep the whole field of view; "
+                        "--no-squash: the paper's short-side resize")
     p.add_argument("--val-split", default="test", help="split shown as validation ('' = none); "
                    "monitoring only, never used to pick a checkpoint")
     p.add_argument("--val-every", type=int, default=d.val_every)
