@@ -1,0 +1,61 @@
+"""The robustness table on ../shared/data/rooftop: every corruption x levels 1-5, PoseNet (centre crop),
+PoseNet + Kalman filter and the SIFT + PnP peer, plus the corruption grid and the night clip.
+
+    python pipelines/rooftop_robust.py [--model runs/rooftop/model.pt] [--peer-every 2] [--out runs/rooftop/robust]
+
+One command, about 30 minutes on 2 cores: PoseNet sees all 70 test frames of every condition; the peer
+(about 50x slower) sees every second one (35), which --peer-every changes. The SIFT map is built once
+(about 3 minutes) and cached beside the model. Writes OUT/robust.md, OUT/robust.json,
+OUT/robust_severity.png, OUT/grid.png and, with --clips, the night_3 clip under OUT/clips/.
+"""
+
+from __future__ import annotations
+
+import argparse
+import glob
+import os
+import sys
+import time
+from pathlib import Path
+
+from reloc.robust.__main__ import main as robust
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def default_model() -> str:
+    final = ROOT / "runs" / "rooftop" / "model.pt"
+    if final.is_file():
+        return str(final)
+    models = glob.glob(str(ROOT / "runs" / "*" / "model.pt"))
+    if not models:
+        sys.exit("error: no runs/*/model.pt; train one with python pipelines/rooftop.py")
+    return max(models, key=os.path.getmtime)
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--data", default=str(ROOT.parent / "shared" / "data" / "rooftop"))
+    p.add_argument("--model", help="checkpoint (default runs/rooftop/model.pt, else the newest runs/*/model.pt)")
+    p.add_argument("--out", help="output folder (default: MODEL's folder/robust)")
+    p.add_argument("--peer-every", type=int, default=2, help="the peer sees every Nth test frame (default 2)")
+    p.add_argument("--levels", default="1-5")
+    p.add_argument("--clips", action="store_true", help="also write the night_3 clip (mp4 + frames)")
+    args = p.parse_args()
+    model = args.model or default_model()
+    out = Path(args.out) if args.out else Path(model).parent / "robust"
+    t0 = time.perf_counter()
+    common = ["--seed", "0"]
+    if robust(["grid", f"{args.data}:test", "--out", str(out / "grid.png"), *common]) != 0:
+        return 1
+    rc = robust(["eval", model, f"{args.data}:test", "--peer", "sift", "--peer-every", str(args.peer_every),
+                 "--levels", args.levels, "--out", str(out), *common])
+    if rc == 0 and args.clips:
+        rc = robust(["make", f"{args.data}:test", "--out", str(out / "clips"), "--corruptions", "night",
+                     "--levels", "3", "--clean", *common])
+    print(f"total wall time {(time.perf_counter() - t0) / 60:.1f} min")
+    return rc
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,239 @@
+"""The robustness table: PoseNet (centre crop), PoseNet + Kalman filter and the SIFT peer on every
+corruption and level of a test split.
+
+Methods (keys of ``results``):
+  * ``posenet``: one centre crop per frame, one frame at a time (as in streaming);
+  * ``posenet_kalman``: the same predictions through reloc.filter's Kalman filter, run along the test
+    split's sequential stretches (it restarts at every gap in the frame numbers);
+  * ``sift``: the structure-based peer (reloc.robust.peer). Its time per query includes the PoseNet
+    forward pass when retrieval uses PoseNet's feature. A query it cannot register counts as a
+    failure with infinite error.
+
+Success means within ``SUCCESS`` (1 unit and 10°). Medians with more than half the queries failed
+are infinite (``null`` in JSON).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from reloc.checkpoint import Checkpoint, load_checkpoint
+from reloc.datasets import Dataset, open_dataset
+from reloc.geometry import Pose, pose_errors
+from reloc.predict import Predictor
+from reloc.preprocess import load_rgb
+from reloc.robust.corruptions import SEVERITIES
+from reloc.robust.make import CLEAN, corrupt_clip
+from reloc.robust.peer import MAP_FILE, PeerConfig, SiftLocalizer, SiftMap, build_map, folder_bytes
+from reloc.robust.sequences import frame_numbers, stretches
+
+SUCCESS = (1.0, 10.0)  # (position in dataset units, rotation in degrees)
+METHODS = ("posenet", "posenet_kalman", "sift")
+
+
+@dataclass
+class RobustConfig:
+    corruptions: list[str]
+    levels: list[int] = field(default_factory=lambda: list(SEVERITIES))
+    seed: int = 0
+    peer: str | None = "sift"  # or None: PoseNet only
+    peer_every: int = 1  # the peer localizes every Nth test frame (it is ~50x slower than PoseNet)
+    retrieval: str = "posenet"  # global descriptor for the peer's neighbours: "posenet" or "thumbnail"
+    kalman: bool = True
+    fps: float = 10.0  # the rate the filter assumes between consecutive frames
+    bf16: bool = False
+
+
+# ----------------------------------------------------------------------------- statistics
+def summarize(pos: np.ndarray, rot: np.ndarray, seconds: np.ndarray, registered: np.ndarray | None = None) -> dict:
+    """The stable keys of one (method, corruption, level) cell; failures carry infinite errors."""
+    pos, rot = np.asarray(pos, float), np.asarray(rot, float)
+    ok = (pos <= SUCCESS[0]) & (rot <= SUCCESS[1])
+    out = {
+        "position_median": float(np.median(pos)),
+        "rotation_median": float(np.median(rot)),
+        "success_rate": float(ok.mean()),
+        "ms_per_query": 1000.0 * float(np.mean(seconds)),
+        "n_queries": len(pos),
+    }
+    if registered is not None:
+        reg = np.asarray(registered, bool)
+        out["registration_rate"] = float(reg.mean())
+        out["position_median_registered"] = float(np.median(pos[reg])) if reg.any() else float("inf")
+        out["rotation_median_registered"] = float(np.median(rot[reg])) if reg.any() else float("inf")
+    return out
+
+
+def errors_with_failures(poses: list[Pose | None], truth: list[Pose]) -> tuple[np.ndarray, np.ndarray]:
+    pos = np.full(len(truth), np.inf)
+    rot = np.full(len(truth), np.inf)
+    idx = [i for i, p in enumerate(poses) if p is not None]
+    if idx:
+        pos[idx], rot[idx] = pose_errors([poses[i] for i in idx], [truth[i] for i in idx])
+    return pos, rot
+
+
+# ----------------------------------------------------------------------------- methods
+def posenet_predictions(predictor: Predictor, images: list[np.ndarray]) -> tuple[list, np.ndarray]:
+    """One frame at a time, timed (preprocessing + forward pass)."""
+    preds, seconds = [], []
+    for image in images:
+        t0 = time.perf_counter()
+        preds.append(predictor.predict_center([image])[0])
+        seconds.append(time.perf_counter() - t0)
+    return preds, np.array(seconds)
+
+
+def scene_filter(ckpt: Checkpoint, fps: float):
+    """The Kalman filter exactly as ``reloc.run`` tunes it for a source of ``fps`` frames per second
+    (noise levels from the scene extent and the training walk's motion)."""
+    from types import SimpleNamespace
+
+    from reloc.run import make_filter
+
+    return make_filter(ckpt, SimpleNamespace(fps=fps), 1, None)
+
+
+def kalman_poses(ckpt: Checkpoint, raw: list[Pose], names: list[str], fps: float) -> tuple[list[Pose], np.ndarray]:
+    """Filter each sequential stretch from its own start; returns poses and seconds per frame."""
+    numbers = frame_numbers(names)
+    out: list[Pose] = []
+    seconds = []
+    for stretch in stretches(names):
+        pose_filter = scene_filter(ckpt, fps)
+        for pose, n in zip(raw[stretch], numbers[stretch]):
+            t0 = time.perf_counter()
+            out.append(pose_filter.step(pose, float(n) / fps).pose)
+            seconds.append(time.perf_counter() - t0)
+    return out, np.array(seconds)
+
+
+def posenet_features(predictor: Predictor, dataset: Dataset, batch: int = 16) -> np.ndarray:
+    feats = []
+    for i in range(0, len(dataset), batch):
+        feats += [p.feature for p in predictor.predict_center([load_rgb(f.image_path)
+                                                               for f in dataset.frames[i:i + batch]])]
+    return np.stack(feats)
+
+
+def map_matches(map_dir: Path, train: Dataset, retrieval: str, model_path: Path, config: PeerConfig) -> bool:
+    """Whether the map in ``map_dir`` was built from this training split with these settings."""
+    try:
+        info = json.loads((map_dir / "manifest.json").read_text())
+    except (OSError, json.JSONDecodeError):
+        return False
+    return (info.get("names") == [f.name for f in train.frames] and info.get("retrieval") == retrieval
+            and {k: info.get("config", {}).get(k) for k in config.map_settings()} == config.map_settings()
+            and (retrieval != "posenet" or info.get("model") == _model_id(model_path)))
+
+
+def _model_id(model_path: Path) -> dict:
+    st = Path(model_path).stat()
+    return {"path": str(Path(model_path).resolve()), "bytes": st.st_size, "mtime": st.st_mtime}
+
+
+def load_or_build_map(map_dir: Path, train: Dataset, predictor: Predictor, retrieval: str, model_path: Path,
+                      config: PeerConfig, quiet: bool) -> tuple[SiftMap, dict]:
+    build = {"reused": True}
+    if not map_matches(map_dir, train, retrieval, model_path, config):
+        t0 = time.perf_counter()
+        feats = posenet_features(predictor, train) if retrieval == "posenet" else None
+        build_map(train, map_dir, feats, config, retrieval, quiet)
+        info = json.loads((map_dir / "manifest.json").read_text())
+        info["model"] = _model_id(model_path) if retrieval == "posenet" else None
+        (map_dir / "manifest.json").write_text(json.dumps(info, indent=1))
+        build = {"reused": False, "seconds": time.perf_counter() - t0}
+    return SiftMap.load(map_dir), build
+
+
+# ----------------------------------------------------------------------------- the run
+def conditions(config: RobustConfig) -> list[tuple[str, int]]:
+    return [(CLEAN, 0)] + [(c, s) for c in config.corruptions for s in config.levels]
+
+
+def run_robustness(model_path: str | Path, dataset_path: str | Path, split: str, config: RobustConfig,
+                   map_dir: str | Path | None = None, quiet: bool = False) -> dict:
+    model_path, dataset_path = Path(model_path), Path(dataset_path)
+    ckpt = load_checkpoint(model_path)
+    test = open_dataset(dataset_path, split)
+    predictor = Predictor(ckpt.model, ckpt.preprocessor(), bf16=config.bf16)
+    names = [f.name for f in test.frames]
+    truth = [f.pose for f in test.frames]
+    clean_images = [load_rgb(f.image_path) for f in test.frames]
+
+    localizer, peer_info = None, {}
+    if config.peer == "sift":
+        map_dir = Path(map_dir) if map_dir else model_path.parent / "sift_map"
+        peer_config = PeerConfig()
+        sift_map, build = load_or_build_map(map_dir, open_dataset(dataset_path, "train"), predictor,
+                                            config.retrieval, model_path, peer_config, quiet)
+        localizer = SiftLocalizer(sift_map, peer_config)
+        peer_info = {"map_dir": str(map_dir), "map_build": build, "retrieval": config.retrieval,
+                     "config": peer_config.to_dict(), "map_file_bytes": (map_dir / MAP_FILE).stat().st_size,
+                     "map_folder_bytes": folder_bytes(map_dir), "map_ram_bytes": sift_map.nbytes,
+                     "map_points3D": len(sift_map.points3D), "map_observations": len(sift_map.point_index)}
+    peer_idx = np.arange(0, len(test), max(1, config.peer_every))
+
+    results: dict = {m: {} for m in METHODS if m != "sift" or localizer is not None}
+    if not config.kalman:
+        results.pop("posenet_kalman")
+    per_frame: dict = {m: {} for m in results}
+    for corruption, level in tqdm(conditions(config), desc="robustness", disable=quiet):
+        images, _ = corrupt_clip(clean_images, corruption, level, config.seed, test.intrinsics)
+        preds, net_seconds = posenet_predictions(predictor, images)
+        raw = [p.pose for p in preds]
+        cells = {"posenet": (errors_with_failures(raw, truth), net_seconds, None)}
+        if config.kalman:
+            filtered, filter_seconds = kalman_poses(ckpt, raw, names, config.fps)
+            cells["posenet_kalman"] = (errors_with_failures(filtered, truth), net_seconds + filter_seconds, None)
+        if localizer is not None:
+            answers = [localizer.localize(images[i], preds[i].feature if config.retrieval == "posenet" else None)
+                       for i in peer_idx]
+            seconds = np.array([a.seconds for a in answers])
+            if config.retrieval == "posenet":
+                seconds = seconds + net_seconds[peer_idx]  # the retrieval feature is part of the peer's work
+            cells["sift"] = (errors_with_failures([a.pose for a in answers], [truth[i] for i in peer_idx]),
+                             seconds, np.array([a.registered for a in answers]))
+        for method, ((pos, rot), seconds, registered) in cells.items():
+            results[method].setdefault(corruption, {})[str(level)] = summarize(pos, rot, seconds, registered)
+            per_frame[method].setdefault(corruption, {})[str(level)] = {
+                "position_errors": pos.tolist(), "rotation_errors": rot.tolist()}
+
+    n_params = sum(t.numel() * t.element_size() for t in list(ckpt.model.parameters()) + list(ckpt.model.buffers()))
+    return {
+        "model": str(model_path), "dataset": str(dataset_path), "split": split, "units": test.units,
+        "n_frames": len(test), "success_threshold": {"position": SUCCESS[0], "rotation_deg": SUCCESS[1]},
+        "config": asdict(config), "threads": torch.get_num_threads(), "cpu_count": os.cpu_count(),
+        "stretches": [[s.start, s.stop] for s in stretches(names)],
+        "methods": {
+            "posenet": {"model_file_bytes": model_path.stat().st_size, "parameter_bytes": int(n_params),
+                        "n_queries": len(test)},
+            **({"posenet_kalman": {"n_queries": len(test)}} if config.kalman else {}),
+            **({"sift": {**peer_info, "n_queries": len(peer_idx), "query_indices": peer_idx.tolist()}}
+               if localizer is not None else {}),
+        },
+        "results": results,
+        "per_frame": per_frame,
+    }
+
+
+def to_json(result: dict) -> str:
+    """JSON with infinite errors written as null (strict JSON has no Infinity)."""
+    def clean(x):
+        if isinstance(x, float) and not np.isfinite(x):
+            return None
+        if isinstance(x, dict):
+            return {k: clean(v) for k, v in x.items()}
+        if isinstance(x, list):
+            return [clean(v) for v in x]
+        return x
+
+    return json.dumps(clean(result), indent=1)
