@@ -1,0 +1,88 @@
+"""The no-argument demo of ``python -m reloc.run``: everything it needs is made here, nothing is read from
+outside the package.
+
+1. reloc.synth renders a textured room: a nerfstudio dataset (train + test views), the test trajectory as a
+   video and its ground truth (TUM);
+2. reloc.train fits a small PoseNet on the train views (about two minutes on two CPU cores);
+   both are cached under the user's cache directory, so the second run starts streaming at once;
+3. the test video is streamed with the Kalman filter into recordings/demo.rrd, errors against the truth.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import sys
+import time
+from pathlib import Path
+
+from reloc import synth
+from reloc.checkpoint import CheckpointError, load_checkpoint
+from reloc.stream.sources import VideoSource
+from reloc.stream.tum import WithGroundTruth, read_tum
+from reloc.train import TrainConfig, train
+
+# Small inputs and a frozen first half of the backbone: the model trains in minutes on a laptop CPU.
+DEMO_TRAIN = TrainConfig(epochs=25, batch_size=16, short_side=128, crop_size=112, freeze=8, bf16=True,
+                         val_every=0, jitter=0.1)
+DEMO_RECORDING = Path("recordings/demo.rrd")
+
+
+def cache_dir() -> Path:
+    """$RELOC_CACHE_DIR, else $XDG_CACHE_HOME/reloc, else ~/.cache/reloc."""
+    if os.environ.get("RELOC_CACHE_DIR"):
+        return Path(os.environ["RELOC_CACHE_DIR"])
+    base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
+    return Path(base) / "reloc"
+
+
+def demo_dir(root: Path | None = None) -> Path:
+    return (root or cache_dir()) / f"demo-v{synth.VERSION}"
+
+
+def prepare(root: Path | None = None, config: TrainConfig = DEMO_TRAIN, quiet: bool = False,
+            scene_step: int = 1, scene_size: tuple[int, int] = (synth.WIDTH, synth.HEIGHT)) -> tuple[Path, Path]:
+    """The demo's dataset folder and model, made (once) under the cache directory
+    (``scene_step`` / ``scene_size`` make a smaller scene, for tests)."""
+    folder = demo_dir(root)
+    scene, model = folder / "scene", folder / "model" / "model.pt"
+    if not (scene / "transforms.json").is_file() or not (scene / "test_groundtruth.txt").is_file():
+        say(quiet, f"rendering the synthetic scene into {scene} ...")
+        tmp = folder / "scene.partial"
+        shutil.rmtree(tmp, ignore_errors=True)
+        synth.write_demo_dataset(tmp, scene_step, scene_size)
+        shutil.rmtree(scene, ignore_errors=True)
+        tmp.rename(scene)
+    if not _usable(model):
+        say(quiet, f"training the demo model into {model.parent} (once; a few minutes on a CPU) ...")
+        t0 = time.perf_counter()
+        train(scene, model.parent, config, val_split=None, quiet=quiet)
+        say(quiet, f"trained in {time.perf_counter() - t0:.0f} s")
+    return scene, model
+
+
+def _usable(model: Path) -> bool:
+    try:
+        ckpt = load_checkpoint(model)
+    except CheckpointError:
+        return False
+    return ckpt.train_features is not None  # written only when training finished
+
+
+def say(quiet: bool, message: str) -> None:
+    if not quiet:
+        print(message, flush=True)
+
+
+def run_demo(out: Path = DEMO_RECORDING, root: Path | None = None, config: TrainConfig = DEMO_TRAIN,
+             quiet: bool = False) -> int:
+    from reloc.run import RunOptions, report
+
+    scene, model = prepare(root, config, quiet)
+    source = WithGroundTruth(VideoSource(scene / "test.mp4"), *read_tum(scene / "test_groundtruth.txt"))
+    say(quiet, f"streaming {scene / 'test.mp4'} through {model} ...")
+    code = report(load_checkpoint(model), source, RunOptions(out=out, quiet=quiet), str(model))
+    if code == 0 and not quiet:
+        print(f"(demo inputs cached in {demo_dir(root)}; try also: python -m reloc.run {scene}:test "
+              f"--model {model} --filter none)", file=sys.stderr)
+    return code

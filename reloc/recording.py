@@ -1,0 +1,256 @@
+"""Every Rerun call of reloc: the entity paths, the timelines, the blueprint, and the logging of one frame.
+
+Entity paths (3D data under ``world``, in the dataset's own coordinates and units):
+  world                          ViewCoordinates: the axis closest to the training cameras' "up"
+  world/camera                   Transform3D (the filtered pose; the raw one with --filter none) + Pinhole
+  world/camera/image             the frame, JPEG-encoded (EncodedImage)
+  world/ground_truth_camera      Transform3D + Pinhole of the true pose (sources with ground truth)
+  world/trajectory/raw           one line segment per frame (previous -> current position) ...
+  world/trajectory/filtered      ... the 3D view shows all segments up to the time cursor,
+  world/trajectory/ground_truth  so the file grows by a constant amount per frame
+  world/train_cameras            Points3D: the training camera centres stored in the checkpoint (static)
+  errors/position/raw|filtered   Scalars, scene units (sources with ground truth)
+  errors/rotation/raw|filtered   Scalars, degrees
+  latency/<stage>                Scalars, milliseconds (stages of reloc.stream.timing.STAGES)
+  log                            TextLog: warnings (skipped frames, filter restarts) and the summary
+Timelines: ``frame`` (the frame's number in its source) and ``video_time`` (the source's own clock).
+"""
+
+from __future__ import annotations
+
+import uuid
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import rerun as rr
+import rerun.blueprint as rrb
+
+from reloc.datasets import Intrinsics
+from reloc.geometry import Pose, quat_to_rotmat, quat_wxyz_to_xyzw
+
+APPLICATION_ID = "reloc"
+TIMELINE_FRAME = "frame"
+TIMELINE_TIME = "video_time"
+
+WORLD = "world"
+CAMERA = "world/camera"
+IMAGE = "world/camera/image"
+TRUTH_CAMERA = "world/ground_truth_camera"
+TRAJECTORY = "world/trajectory"  # + /raw, /filtered, /ground_truth
+TRAIN_CAMERAS = "world/train_cameras"
+ERRORS = "errors"  # + /position/<kind>, /rotation/<kind>
+LATENCY = "latency"  # + /<stage>
+LOG = "log"
+
+KINDS = ("raw", "filtered", "ground_truth")
+COLORS = {"raw": (230, 80, 60), "filtered": (40, 140, 240), "ground_truth": (40, 180, 90)}
+DEFAULT_HFOV_DEG = 60.0  # assumed horizontal field of view when neither source nor checkpoint has intrinsics
+MAX_IMAGE_WIDTH = 640  # larger frames are downscaled before JPEG encoding: the recording stays small
+
+
+@dataclass(frozen=True)
+class Scene:
+    """What the recording shows besides the stream: the map the model was trained on."""
+
+    train_positions: np.ndarray | None = None
+    train_quaternions: np.ndarray | None = None
+    intrinsics: Intrinsics | None = None  # of the training images
+    extent: float = 1.0  # diagonal of the training cameras' bounding box, scene units
+    units: str = "units"
+
+
+def trajectory_path(kind: str) -> str:
+    return f"{TRAJECTORY}/{kind}"
+
+
+def error_path(quantity: str, kind: str) -> str:
+    return f"{ERRORS}/{quantity}/{kind}"
+
+
+def latency_path(stage: str) -> str:
+    return f"{LATENCY}/{stage}"
+
+
+# ----------------------------------------------------------------------------- layout
+def up_axis(train_quaternions: np.ndarray | None) -> rr.ViewCoordinates:
+    """World axis closest to the mean 'up' (-y in OpenCV camera axes) of the training cameras."""
+    if train_quaternions is None or len(train_quaternions) == 0:
+        return rr.ViewCoordinates.RIGHT_HAND_Y_DOWN  # an OpenCV-style world
+    up = -np.mean([quat_to_rotmat(q)[:, 1] for q in train_quaternions], axis=0)
+    axis = int(np.argmax(np.abs(up)))
+    positive = up[axis] > 0
+    return {
+        (0, True): rr.ViewCoordinates.RIGHT_HAND_X_UP, (0, False): rr.ViewCoordinates.RIGHT_HAND_X_DOWN,
+        (1, True): rr.ViewCoordinates.RIGHT_HAND_Y_UP, (1, False): rr.ViewCoordinates.RIGHT_HAND_Y_DOWN,
+        (2, True): rr.ViewCoordinates.RIGHT_HAND_Z_UP, (2, False): rr.ViewCoordinates.RIGHT_HAND_Z_DOWN,
+    }[(axis, positive)]
+
+
+def blueprint(has_truth: bool) -> rrb.Blueprint:
+    """3D view (trajectories, frusta, training cameras) beside the image, error and latency plots."""
+    all_history = rrb.VisibleTimeRange(TIMELINE_FRAME, start=rrb.TimeRangeBoundary.infinite(),
+                                       end=rrb.TimeRangeBoundary.cursor_relative())
+    view3d = rrb.Spatial3DView(name="3D: trajectories and camera", origin=WORLD,
+                               contents=[f"+ {WORLD}/**", f"- {IMAGE}"], time_ranges=all_history)
+    plots = [rrb.TimeSeriesView(name="latency (ms)", origin=LATENCY)]
+    if has_truth:
+        plots = [rrb.TimeSeriesView(name="position error", origin=f"{ERRORS}/position"),
+                 rrb.TimeSeriesView(name="rotation error (°)", origin=f"{ERRORS}/rotation")] + plots
+    right = rrb.Vertical(
+        rrb.Spatial2DView(name="camera image", origin=IMAGE),
+        *plots,
+        rrb.TextLogView(name="log", origin=LOG),
+        row_shares=[3] + [2] * len(plots) + [1],
+    )
+    return rrb.Blueprint(rrb.Horizontal(view3d, right, column_shares=[3, 2]), collapse_panels=True)
+
+
+def jpeg(rgb: np.ndarray, quality: int) -> bytes:
+    ok, buf = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, quality])
+    if not ok:
+        raise ValueError("JPEG encoding failed")
+    return buf.tobytes()
+
+
+def fit_width(rgb: np.ndarray, max_width: int) -> np.ndarray:
+    h, w = rgb.shape[:2]
+    if w <= max_width:
+        return rgb
+    return cv2.resize(rgb, (max_width, round(h * max_width / w)), interpolation=cv2.INTER_AREA)
+
+
+def image_intrinsics(intrinsics: Intrinsics | None, width: int, height: int) -> Intrinsics:
+    """Intrinsics for an image of width x height: the given ones rescaled, or DEFAULT_HFOV_DEG."""
+    if intrinsics is None:
+        f = 0.5 * width / np.tan(np.radians(DEFAULT_HFOV_DEG) / 2)
+        return Intrinsics(f, f, width / 2, height / 2, width, height)
+    return intrinsics.scaled_to(width, height)
+
+
+def pinhole(intrinsics: Intrinsics | None, width: int, height: int, plane_distance: float,
+            color=None) -> rr.Pinhole:
+    k = image_intrinsics(intrinsics, width, height)
+    return rr.Pinhole(focal_length=[k.fx, k.fy], principal_point=[k.cx, k.cy], width=width, height=height,
+                      camera_xyz=rr.ViewCoordinates.RDF, image_plane_distance=plane_distance, color=color)
+
+
+def transform(pose: Pose) -> rr.Transform3D:
+    return rr.Transform3D(translation=pose.position, quaternion=rr.Quaternion(xyzw=quat_wxyz_to_xyzw(pose.quaternion)))
+
+
+# ----------------------------------------------------------------------------- the recorder
+class Recorder:
+    """Writes one recording to ``path`` (through a ``.partial`` file renamed on close) and/or a live viewer.
+
+    ``close()`` flushes and finalises the file, so a stream stopped by Ctrl-C or an exception still leaves a
+    complete recording of everything logged so far."""
+
+    def __init__(self, path: str | Path | None, scene: Scene, has_truth: bool, spawn: bool = False,
+                 jpeg_quality: int = 75, max_image_width: int = MAX_IMAGE_WIDTH, name: str = "reloc"):
+        if path is None and not spawn:
+            raise ValueError("a recording needs a file, a live viewer, or both")
+        self.path = None if path is None else Path(path)
+        self.scene = scene
+        self.jpeg_quality = jpeg_quality
+        self.max_image_width = max_image_width
+        self.frames_logged = 0
+        self._last: dict[str, np.ndarray] = {}
+        self._pinhole_size: tuple[int, int] | None = None
+        self._partial = None if self.path is None else self.path.with_name(self.path.name + ".partial")
+        # Batch a second of logging per chunk: per-chunk overhead (~1.5 KB of schema) would otherwise
+        # rival the images in size when frames come slowly.
+        self.rec = rr.RecordingStream(APPLICATION_ID, recording_id=uuid.uuid4(),
+                                      batcher_config=rr.ChunkBatcherConfig(flush_tick=1.0))
+        sinks = []
+        if self._partial is not None:
+            self._partial.parent.mkdir(parents=True, exist_ok=True)
+            sinks.append(rr.FileSink(self._partial))
+        if spawn:
+            rr.spawn(connect=False)
+            sinks.append(rr.GrpcSink())
+        self.rec.set_sinks(*sinks, default_blueprint=blueprint(has_truth))
+        self.rec.send_recording_name(name)
+        self._log_static(has_truth)
+
+    def _log_static(self, has_truth: bool) -> None:
+        s, log = self.scene, self.rec.log
+        log(WORLD, up_axis(s.train_quaternions), static=True)
+        if s.train_positions is not None and len(s.train_positions):
+            log(TRAIN_CAMERAS, rr.Points3D(s.train_positions, radii=0.004 * s.extent, colors=(150, 150, 150)),
+                static=True)
+        for kind in KINDS:
+            # static style only: static strips would hide the per-frame segments logged on the timeline
+            log(trajectory_path(kind), rr.LineStrips3D.from_fields(colors=COLORS[kind], radii=0.003 * s.extent),
+                static=True)
+        for quantity in ("position", "rotation") if has_truth else ():
+            for kind in ("raw", "filtered"):
+                log(error_path(quantity, kind), rr.SeriesLines(colors=COLORS[kind], names=kind), static=True)
+
+    # ------------------------------------------------------------------ per frame
+    def _set_time(self, frame_index: int, time_s: float) -> None:
+        self.rec.set_time(TIMELINE_FRAME, sequence=frame_index)
+        self.rec.set_time(TIMELINE_TIME, duration=time_s)
+
+    def log_frame(self, frame_index: int, time_s: float, rgb: np.ndarray, raw: Pose, filtered: Pose | None,
+                  truth: Pose | None, errors: dict[str, float], intrinsics: Intrinsics | None) -> None:
+        """One processed frame: camera pose + image, trajectory segments, errors."""
+        self._set_time(frame_index, time_s)
+        log = self.rec.log
+        image = fit_width(rgb, self.max_image_width)
+        h, w = image.shape[:2]
+        if self._pinhole_size != (w, h):  # once, or when the frame size changes
+            plane = 0.05 * self.scene.extent
+            k = intrinsics or self.scene.intrinsics
+            log(CAMERA, pinhole(k, w, h, plane))
+            log(TRUTH_CAMERA, pinhole(k, w, h, plane, color=COLORS["ground_truth"]))
+            self._pinhole_size = (w, h)
+        log(CAMERA, transform(filtered or raw))
+        log(IMAGE, rr.EncodedImage(contents=jpeg(image, self.jpeg_quality), media_type="image/jpeg"))
+        poses = {"raw": raw, "filtered": filtered, "ground_truth": truth}
+        for kind, pose in poses.items():
+            if pose is not None:
+                self._segment(kind, pose.position)
+        if truth is not None:
+            log(TRUTH_CAMERA, transform(truth))
+        for key, value in errors.items():  # e.g. "position/raw"
+            log(f"{ERRORS}/{key}", rr.Scalars(value))
+        self.frames_logged += 1
+
+    def _segment(self, kind: str, position: np.ndarray) -> None:
+        previous = self._last.get(kind)
+        if previous is not None:
+            self.rec.log(trajectory_path(kind), rr.LineStrips3D([[previous, position]]))
+        self._last[kind] = position
+
+    def break_trajectories(self) -> None:
+        """No segment joins the next frame to the previous one (after a gap in the stream)."""
+        self._last.clear()
+
+    def log_latency(self, frame_index: int, time_s: float, latency_ms: dict[str, float]) -> None:
+        self._set_time(frame_index, time_s)
+        for stage, ms in latency_ms.items():
+            self.rec.log(latency_path(stage), rr.Scalars(ms))
+
+    def warn(self, message: str, frame_index: int | None = None, time_s: float = 0.0) -> None:
+        if frame_index is not None:
+            self._set_time(frame_index, time_s)
+        self.rec.log(LOG, rr.TextLog(message, level=rr.TextLogLevel.WARN))
+
+    def info(self, message: str) -> None:
+        self.rec.log(LOG, rr.TextLog(message, level=rr.TextLogLevel.INFO))
+
+    def close(self) -> Path | None:
+        """Flush, finalise the file (footer) and move it into place; returns its path."""
+        self.rec.flush()
+        self.rec.disconnect()
+        if self._partial is not None and self._partial.exists():
+            self._partial.replace(self.path)
+        return self.path
+
+    def discard(self) -> None:
+        """Close without keeping the file (the stream failed before any frame)."""
+        self.rec.disconnect()
+        if self._partial is not None:
+            self._partial.unlink(missing_ok=True)

@@ -1,0 +1,142 @@
+"""The per-frame loop: source -> preprocess -> model -> filter -> sinks, each stage timed.
+
+Preprocessing and inference are the evaluation's own: ``Predictor.preprocessor.center`` and
+``Predictor.forward``, the two halves of ``Predictor.predict_center`` (split only to time them apart;
+tests/test_run.py checks that the poses equal reloc.evaluate's).
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from dataclasses import dataclass, field
+
+from tqdm import tqdm
+
+from reloc.filter import FeatureConfidence, FilterConfig, PoseFilter
+from reloc.geometry import Pose, position_error, rotation_error_deg
+from reloc.predict import Predictor
+from reloc.recording import Recorder
+from reloc.stream.prefetch import Prefetcher
+from reloc.stream.sources import Source, SourceFrame
+from reloc.stream.timing import StageTimer
+
+
+@dataclass
+class FrameRecord:
+    """What the loop keeps of a processed frame (no pixels)."""
+
+    index: int
+    time_s: float
+    name: str
+    raw: Pose
+    filtered: Pose | None
+    truth: Pose | None
+    filter_status: str | None
+    new_segment: bool  # first frame after a gap (or the first frame): trajectories break here
+
+
+@dataclass
+class StreamResult:
+    records: list[FrameRecord] = field(default_factory=list)
+    dropped: list[str] = field(default_factory=list)  # one warning per skipped frame
+    wall_s: float = 0.0
+    interrupted: bool = False
+    timer: StageTimer = field(default_factory=StageTimer)
+
+
+def frame_errors(raw: Pose, filtered: Pose | None, truth: Pose | None) -> dict[str, float]:
+    if truth is None:
+        return {}
+    errors = {"position/raw": position_error(raw, truth), "rotation/raw": rotation_error_deg(raw, truth)}
+    if filtered is not None:
+        errors["position/filtered"] = position_error(filtered, truth)
+        errors["rotation/filtered"] = rotation_error_deg(filtered, truth)
+    return errors
+
+
+class StreamLoop:
+    def __init__(self, predictor: Predictor, pose_filter: PoseFilter | None = None, recorder: Recorder | None = None,
+                 progress: bool = True, prefetch: bool = True, max_gap_frames: float = FilterConfig.max_gap_frames,
+                 confidence: FeatureConfidence | None = None):
+        self.predictor = predictor
+        self.pose_filter = pose_filter
+        self.confidence = confidence  # scales the filter's measurement noise per frame
+        self.recorder = recorder
+        self.progress = progress
+        self.prefetch = prefetch
+        self.max_gap_frames = max_gap_frames
+
+    def run(self, source: Source, every: int = 1) -> StreamResult:
+        """Process every frame of ``source``. Ctrl-C ends the stream early (``result.interrupted``); any
+        other exception propagates once the source is closed (the caller closes the recorder)."""
+        result = StreamResult()
+        frames = Prefetcher(source) if self.prefetch else source
+        bar = tqdm(total=source.length, desc="streaming", unit="frame", disable=not self.progress, leave=False)
+        gap_s = self.max_gap_frames * every / source.fps
+        previous_time = None
+        start = time.perf_counter()
+        try:
+            iterator = iter(frames)
+            while True:
+                t0 = time.perf_counter()
+                frame = next(iterator, None)
+                if frame is None:
+                    break
+                bar.update(1)
+                if frame.rgb is None:
+                    self._skip(frame, result)
+                    continue
+                new_segment = previous_time is None or not (0 < frame.time_s - previous_time <= gap_s)
+                previous_time = frame.time_s
+                self._process(frame, new_segment, source, result, t0)
+        except KeyboardInterrupt:
+            result.interrupted = True
+        finally:
+            result.wall_s = time.perf_counter() - start
+            bar.close()
+            if isinstance(frames, Prefetcher):
+                frames.close()
+            source.close()
+        return result
+
+    def _skip(self, frame: SourceFrame, result: StreamResult) -> None:
+        message = f"skipped frame {frame.index}: {frame.error}"
+        result.dropped.append(message)
+        self._warn(message, frame)
+
+    def _warn(self, message: str, frame: SourceFrame) -> None:
+        tqdm.write(f"warning: {message}", file=sys.stderr)
+        if self.recorder is not None:
+            self.recorder.warn(message, frame.index, frame.time_s)
+
+    def _process(self, frame: SourceFrame, new_segment: bool, source: Source, result: StreamResult,
+                 t0: float) -> None:
+        timer = result.timer
+        timer.add("decode", frame.decode_ms)
+        with timer.stage("preprocess"):
+            batch = self.predictor.preprocessor.center(frame.rgb)
+        with timer.stage("model"):
+            out = self.predictor.forward(batch)
+        raw = Pose(out["position"][0], out["quaternion"][0])
+        filtered, status = None, None
+        if self.pose_filter is not None:
+            with timer.stage("filter"):
+                scale = 1.0 if self.confidence is None else self.confidence.noise_scale(out["feature"][0])
+                step = self.pose_filter.step(raw, frame.time_s, scale)
+            filtered, status = step.pose, step.status
+            if status == "start" and not new_segment:
+                self._warn(f"frame {frame.index}: filter restarted after {self.pose_filter.config.max_rejections} "
+                           "improbable measurements in a row", frame)
+        with timer.stage("record"):
+            if self.recorder is not None:
+                if new_segment:
+                    self.recorder.break_trajectories()
+                self.recorder.log_frame(frame.index, frame.time_s, frame.rgb, raw, filtered, frame.truth,
+                                        frame_errors(raw, filtered, frame.truth), source.intrinsics)
+        timer.add("total", 1000 * (time.perf_counter() - t0))
+        latency = timer.next_frame()
+        if self.recorder is not None:
+            self.recorder.log_latency(frame.index, frame.time_s, latency)
+        result.records.append(FrameRecord(frame.index, frame.time_s, frame.name, raw, filtered, frame.truth,
+                                          status, new_segment))

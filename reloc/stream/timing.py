@@ -1,0 +1,44 @@
+"""Per-frame stage latencies and their percentiles."""
+
+from __future__ import annotations
+
+import time
+from collections import defaultdict
+from contextlib import contextmanager
+
+import numpy as np
+
+# The pipeline's stages, in data-flow order. "total" is one frame's wall time in the loop, source wait
+# included; "decode" runs in the prefetch thread, overlapping the others.
+STAGES = ("decode", "preprocess", "model", "filter", "record", "total")
+
+
+class StageTimer:
+    """Collects one duration per stage per frame, in milliseconds."""
+
+    def __init__(self):
+        self.samples: dict[str, list[float]] = defaultdict(list)
+        self.current: dict[str, float] = {}
+
+    @contextmanager
+    def stage(self, name: str):
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.add(name, 1000 * (time.perf_counter() - t0))
+
+    def add(self, name: str, ms: float) -> None:
+        self.current[name] = ms
+        self.samples[name].append(ms)
+
+    def next_frame(self) -> dict[str, float]:
+        """The finished frame's latencies; starts a new frame."""
+        done, self.current = self.current, {}
+        return done
+
+    def percentiles(self) -> dict[str, dict[str, float]]:
+        """{stage: {"p50": ms, "p95": ms}} for every stage that ran, in STAGES order."""
+        order = [s for s in STAGES if s in self.samples] + [s for s in self.samples if s not in STAGES]
+        return {s: {"p50": float(np.percentile(self.samples[s], 50)), "p95": float(np.percentile(self.samples[s], 95))}
+                for s in order}

@@ -1,0 +1,110 @@
+import subprocess
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+import pytest
+import rerun as rr
+
+from reloc import recording
+from reloc.datasets import Intrinsics
+from reloc.geometry import Pose, rotvec_to_quat
+from reloc.recording import Recorder, Scene
+
+RERUN = Path(__file__).resolve().parents[1] / ".venv" / "bin" / "rerun"
+
+
+def read_back(path: Path) -> dict[str, list[int]]:
+    """Entity path -> the 'frame' timeline values of its rows (static rows as -1), read with rerun's chunk API."""
+    frames: dict[str, list[int]] = defaultdict(list)
+    for chunk in rr.chunk.RrdReader(path).stream():
+        if "frame" in chunk.timeline_names:
+            frames[chunk.entity_path].extend(chunk.to_record_batch().column("frame").to_pylist())
+        else:
+            frames[chunk.entity_path].extend([-1] * chunk.num_rows)
+    return frames
+
+
+def verify(path: Path) -> None:
+    out = subprocess.run([str(RERUN), "rrd", "verify", str(path)], capture_output=True, text=True, check=False)
+    assert out.returncode == 0, out.stdout + out.stderr
+
+
+def scene() -> Scene:
+    positions = np.array([[x, 0.0, 1.0] for x in np.linspace(0, 4, 9)])
+    # cameras looking along +x with "up" = +z: OpenCV -y axis points to world +z
+    R = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+    from reloc.geometry import rotmat_to_quat
+
+    quats = np.array([rotmat_to_quat(R)] * len(positions))
+    return Scene(positions, quats, Intrinsics(100.0, 100.0, 32.0, 24.0, 64, 48), extent=4.0, units="m")
+
+
+def log_frames(rec: Recorder, n: int, start: int = 0, truth: bool = True) -> None:
+    for i in range(start, start + n):
+        true = Pose([0.1 * i, 0.0, 1.0], rotvec_to_quat([0.0, 0.0, 0.05 * i]))
+        raw = Pose(true.position + 0.05, true.quaternion)
+        errors = {"position/raw": 0.087, "rotation/raw": 1.0, "position/filtered": 0.05, "rotation/filtered": 0.5}
+        rec.log_frame(i, i / 30, np.full((48, 64, 3), 3 * i, np.uint8), raw, true, true if truth else None,
+                      errors if truth else {}, None)
+        rec.log_latency(i, i / 30, {"model": 10.0, "total": 12.0})
+
+
+def test_recording_has_the_documented_entities_and_one_row_per_frame(tmp_path):
+    path = tmp_path / "out" / "r.rrd"
+    rec = Recorder(path, scene(), has_truth=True)
+    log_frames(rec, 5)
+    rec.warn("skipped frame 5: cannot decode", 5, 5 / 30)
+    log_frames(rec, 3, start=6)
+    assert not path.exists()  # written as r.rrd.partial until closed
+    assert rec.close() == path and path.is_file() and not (tmp_path / "out" / "r.rrd.partial").exists()
+    verify(path)
+
+    frames = read_back(path)
+    expected_frames = [0, 1, 2, 3, 4, 6, 7, 8]
+    assert sorted(frames["/world/camera/image"]) == expected_frames
+    for entity in ("/errors/position/raw", "/errors/position/filtered", "/errors/rotation/raw",
+                   "/errors/rotation/filtered", "/latency/model", "/latency/total", "/world/ground_truth_camera"):
+        assert set(expected_frames) <= set(frames[entity]), entity
+    for kind in recording.KINDS:  # one segment per frame after the first
+        assert len([f for f in frames[f"/world/trajectory/{kind}"] if f >= 0]) == len(expected_frames) - 1
+    assert frames["/world/train_cameras"] == [-1]  # static
+    assert 5 in frames["/log"]
+
+
+def test_frames_larger_than_the_limit_are_downscaled_and_jpeg_encoded(tmp_path):
+    big = np.random.default_rng(0).integers(0, 255, (720, 1280, 3), dtype=np.uint8)
+    small = recording.fit_width(big, 640)
+    assert small.shape == (360, 640, 3)
+    data = recording.jpeg(small, 75)
+    assert data[:2] == b"\xff\xd8"  # JPEG start-of-image
+    assert recording.fit_width(small, 640) is small
+
+
+def test_pinhole_from_intrinsics_or_a_stated_default_field_of_view():
+    k = recording.image_intrinsics(Intrinsics(400.0, 400.0, 320.0, 240.0, 640, 480), 320, 240)
+    assert (k.fx, k.cx, k.width) == (200.0, 160.0, 320)
+    d = recording.image_intrinsics(None, 200, 100)
+    assert 2 * np.degrees(np.arctan(100 / d.fx)) == pytest.approx(recording.DEFAULT_HFOV_DEG)
+    assert isinstance(recording.pinhole(None, 200, 100, 0.1), rr.Pinhole)
+
+
+def test_world_up_axis_follows_the_training_cameras():
+    assert recording.up_axis(scene().train_quaternions) == rr.ViewCoordinates.RIGHT_HAND_Z_UP
+    assert recording.up_axis(None) == rr.ViewCoordinates.RIGHT_HAND_Y_DOWN
+
+
+def test_without_ground_truth_no_error_entities(tmp_path):
+    rec = Recorder(tmp_path / "r.rrd", scene(), has_truth=False)
+    log_frames(rec, 3, truth=False)
+    rec.close()
+    verify(tmp_path / "r.rrd")
+    frames = read_back(tmp_path / "r.rrd")
+    assert not any(e.startswith("/errors") for e in frames)
+    assert not [f for f in frames.get("/world/trajectory/ground_truth", []) if f >= 0]
+
+
+def test_discard_leaves_no_file(tmp_path):
+    rec = Recorder(tmp_path / "r.rrd", scene(), has_truth=False)
+    rec.discard()
+    assert list(tmp_path.iterdir()) == []
