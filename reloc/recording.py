@@ -74,37 +74,63 @@ def latency_path(stage: str) -> str:
 
 
 # ----------------------------------------------------------------------------- layout
-def up_axis(train_quaternions: np.ndarray | None) -> rr.ViewCoordinates:
-    """World axis closest to the mean 'up' (-y in OpenCV camera axes) of the training cameras."""
+def up_direction(train_quaternions: np.ndarray | None) -> tuple[int, float] | None:
+    """(axis, sign) of the world axis closest to the mean 'up' (-y in OpenCV camera axes) of the training
+    cameras; None without them."""
     if train_quaternions is None or len(train_quaternions) == 0:
-        return rr.ViewCoordinates.RIGHT_HAND_Y_DOWN  # an OpenCV-style world
+        return None
     up = -np.mean([quat_to_rotmat(q)[:, 1] for q in train_quaternions], axis=0)
     axis = int(np.argmax(np.abs(up)))
-    positive = up[axis] > 0
+    return axis, float(np.sign(up[axis]) or 1.0)
+
+
+def up_axis(train_quaternions: np.ndarray | None) -> rr.ViewCoordinates:
+    direction = up_direction(train_quaternions)
+    if direction is None:
+        return rr.ViewCoordinates.RIGHT_HAND_Y_DOWN  # an OpenCV-style world
+    axis, sign = direction
     return {
-        (0, True): rr.ViewCoordinates.RIGHT_HAND_X_UP, (0, False): rr.ViewCoordinates.RIGHT_HAND_X_DOWN,
-        (1, True): rr.ViewCoordinates.RIGHT_HAND_Y_UP, (1, False): rr.ViewCoordinates.RIGHT_HAND_Y_DOWN,
-        (2, True): rr.ViewCoordinates.RIGHT_HAND_Z_UP, (2, False): rr.ViewCoordinates.RIGHT_HAND_Z_DOWN,
-    }[(axis, positive)]
+        (0, 1.0): rr.ViewCoordinates.RIGHT_HAND_X_UP, (0, -1.0): rr.ViewCoordinates.RIGHT_HAND_X_DOWN,
+        (1, 1.0): rr.ViewCoordinates.RIGHT_HAND_Y_UP, (1, -1.0): rr.ViewCoordinates.RIGHT_HAND_Y_DOWN,
+        (2, 1.0): rr.ViewCoordinates.RIGHT_HAND_Z_UP, (2, -1.0): rr.ViewCoordinates.RIGHT_HAND_Z_DOWN,
+    }[(axis, sign)]
 
 
-def blueprint(has_truth: bool) -> rrb.Blueprint:
+def overview_eye(scene: Scene) -> rrb.EyeControls3D | None:
+    """Look at the training cameras' centre from above and aside, far enough to see the whole map."""
+    direction = up_direction(scene.train_quaternions)
+    if direction is None or scene.train_positions is None or len(scene.train_positions) == 0:
+        return None
+    axis, sign = direction
+    up = np.zeros(3)
+    up[axis] = sign
+    side = np.roll(up, 1) + 0.5 * np.roll(up, 2)  # any direction across the up axis
+    centre = np.asarray(scene.train_positions).mean(axis=0)
+    eye = centre + scene.extent * (0.9 * up + 0.5 * side)
+    return rrb.EyeControls3D(position=eye, look_target=centre, eye_up=up)
+
+
+def blueprint(scene: Scene, has_truth: bool, fps: float = 30.0) -> rrb.Blueprint:
     """3D view (trajectories, frusta, training cameras) beside the image, error and latency plots."""
-    all_history = rrb.VisibleTimeRange(TIMELINE_FRAME, start=rrb.TimeRangeBoundary.infinite(),
-                                       end=rrb.TimeRangeBoundary.cursor_relative())
-    view3d = rrb.Spatial3DView(name="3D: trajectories and camera", origin=WORLD,
-                               contents=[f"+ {WORLD}/**", f"- {IMAGE}"], time_ranges=all_history)
-    plots = [rrb.TimeSeriesView(name="latency (ms)", origin=LATENCY)]
+    # All trajectory segments up to the time cursor, on either timeline (the camera itself stays latest-at).
+    history = [rrb.VisibleTimeRange(t, start=rrb.TimeRangeBoundary.infinite(),
+                                    end=rrb.TimeRangeBoundary.cursor_relative())
+               for t in (TIMELINE_FRAME, TIMELINE_TIME)]
+    view3d = rrb.Spatial3DView(name="3D: trajectories (raw red, filtered blue, truth green), camera",
+                               origin=WORLD, contents=[f"+ {WORLD}/**", f"- {IMAGE}"], time_ranges=history,
+                               eye_controls=overview_eye(scene))
+    plots = [rrb.TimeSeriesView(name="latency per stage (ms)", origin=LATENCY)]
     if has_truth:
-        plots = [rrb.TimeSeriesView(name="position error", origin=f"{ERRORS}/position"),
+        plots = [rrb.TimeSeriesView(name=f"position error ({scene.units})", origin=f"{ERRORS}/position"),
                  rrb.TimeSeriesView(name="rotation error (°)", origin=f"{ERRORS}/rotation")] + plots
     right = rrb.Vertical(
         rrb.Spatial2DView(name="camera image", origin=IMAGE),
         *plots,
-        rrb.TextLogView(name="log", origin=LOG),
+        rrb.TextLogView(name="warnings", origin=LOG),
         row_shares=[3] + [2] * len(plots) + [1],
     )
-    return rrb.Blueprint(rrb.Horizontal(view3d, right, column_shares=[3, 2]), collapse_panels=True)
+    return rrb.Blueprint(rrb.Horizontal(view3d, right, column_shares=[3, 2]),
+                         rrb.TimePanel(timeline=TIMELINE_FRAME, fps=fps, state="collapsed"), collapse_panels=True)
 
 
 def jpeg(rgb: np.ndarray, quality: int) -> bytes:
@@ -148,7 +174,8 @@ class Recorder:
     complete recording of everything logged so far."""
 
     def __init__(self, path: str | Path | None, scene: Scene, has_truth: bool, spawn: bool = False,
-                 jpeg_quality: int = 75, max_image_width: int = MAX_IMAGE_WIDTH, name: str = "reloc"):
+                 jpeg_quality: int = 75, max_image_width: int = MAX_IMAGE_WIDTH, name: str = "reloc",
+                 fps: float = 30.0):
         if path is None and not spawn:
             raise ValueError("a recording needs a file, a live viewer, or both")
         self.path = None if path is None else Path(path)
@@ -170,7 +197,7 @@ class Recorder:
         if spawn:
             rr.spawn(connect=False)
             sinks.append(rr.GrpcSink())
-        self.rec.set_sinks(*sinks, default_blueprint=blueprint(has_truth))
+        self.rec.set_sinks(*sinks, default_blueprint=blueprint(scene, has_truth, fps))
         self.rec.send_recording_name(name)
         self._log_static(has_truth)
 
@@ -178,11 +205,11 @@ class Recorder:
         s, log = self.scene, self.rec.log
         log(WORLD, up_axis(s.train_quaternions), static=True)
         if s.train_positions is not None and len(s.train_positions):
-            log(TRAIN_CAMERAS, rr.Points3D(s.train_positions, radii=0.004 * s.extent, colors=(150, 150, 150)),
+            log(TRAIN_CAMERAS, rr.Points3D(s.train_positions, radii=0.0015 * s.extent, colors=(170, 170, 170)),
                 static=True)
         for kind in KINDS:
             # static style only: static strips would hide the per-frame segments logged on the timeline
-            log(trajectory_path(kind), rr.LineStrips3D.from_fields(colors=COLORS[kind], radii=0.003 * s.extent),
+            log(trajectory_path(kind), rr.LineStrips3D.from_fields(colors=COLORS[kind], radii=0.0015 * s.extent),
                 static=True)
         for quantity in ("position", "rotation") if has_truth else ():
             for kind in ("raw", "filtered"):

@@ -78,7 +78,7 @@ def run(ckpt: Checkpoint, source: Source, opts: RunOptions, model_name: str = ""
     recorder = None
     if opts.out is not None or opts.spawn:
         recorder = Recorder(opts.out, scene_of(ckpt), source.has_truth, spawn=opts.spawn,
-                            jpeg_quality=opts.jpeg_quality, name=source.description)
+                            jpeg_quality=opts.jpeg_quality, name=source.description, fps=source.fps / opts.every)
     confidence = make_confidence(ckpt) if pose_filter is not None else None
     loop = StreamLoop(predictor, pose_filter, recorder, progress=not opts.quiet, confidence=confidence)
     result = StreamResult()

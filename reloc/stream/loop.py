@@ -11,6 +11,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 
+import torch
 from tqdm import tqdm
 
 from reloc.filter import FeatureConfidence, FilterConfig, PoseFilter
@@ -71,6 +72,7 @@ class StreamLoop:
         """Process every frame of ``source``. Ctrl-C ends the stream early (``result.interrupted``); any
         other exception propagates once the source is closed (the caller closes the recorder)."""
         result = StreamResult()
+        self._warm_up()
         frames = Prefetcher(source) if self.prefetch else source
         bar = tqdm(total=source.length, desc="streaming", unit="frame", disable=not self.progress, leave=False)
         gap_s = self.max_gap_frames * every / source.fps
@@ -99,6 +101,12 @@ class StreamLoop:
                 frames.close()
             source.close()
         return result
+
+    def _warm_up(self) -> None:
+        """One untimed forward pass: the first call allocates and picks kernels (seconds, not milliseconds)."""
+        config = getattr(self.predictor.preprocessor, "config", None)
+        if config is not None:
+            self.predictor.forward(torch.zeros(1, 3, config.crop_size, config.crop_size))
 
     def _skip(self, frame: SourceFrame, result: StreamResult) -> None:
         message = f"skipped frame {frame.index}: {frame.error}"
