@@ -125,7 +125,7 @@ def test_exception_mid_stream_still_leaves_a_complete_recording(scene, model, tm
 
     def failing(self, batch):
         calls["n"] += 1
-        if calls["n"] == 8:
+        if calls["n"] == 9:  # the warm-up pass, 7 frames, then the failure
             raise RuntimeError("out of memory (simulated)")
         return original(self, batch)
 
