@@ -33,6 +33,7 @@ from reloc.predict import Predictor
 from reloc.preprocess import load_rgb
 from reloc.run import RunOptions, run
 from reloc.stream.sources import VideoSource
+from reloc.stream.timing import streaming_threads
 from reloc.stream.tum import WithGroundTruth, write_tum
 
 FPS = 30
@@ -107,12 +108,11 @@ def main() -> int:
     p.add_argument("--model", type=Path)
     p.add_argument("--data", type=Path, default=ROOT.parent / "shared" / "data" / "rooftop")
     p.add_argument("--variants", default="fp32,bf16", help="comma-separated: fp32, bf16")
-    p.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    p.add_argument("--threads", type=int, default=0, help="torch threads (0: all cores but one, as reloc.run)")
     p.add_argument("--jpeg-quality", type=int, default=75)
     p.add_argument("--json", type=Path)
     args = p.parse_args()
-    if args.threads:
-        torch.set_num_threads(args.threads)
+    torch.set_num_threads(args.threads or streaming_threads())
     model = args.model or default_model()
     ckpt = load_checkpoint(model)
     print(f"model {model}; torch threads {torch.get_num_threads()}; {os.cpu_count()} CPUs; "

@@ -26,6 +26,7 @@ from reloc.recording import Recorder, Scene
 from reloc.stream.loop import StreamLoop, StreamResult
 from reloc.stream.sources import Source, SourceError, open_source
 from reloc.stream.summary import build_summary, format_summary, write_summary
+from reloc.stream.timing import streaming_threads
 from reloc.stream.tum import WithGroundTruth, read_tum, write_tum
 
 
@@ -119,7 +120,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-frames", type=int, help="stop after this many frames")
     p.add_argument("--fps", type=float, help="frame rate of an image sequence (default 30)")
     p.add_argument("--bf16", action="store_true", help="bfloat16 autocast for the model (faster on AMX CPUs)")
-    p.add_argument("--threads", type=int, default=0, help="torch threads (default: torch's choice)")
+    p.add_argument("--threads", type=int, default=0, help="torch threads (default: all cores but one; the other decodes and records)")
     p.add_argument("--jpeg-quality", type=int, default=75, help="quality of the images in the recording")
     p.add_argument("--position-noise", type=float, help="filter: measurement std of positions, scene units "
                    "(default 5%% of the scene extent)")
@@ -149,8 +150,7 @@ def main(argv: list[str] | None = None) -> int:
     if not args.model:
         print("error: --model is required with a SOURCE (python -m reloc.run alone runs the demo)", file=sys.stderr)
         return 2
-    if args.threads:
-        torch.set_num_threads(args.threads)
+    torch.set_num_threads(args.threads or streaming_threads())
     try:
         ckpt = load_checkpoint(args.model)
         source = open_source(args.source, args.camera, args.every, args.max_frames, args.fps)

@@ -42,3 +42,11 @@ class StageTimer:
         order = [s for s in STAGES if s in self.samples] + [s for s in self.samples if s not in STAGES]
         return {s: {"p50": float(np.percentile(self.samples[s], 50)), "p95": float(np.percentile(self.samples[s], 95))}
                 for s in order}
+
+
+def streaming_threads() -> int:
+    """Torch threads for the per-frame model: all cores but one, which the decoding thread and Rerun's
+    encoder need (measured on 2 cores: 1 thread 39 fps end to end, 2 threads 15 fps)."""
+    import os
+
+    return max(1, (os.cpu_count() or 2) - 1)
