@@ -92,7 +92,7 @@ def stream_once(ckpt, video: Path, truth: Path, folder: Path, variant: str, jpeg
     rrd = folder / f"bench_{variant}.rrd"
     source = WithGroundTruth(VideoSource(video), *read_tum(truth))
     summary, _ = run(ckpt, source, RunOptions(out=rrd, bf16=variant == "bf16", jpeg_quality=jpeg_quality,
-                                              quiet=True), "bench")
+                                              quiet=True, threads=torch.get_num_threads()), "bench")
     summary["rrd_bytes"] = rrd.stat().st_size
     summary["rrd_bytes_per_frame"] = rrd.stat().st_size / max(summary["frames"], 1)
     return summary

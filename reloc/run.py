@@ -42,6 +42,7 @@ class RunOptions:
     jpeg_quality: int = 75
     quiet: bool = False
     filter_overrides: dict | None = None
+    threads: int = 0  # torch threads for the model; 0 = streaming_threads() (all cores but one)
 
 
 def scene_of(ckpt: Checkpoint) -> Scene:
@@ -74,6 +75,7 @@ def default_output(spec: str | None, camera: int | None) -> Path:
 def run(ckpt: Checkpoint, source: Source, opts: RunOptions, model_name: str = "") -> tuple[dict, int]:
     """Stream ``source`` through the checkpoint; returns the summary and the exit code.
     The recording is closed (complete and verifiable) whatever happens during the stream."""
+    torch.set_num_threads(opts.threads or streaming_threads())  # also for the demo and the benchmarks
     predictor = Predictor.from_checkpoint(ckpt, bf16=opts.bf16)  # as reloc.evaluate builds it
     pose_filter = make_filter(ckpt, source, opts.every, opts.filter_overrides) if opts.filter == "kalman" else None
     recorder = None
@@ -150,7 +152,6 @@ def main(argv: list[str] | None = None) -> int:
     if not args.model:
         print("error: --model is required with a SOURCE (python -m reloc.run alone runs the demo)", file=sys.stderr)
         return 2
-    torch.set_num_threads(args.threads or streaming_threads())
     try:
         ckpt = load_checkpoint(args.model)
         source = open_source(args.source, args.camera, args.every, args.max_frames, args.fps)
@@ -162,7 +163,7 @@ def main(argv: list[str] | None = None) -> int:
     out = None if args.no_recording else Path(args.out) if args.out else default_output(args.source, args.camera)
     opts = RunOptions(args.filter, out, args.spawn, Path(args.trajectory) if args.trajectory else None,
                       Path(args.summary) if args.summary else None, args.every, args.bf16, args.jpeg_quality,
-                      args.quiet, filter_overrides(args))
+                      args.quiet, filter_overrides(args), args.threads)
     return report(ckpt, source, opts, args.model)
 
 

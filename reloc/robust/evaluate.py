@@ -162,6 +162,7 @@ def conditions(config: RobustConfig) -> list[tuple[str, int]]:
 def run_robustness(model_path: str | Path, dataset_path: str | Path, split: str, config: RobustConfig,
                    map_dir: str | Path | None = None, quiet: bool = False) -> dict:
     model_path, dataset_path = Path(model_path), Path(dataset_path)
+    load_at_start, t_start = os.getloadavg()[0], time.perf_counter()
     ckpt = load_checkpoint(model_path)
     test = open_dataset(dataset_path, split)
     predictor = Predictor(ckpt.model, ckpt.preprocessor(), bf16=config.bf16)
@@ -212,6 +213,9 @@ def run_robustness(model_path: str | Path, dataset_path: str | Path, split: str,
         "model": str(model_path), "dataset": str(dataset_path), "split": split, "units": test.units,
         "n_frames": len(test), "success_threshold": {"position": SUCCESS[0], "rotation_deg": SUCCESS[1]},
         "config": asdict(config), "threads": torch.get_num_threads(), "cpu_count": os.cpu_count(),
+        # Timings are only comparable on a quiet machine: the 1-minute load average says how quiet it was.
+        "load_average": {"start": load_at_start, "end": os.getloadavg()[0]},
+        "wall_seconds": time.perf_counter() - t_start,
         "stretches": [[s.start, s.stop] for s in stretches(names)],
         "methods": {
             "posenet": {"model_file_bytes": model_path.stat().st_size, "parameter_bytes": int(n_params),

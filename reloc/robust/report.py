@@ -18,6 +18,16 @@ def _mib(n: int) -> str:
     return f"{n / 2**20:.1f} MiB"
 
 
+def _load(result: dict) -> str:
+    load = result.get("load_average")
+    if not load:
+        return ""
+    busy = max(load["start"], load["end"]) > 0.75 * result["cpu_count"]  # more than this run on the CPUs
+    return (f" (load average {load['start']:.1f} at the start, {load['end']:.1f} at the end"
+            + ("; other work shared the CPUs, so the times per query are inflated" if busy else "")
+            + f"; {result['wall_seconds'] / 60:.1f} min in all)")
+
+
 def _cell(r: dict) -> str:
     return f"{_num(r['position_median'], 2)} / {_num(r['rotation_median'], 1)}° / {100 * r['success_rate']:.0f}%"
 
@@ -65,7 +75,7 @@ def markdown(result: dict) -> str:
     corruptions = [c for c in next(iter(result["results"].values())) if c != "clean"]
     lines = [f"# Robustness: {result['dataset']} [{result['split']}], {result['n_frames']} frames", "",
              (f"Model `{result['model']}`; seed {cfg['seed']}; {result['threads']} torch threads on "
-             f"{result['cpu_count']} CPUs. Errors in {u} and degrees; success = within {t['position']:g} {u} "
+             f"{result['cpu_count']} CPUs{_load(result)}. Errors in {u} and degrees; success = within {t['position']:g} {u} "
              f"and {t['rotation_deg']:g}°. A query the SIFT peer cannot register counts as a failure with infinite "
              "error (∞ median: more than half failed).")]
     if "sift" in methods:
