@@ -1,0 +1,184 @@
+"""One small reader per dataset layout. Each returns a Dataset for a split ("train", "test" or "all")."""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+
+import cv2
+
+from reloc.datasets.base import (
+    Dataset,
+    DatasetError,
+    Frame,
+    Intrinsics,
+    check_images_exist,
+    parse_floats,
+    require_file,
+)
+from reloc.geometry import pose_from_cambridge, pose_from_nerfstudio, pose_from_sevenscenes, pose_from_world_to_camera
+
+SPLITS = ("train", "test", "all")
+
+
+def _check_split(split: str) -> None:
+    if split not in SPLITS:
+        raise DatasetError(f"unknown split {split!r}; expected one of {', '.join(SPLITS)}")
+
+
+# ----------------------------------------------------------------------------- Cambridge Landmarks
+def read_cambridge(root: Path, split: str) -> Dataset:
+    """``dataset_train.txt`` / ``dataset_test.txt``: 3 header lines, then ``image X Y Z W P Q R``."""
+    _check_split(split)
+    frames: list[Frame] = []
+    for s in ("train", "test") if split == "all" else (split,):
+        listing = require_file(root / f"dataset_{s}.txt", "Cambridge Landmarks split file")
+        lines = listing.read_text().splitlines()
+        for lineno, line in enumerate(lines[3:], start=4):
+            if not line.strip():
+                continue
+            name, _, rest = line.strip().partition(" ")
+            v = parse_floats(rest, 7, f"{listing}:{lineno}")
+            frames.append(Frame(root / name, pose_from_cambridge(v[:3], v[3:]), name))
+        check_images_exist(frames, listing)
+    return Dataset(root, "cambridge", split, frames, units="m")
+
+
+# ----------------------------------------------------------------------------- 7-Scenes
+# Colour camera of the Kinect used for 7-Scenes: 640x480; focal 525 px as used by DSAC*/ACE for RGB.
+SEVENSCENES_INTRINSICS = Intrinsics(525.0, 525.0, 320.0, 240.0, 640, 480)
+
+
+def _sevenscenes_sequences(listing: Path) -> list[str]:
+    seqs = []
+    for lineno, line in enumerate(listing.read_text().splitlines(), start=1):
+        if not line.strip():
+            continue
+        m = re.fullmatch(r"\s*sequence(\d+)\s*", line)
+        if not m:
+            raise DatasetError(f"{listing}:{lineno}: expected a line such as 'sequence2', got {line!r}")
+        seqs.append(f"seq-{int(m.group(1)):02d}")
+    return seqs
+
+
+def read_sevenscenes(root: Path, split: str) -> Dataset:
+    _check_split(split)
+    names = {"train": ["TrainSplit.txt"], "test": ["TestSplit.txt"], "all": ["TrainSplit.txt", "TestSplit.txt"]}
+    frames: list[Frame] = []
+    for listing_name in names[split]:
+        listing = require_file(root / listing_name, "7-Scenes split file")
+        for seq in _sevenscenes_sequences(listing):
+            seq_dir = root / seq
+            if not seq_dir.is_dir():
+                raise DatasetError(f"{listing}: sequence folder not found: {seq_dir}")
+            pose_files = sorted(seq_dir.glob("frame-*.pose.txt"))
+            if not pose_files:
+                raise DatasetError(f"{seq_dir}: no frame-XXXXXX.pose.txt files")
+            for pose_file in pose_files:
+                stem = pose_file.name[: -len(".pose.txt")]
+                image = next((p for p in (seq_dir / f"{stem}.color.png", seq_dir / f"{stem}.color.jpg")
+                              if p.is_file()), None)
+                if image is None:
+                    raise DatasetError(f"{pose_file}: no matching {stem}.color.png or .color.jpg")
+                T = parse_floats(pose_file.read_text(), 16, str(pose_file)).reshape(4, 4)
+                frames.append(Frame(image, pose_from_sevenscenes(T), f"{seq}/{stem}", SEVENSCENES_INTRINSICS))
+    return Dataset(root, "7scenes", split, frames, units="m")
+
+
+# ----------------------------------------------------------------------------- nerfstudio
+def _split_names(root: Path, meta: dict, split: str, source: Path) -> set[str] | None:
+    """Image names of a split from ``train_filenames``/``test_filenames`` or ``train.txt``/``test.txt``."""
+    if split == "all":
+        return None
+    key = f"{split}_filenames"
+    if key in meta:
+        return {str(Path(n)) for n in meta[key]}
+    listing = root / f"{split}.txt"
+    if listing.is_file():
+        return {str(Path(line.strip())) for line in listing.read_text().splitlines() if line.strip()}
+    raise DatasetError(f"{source}: no '{key}' key and no {listing.name} beside it; "
+                       f"cannot make the {split!r} split (use split 'all')")
+
+
+def _image_size(path: Path) -> tuple[int, int]:
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise DatasetError(f"cannot read image {path}")
+    return img.shape[1], img.shape[0]
+
+
+def read_nerfstudio(root: Path, split: str) -> Dataset:
+    _check_split(split)
+    source = require_file(root / "transforms.json", "nerfstudio transforms.json")
+    try:
+        meta = json.loads(source.read_text())
+    except json.JSONDecodeError as e:
+        raise DatasetError(f"{source}:{e.lineno}: invalid JSON ({e.msg})") from None
+    if "frames" not in meta:
+        raise DatasetError(f"{source}: no 'frames' list")
+    wanted = _split_names(root, meta, split, source)
+    frames: list[Frame] = []
+    scaled: dict[tuple[int, int], Intrinsics] = {}
+    for i, entry in enumerate(meta["frames"]):
+        where = f"{source}: frames[{i}]"
+        if "file_path" not in entry or "transform_matrix" not in entry:
+            raise DatasetError(f"{where}: needs 'file_path' and 'transform_matrix'")
+        name = str(Path(entry["file_path"]))
+        if wanted is not None and name not in wanted:
+            continue
+        T = parse_floats(" ".join(map(str, sum(entry["transform_matrix"], []))), 16, where).reshape(4, 4)
+        image = root / name
+        if not image.is_file():
+            raise DatasetError(f"{where}: image not found: {image}")
+        intr = None
+        if all(k in meta for k in ("fl_x", "fl_y", "cx", "cy", "w", "h")):
+            # Intrinsics are given for (w, h); images on disk may be downscaled: rescale to them.
+            size = _image_size(image) if not scaled else next(iter(scaled))
+            if size not in scaled:
+                full = Intrinsics(meta["fl_x"], meta["fl_y"], meta["cx"], meta["cy"], meta["w"], meta["h"])
+                scaled[size] = full.scaled_to(*size)
+            intr = scaled[size]
+        frames.append(Frame(image, pose_from_nerfstudio(T), name, intr))
+    if wanted is not None and not frames:
+        raise DatasetError(f"{source}: the {split!r} split names no frame of transforms.json")
+    frames.sort(key=lambda f: f.name)  # transforms.json order is arbitrary; video order is by name
+    return Dataset(root, "nerfstudio", split, frames)
+
+
+# ----------------------------------------------------------------------------- COLMAP sparse model
+def find_colmap_model(root: Path) -> Path | None:
+    for cand in (root, root / "sparse", root / "sparse" / "0"):
+        if any((cand / f"images{ext}").is_file() and (cand / f"cameras{ext}").is_file() for ext in (".bin", ".txt")):
+            return cand
+    return None
+
+
+def read_colmap(root: Path, split: str) -> Dataset:
+    """A COLMAP model (``cameras/images/points3D`` as .bin or .txt) read with pycolmap; images under
+    ``root/images``; split from ``train.txt`` / ``test.txt`` (image names) at ``root``."""
+    import pycolmap
+
+    _check_split(split)
+    model_dir = find_colmap_model(root)
+    if model_dir is None:
+        raise DatasetError(f"{root}: no COLMAP model (cameras/images .bin or .txt)")
+    try:
+        rec = pycolmap.Reconstruction(str(model_dir))
+    except Exception as e:  # pycolmap raises plain RuntimeError/ValueError on malformed files
+        raise DatasetError(f"{model_dir}: cannot read COLMAP model: {e}") from None
+    image_dir = root / "images" if (root / "images").is_dir() else root
+    wanted = _split_names(root, {}, split, model_dir)
+    frames: list[Frame] = []
+    for image in sorted(rec.images.values(), key=lambda im: im.name):
+        if not image.has_pose or (wanted is not None and image.name not in wanted):
+            continue
+        cam = image.camera
+        fx, fy = cam.focal_length_x, cam.focal_length_y
+        intr = Intrinsics(fx, fy, cam.principal_point_x, cam.principal_point_y, cam.width, cam.height)
+        m = image.cam_from_world().matrix()
+        frames.append(Frame(image_dir / image.name, pose_from_world_to_camera(m[:, :3], m[:, 3]), image.name, intr))
+    check_images_exist(frames, model_dir)
+    if not frames:
+        raise DatasetError(f"{model_dir}: no registered image in the {split!r} split")
+    return Dataset(root, "colmap", split, frames)
