@@ -36,7 +36,9 @@ def default_model() -> str:
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data", default=str(ROOT.parent / "shared" / "data" / "rooftop"))
-    p.add_argument("--model", help="checkpoint (default runs/rooftop/model.pt, else the newest runs/*/model.pt)")
+    p.add_argument(
+        "--model", help="checkpoint (default runs/rooftop/model.pt, else the newest runs/*/model.pt)"
+    )
     p.add_argument("--out", help="output folder (default: MODEL's folder/robust)")
     p.add_argument("--peer-every", type=int, default=2, help="the peer sees every Nth test frame (default 2)")
     p.add_argument("--levels", default="1-5")
@@ -48,11 +50,37 @@ def main() -> int:
     common = ["--seed", "0"]
     if robust(["grid", f"{args.data}:test", "--out", str(out / "grid.png"), *common]) != 0:
         return 1
-    rc = robust(["eval", model, f"{args.data}:test", "--peer", "sift", "--peer-every", str(args.peer_every),
-                 "--levels", args.levels, "--out", str(out), *common])
+    rc = robust(
+        [
+            "eval",
+            model,
+            f"{args.data}:test",
+            "--peer",
+            "sift",
+            "--peer-every",
+            str(args.peer_every),
+            "--levels",
+            args.levels,
+            "--out",
+            str(out),
+            *common,
+        ]
+    )
     if rc == 0 and args.clips:
-        rc = robust(["make", f"{args.data}:test", "--out", str(out / "clips"), "--corruptions", "night",
-                     "--levels", "3", "--clean", *common])
+        rc = robust(
+            [
+                "make",
+                f"{args.data}:test",
+                "--out",
+                str(out / "clips"),
+                "--corruptions",
+                "night",
+                "--levels",
+                "3",
+                "--clean",
+                *common,
+            ]
+        )
     print(f"total wall time {(time.perf_counter() - t0) / 60:.1f} min")
     return rc
 

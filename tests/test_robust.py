@@ -82,7 +82,9 @@ def test_corruption_grows_with_severity(frame, name):
     else:
         values = [measure(o) for o in outs]
         clean = measure(frame)
-        assert sign * (values[0] - clean) > 0, f"level 1 of {name} does not move {measure.__name__} from clean"
+        assert sign * (values[0] - clean) > 0, (
+            f"level 1 of {name} does not move {measure.__name__} from clean"
+        )
     steps = sign * np.diff(values)
     assert np.all(steps > 0), f"{name}: strength not monotonic in severity: {values}"
 
@@ -92,8 +94,10 @@ def test_random_corruptions_change_with_the_seed(frame):
         a = C.CORRUPTIONS[name](frame, 3, np.random.default_rng(1))
         b = C.CORRUPTIONS[name](frame, 3, np.random.default_rng(2))
         assert not np.array_equal(a, b), name
-    assert np.array_equal(C.corrupt("night", frame, 2, C.frame_rng(0, "night", 2, 7))[0],
-                          C.corrupt("night", frame, 2, C.frame_rng(0, "night", 2, 7))[0])
+    assert np.array_equal(
+        C.corrupt("night", frame, 2, C.frame_rng(0, "night", 2, 7))[0],
+        C.corrupt("night", frame, 2, C.frame_rng(0, "night", 2, 7))[0],
+    )
 
 
 def test_zoom_intrinsics_follow_the_pixels():
@@ -207,19 +211,40 @@ def test_eval_end_to_end_on_a_mini_dataset(tmp_path, mini_map):
     meta["train_filenames"] = [f"images/frame_{i:05d}.png" for i in MINI_TRAIN]
     meta["test_filenames"] = [f"images/frame_{i:05d}.png" for i in MINI_TEST]
     (data / "transforms.json").write_text(json.dumps(meta))
-    model = train(data, tmp_path / "run", TrainConfig(epochs=1, max_steps=2, batch_size=4, short_side=64,
-                                                      crop_size=56, freeze=12), val_split=None, quiet=True)
+    model = train(
+        data,
+        tmp_path / "run",
+        TrainConfig(epochs=1, max_steps=2, batch_size=4, short_side=64, crop_size=56, freeze=12),
+        val_split=None,
+        quiet=True,
+    )
     out = tmp_path / "robust"
     # The map of the same 16 frames (thumbnail retrieval, default settings) is reused, not rebuilt.
-    rc = main(["eval", str(model), f"{data}:test", "--corruptions", "night,zoom", "--levels", "2",
-               "--retrieval", "thumbnail", "--map", str(map_folder), "--out", str(out), "--quiet"])
+    rc = main(
+        [
+            "eval",
+            str(model),
+            f"{data}:test",
+            "--corruptions",
+            "night,zoom",
+            "--levels",
+            "2",
+            "--retrieval",
+            "thumbnail",
+            "--map",
+            str(map_folder),
+            "--out",
+            str(out),
+            "--quiet",
+        ]
+    )
     assert rc == 0
     result = json.loads((out / "robust.json").read_text())
     assert result["methods"]["sift"]["map_build"]["reused"] is True
     for method in ("posenet", "posenet_kalman", "sift"):
         for corruption, level in (("clean", "0"), ("night", "2"), ("zoom", "2")):
             cell = result["results"][method][corruption][level]
-            assert {"position_median", "rotation_median", "success_rate", "ms_per_query"} <= set(cell)
+            assert {"position_median", "rotation_median", "success_rate", "ms_per_query", "cpu_ms_per_query"} <= set(cell)
     clean_sift = result["results"]["sift"]["clean"]["0"]
     assert clean_sift["registration_rate"] >= 0.75 and clean_sift["position_median"] < 0.2
     assert (out / "robust_severity.png").stat().st_size > 10_000

@@ -18,21 +18,31 @@ from reloc.robust.corruptions import parse_levels, resolve_corruptions
 
 
 def _add_common(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--corruptions", default="all", help="comma list of corruptions, or 'all' (default)")
+    p.add_argument(
+        "--corruptions",
+        default="all",
+        help="comma list of corruptions, 'all' (default) or 'none' (eval: clean images only)",
+    )
     p.add_argument("--levels", default="1-5", help="severities, e.g. '1-5' (default) or '1,3,5'")
     p.add_argument("--seed", type=int, default=0, help="seed of the corruptions (default 0)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m reloc.robust", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        prog="python -m reloc.robust",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     sub = p.add_subparsers(dest="command", required=True)
 
-    make = sub.add_parser("make", help="write corrupted clips (mp4 + image folders with ground truth)",
-                          description="Write OUT/<corruption>_<level>.mp4 and OUT/<corruption>_<level>/ (PNG frames "
-                          "+ transforms.json with the poses and the corrupted images' intrinsics; open it as "
-                          "OUT/<corruption>_<level>:test), OUT/grid.png and OUT/clips.json.")
+    make = sub.add_parser(
+        "make",
+        help="write corrupted clips (mp4 + image folders with ground truth)",
+        description="Write OUT/<corruption>_<level>.mp4 and OUT/<corruption>_<level>/ (PNG frames "
+        "+ transforms.json with the poses and the corrupted images' intrinsics; open it as "
+        "OUT/<corruption>_<level>:test), OUT/grid.png and OUT/clips.json.",
+    )
     make.add_argument("dataset", help="DATASET or DATASET:split (default split: test)")
     make.add_argument("--out", required=True, help="output folder")
     _add_common(make)
@@ -41,24 +51,41 @@ def build_parser() -> argparse.ArgumentParser:
     make.add_argument("--no-video", action="store_true", help="image folders only")
     make.add_argument("--no-images", action="store_true", help="videos only")
 
-    ev = sub.add_parser("eval", help="the robustness table: PoseNet (+ Kalman) vs the SIFT peer",
-                        description="Print and save the robustness table (markdown, JSON with stable keys, "
-                        "plot of median error vs severity). The SIFT map is built on the first run from the "
-                        "dataset's train split and cached (default: beside the model, sift_map/).")
+    ev = sub.add_parser(
+        "eval",
+        help="the robustness table: PoseNet (+ Kalman) vs the SIFT peer",
+        description="Print and save the robustness table (markdown, JSON with stable keys, "
+        "plot of median error vs severity). The SIFT map is built on the first run from the "
+        "dataset's train split and cached (default: beside the model, sift_map/).",
+    )
     ev.add_argument("model", help="checkpoint written by reloc.train (model.pt)")
     ev.add_argument("dataset", help="DATASET or DATASET:split (default split: test)")
-    ev.add_argument("--peer", choices=("sift", "none"), default="sift", help="the structure-based peer (default sift)")
-    ev.add_argument("--peer-every", type=int, default=1,
-                    help="run the peer on every Nth test frame only (it is the slow one; default 1)")
-    ev.add_argument("--retrieval", choices=("posenet", "thumbnail"), default="posenet",
-                    help="global descriptor the peer uses to pick its neighbours (default: PoseNet's feature)")
+    ev.add_argument(
+        "--peer", choices=("sift", "none"), default="sift", help="the structure-based peer (default sift)"
+    )
+    ev.add_argument(
+        "--peer-every",
+        type=int,
+        default=1,
+        help="run the peer on every Nth test frame only (it is the slow one; default 1)",
+    )
+    ev.add_argument(
+        "--retrieval",
+        choices=("posenet", "thumbnail"),
+        default="posenet",
+        help="global descriptor the peer uses to pick its neighbours (default: PoseNet's feature)",
+    )
     ev.add_argument("--map", help="SIFT map folder (default: MODEL's folder/sift_map)")
     ev.add_argument("--no-kalman", action="store_true", help="skip the PoseNet + Kalman filter rows")
-    ev.add_argument("--fps", type=float, default=10.0, help="frame rate the Kalman filter assumes (default 10)")
+    ev.add_argument(
+        "--fps", type=float, default=10.0, help="frame rate the Kalman filter assumes (default 10)"
+    )
     ev.add_argument("--bf16", action="store_true", help="bfloat16 autocast for PoseNet")
     ev.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
-    ev.add_argument("--out", help="folder for robust.md, robust.json and robust_severity.png "
-                    "(default: MODEL's folder/robust)")
+    ev.add_argument(
+        "--out",
+        help="folder for robust.md, robust.json and robust_severity.png (default: MODEL's folder/robust)",
+    )
     ev.add_argument("--json", help="also write the JSON here")
     _add_common(ev)
 
@@ -76,9 +103,21 @@ def cmd_make(args) -> int:
 
     path, split = parse_dataset_spec(args.dataset)
     dataset = open_dataset(path, split)
-    clips = make_clips(dataset, args.out, resolve_corruptions(args.corruptions), parse_levels(args.levels),
-                       args.seed, args.fps, video=not args.no_video, images=not args.no_images, clean=args.clean,
-                       quiet=args.quiet)
+    names = resolve_corruptions(args.corruptions)
+    if not names and not args.clean:
+        raise ValueError("no clip to make: name some corruptions or add --clean")
+    clips = make_clips(
+        dataset,
+        args.out,
+        names,
+        parse_levels(args.levels),
+        args.seed,
+        args.fps,
+        video=not args.no_video,
+        images=not args.no_images,
+        clean=args.clean,
+        quiet=args.quiet,
+    )
     for c in clips:
         print(f"{c['name']}: " + ", ".join(c[k] for k in ("video", "images") if k in c))
     print(f"wrote {len(clips)} clips, {Path(args.out) / 'grid.png'} and {Path(args.out) / 'clips.json'}")
@@ -95,9 +134,17 @@ def cmd_eval(args) -> int:
     torch.set_num_threads(args.threads)
     if args.peer_every < 1:
         raise ValueError("--peer-every must be at least 1")
-    config = RobustConfig(resolve_corruptions(args.corruptions), parse_levels(args.levels), args.seed,
-                          None if args.peer == "none" else args.peer, args.peer_every, args.retrieval,
-                          not args.no_kalman, args.fps, args.bf16)
+    config = RobustConfig(
+        resolve_corruptions(args.corruptions),
+        parse_levels(args.levels),
+        args.seed,
+        None if args.peer == "none" else args.peer,
+        args.peer_every,
+        args.retrieval,
+        not args.no_kalman,
+        args.fps,
+        args.bf16,
+    )
     path, split = parse_dataset_spec(args.dataset)
     if not Path(args.model).is_file():
         raise FileNotFoundError(f"checkpoint not found: {args.model}")
@@ -108,7 +155,9 @@ def cmd_eval(args) -> int:
     print(text)
     (out / "robust.md").write_text(text + "\n")
     (out / "robust.json").write_text(to_json(result))
-    written = [out / "robust.md", out / "robust.json", plot_severity(result, out / "robust_severity.png")]
+    written = [out / "robust.md", out / "robust.json"]
+    if config.corruptions:
+        written.append(plot_severity(result, out / "robust_severity.png"))
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(to_json(result))
@@ -127,7 +176,9 @@ def cmd_grid(args) -> int:
     index = len(frames) // 2 if args.frame is None else args.frame
     if not 0 <= index < len(frames):
         raise ValueError(f"--frame {index} is outside the split's {len(frames)} frames")
-    print(f"wrote {save_grid(load_rgb(frames[index].image_path), args.out, resolve_corruptions(args.corruptions), args.seed)}")
+    print(
+        f"wrote {save_grid(load_rgb(frames[index].image_path), args.out, resolve_corruptions(args.corruptions), args.seed)}"
+    )
     return 0
 
 

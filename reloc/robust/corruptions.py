@@ -55,13 +55,17 @@ def _filter(image: np.ndarray, kernel: np.ndarray) -> np.ndarray:
     return cv2.filter2D(image, -1, kernel.astype(np.float32), borderType=cv2.BORDER_REFLECT)
 
 
-def _smooth_field(shape: tuple[int, int], rng: np.random.Generator, cells: tuple[int, int] = (6, 10)) -> np.ndarray:
+def _smooth_field(
+    shape: tuple[int, int], rng: np.random.Generator, cells: tuple[int, int] = (6, 10)
+) -> np.ndarray:
     """Low-frequency noise in [-1, 1] (fog patches): a coarse random grid upsampled smoothly."""
     coarse = rng.uniform(-1.0, 1.0, size=cells).astype(np.float32)
     return np.clip(cv2.resize(coarse, (shape[1], shape[0]), interpolation=cv2.INTER_CUBIC), -1.0, 1.0)
 
 
-def _sensor_noise(linear: np.ndarray, photons: float, read_noise: float, rng: np.random.Generator) -> np.ndarray:
+def _sensor_noise(
+    linear: np.ndarray, photons: float, read_noise: float, rng: np.random.Generator
+) -> np.ndarray:
     """Shot noise (Gaussian approximation of Poisson for ``photons`` at full scale) plus read noise."""
     sigma = np.sqrt(np.maximum(linear, 0.0) / photons + read_noise**2)
     return linear + sigma * rng.standard_normal(linear.shape).astype(np.float32)
@@ -193,7 +197,9 @@ def jpeg(image: np.ndarray, severity: int, rng: np.random.Generator) -> np.ndarr
     """JPEG compression at quality 50, 25, 15, 10, 6 (rng unused: no randomness)."""
     _check(image, severity)
     quality = int(_level((50, 25, 15, 10, 6), severity))
-    ok, buf = cv2.imencode(".jpg", cv2.cvtColor(image, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, quality])
+    ok, buf = cv2.imencode(
+        ".jpg", cv2.cvtColor(image, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, quality]
+    )
     if not ok:
         raise RuntimeError("JPEG encoding failed")
     return cv2.cvtColor(cv2.imdecode(buf, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
@@ -229,7 +235,9 @@ def zoom(image: np.ndarray, severity: int, rng: np.random.Generator) -> np.ndarr
 def transform_intrinsics(intr: Intrinsics, pixel_map: np.ndarray) -> Intrinsics:
     """Intrinsics after an axis-aligned pixel map u' = a u + b (same image size)."""
     (ax, _, bx), (_, ay, by) = pixel_map
-    return Intrinsics(intr.fx * ax, intr.fy * ay, intr.cx * ax + bx, intr.cy * ay + by, intr.width, intr.height)
+    return Intrinsics(
+        intr.fx * ax, intr.fy * ay, intr.cx * ax + bx, intr.cy * ay + by, intr.width, intr.height
+    )
 
 
 # ----------------------------------------------------------------------------- registry
@@ -245,21 +253,32 @@ CORRUPTIONS: dict[str, Corruption] = {
     "jpeg": jpeg,
     "zoom": zoom,
 }
-ALIASES = {"blur": "motion_blur", "defocus": "defocus_blur", "haze": "fog", "intrinsics": "zoom", "lens": "zoom"}
+ALIASES = {
+    "blur": "motion_blur",
+    "defocus": "defocus_blur",
+    "haze": "fog",
+    "intrinsics": "zoom",
+    "lens": "zoom",
+}
 
 
 def resolve_corruptions(spec: str) -> list[str]:
-    """``"all"`` or a comma list (aliases allowed: blur, defocus, haze, intrinsics) -> canonical names."""
+    """``"all"``, ``"none"`` (clean images only) or a comma list (aliases allowed: blur, defocus, haze,
+    intrinsics) -> canonical names."""
     if spec.strip() == "all":
         return list(CORRUPTIONS)
+    if spec.strip() == "none":
+        return []
     names = []
     for raw in (s.strip() for s in spec.split(",")):
         if not raw:
             continue
         name = ALIASES.get(raw, raw)
         if name not in CORRUPTIONS:
-            raise ValueError(f"unknown corruption {raw!r}; expected 'all' or some of "
-                             f"{', '.join(CORRUPTIONS)} (aliases: {', '.join(ALIASES)})")
+            raise ValueError(
+                f"unknown corruption {raw!r}; expected 'all', 'none' or some of "
+                f"{', '.join(CORRUPTIONS)} (aliases: {', '.join(ALIASES)})"
+            )
         if name not in names:
             names.append(name)
     if not names:
@@ -286,8 +305,13 @@ def frame_rng(seed: int, name: str, severity: int, index: int) -> np.random.Gene
     return np.random.default_rng([seed, zlib.crc32(name.encode()), severity, index])
 
 
-def corrupt(name: str, image: np.ndarray, severity: int, rng: np.random.Generator,
-            intrinsics: Intrinsics | None = None) -> tuple[np.ndarray, Intrinsics | None]:
+def corrupt(
+    name: str,
+    image: np.ndarray,
+    severity: int,
+    rng: np.random.Generator,
+    intrinsics: Intrinsics | None = None,
+) -> tuple[np.ndarray, Intrinsics | None]:
     """Apply corruption ``name``; returns the image and the intrinsics of the corrupted image."""
     name = ALIASES.get(name, name)
     if name not in CORRUPTIONS:
@@ -296,6 +320,9 @@ def corrupt(name: str, image: np.ndarray, severity: int, rng: np.random.Generato
         return CORRUPTIONS[name](image, severity, rng), intrinsics
     _check(image, severity)
     pixel_map = zoom_transform(image.shape, severity, rng)
-    new_intr = None if intrinsics is None else transform_intrinsics(intrinsics.scaled_to(image.shape[1], image.shape[0]),
-                                                                    pixel_map)
+    new_intr = (
+        None
+        if intrinsics is None
+        else transform_intrinsics(intrinsics.scaled_to(image.shape[1], image.shape[0]), pixel_map)
+    )
     return warp_affine(image, pixel_map), new_intr

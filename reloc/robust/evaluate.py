@@ -53,15 +53,25 @@ class RobustConfig:
 
 
 # ----------------------------------------------------------------------------- statistics
-def summarize(pos: np.ndarray, rot: np.ndarray, seconds: np.ndarray, registered: np.ndarray | None = None) -> dict:
-    """The stable keys of one (method, corruption, level) cell; failures carry infinite errors."""
+def clock() -> np.ndarray:
+    """(wall, CPU) seconds. Wall time per query is what a user waits on a quiet machine; the process's CPU
+    time (both threads) is not inflated when other jobs share the CPUs."""
+    return np.array([time.perf_counter(), time.process_time()])
+
+
+def summarize(
+    pos: np.ndarray, rot: np.ndarray, times: np.ndarray, registered: np.ndarray | None = None
+) -> dict:
+    """The stable keys of one (method, corruption, level) cell; failures carry infinite errors.
+    ``times``: (n, 2) wall and CPU seconds per query."""
     pos, rot = np.asarray(pos, float), np.asarray(rot, float)
     ok = (pos <= SUCCESS[0]) & (rot <= SUCCESS[1])
     out = {
         "position_median": float(np.median(pos)),
         "rotation_median": float(np.median(rot)),
         "success_rate": float(ok.mean()),
-        "ms_per_query": 1000.0 * float(np.mean(seconds)),
+        "ms_per_query": 1000.0 * float(np.mean(times[:, 0])),
+        "cpu_ms_per_query": 1000.0 * float(np.mean(times[:, 1])),
         "n_queries": len(pos),
     }
     if registered is not None:
@@ -84,12 +94,12 @@ def errors_with_failures(poses: list[Pose | None], truth: list[Pose]) -> tuple[n
 # ----------------------------------------------------------------------------- methods
 def posenet_predictions(predictor: Predictor, images: list[np.ndarray]) -> tuple[list, np.ndarray]:
     """One frame at a time, timed (preprocessing + forward pass)."""
-    preds, seconds = [], []
+    preds, times = [], []
     for image in images:
-        t0 = time.perf_counter()
+        t0 = clock()
         preds.append(predictor.predict_center([image])[0])
-        seconds.append(time.perf_counter() - t0)
-    return preds, np.array(seconds)
+        times.append(clock() - t0)
+    return preds, np.array(times)
 
 
 def scene_filter(ckpt: Checkpoint, fps: float):
@@ -102,25 +112,29 @@ def scene_filter(ckpt: Checkpoint, fps: float):
     return make_filter(ckpt, SimpleNamespace(fps=fps), 1, None)
 
 
-def kalman_poses(ckpt: Checkpoint, raw: list[Pose], names: list[str], fps: float) -> tuple[list[Pose], np.ndarray]:
-    """Filter each sequential stretch from its own start; returns poses and seconds per frame."""
+def kalman_poses(
+    ckpt: Checkpoint, raw: list[Pose], names: list[str], fps: float
+) -> tuple[list[Pose], np.ndarray]:
+    """Filter each sequential stretch from its own start; returns poses and (wall, CPU) seconds per frame."""
     numbers = frame_numbers(names)
     out: list[Pose] = []
-    seconds = []
+    times = []
     for stretch in stretches(names):
         pose_filter = scene_filter(ckpt, fps)
         for pose, n in zip(raw[stretch], numbers[stretch]):
-            t0 = time.perf_counter()
+            t0 = clock()
             out.append(pose_filter.step(pose, float(n) / fps).pose)
-            seconds.append(time.perf_counter() - t0)
-    return out, np.array(seconds)
+            times.append(clock() - t0)
+    return out, np.array(times)
 
 
 def posenet_features(predictor: Predictor, dataset: Dataset, batch: int = 16) -> np.ndarray:
     feats = []
     for i in range(0, len(dataset), batch):
-        feats += [p.feature for p in predictor.predict_center([load_rgb(f.image_path)
-                                                               for f in dataset.frames[i:i + batch]])]
+        feats += [
+            p.feature
+            for p in predictor.predict_center([load_rgb(f.image_path) for f in dataset.frames[i : i + batch]])
+        ]
     return np.stack(feats)
 
 
@@ -130,9 +144,12 @@ def map_matches(map_dir: Path, train: Dataset, retrieval: str, model_path: Path,
         info = json.loads((map_dir / "manifest.json").read_text())
     except (OSError, json.JSONDecodeError):
         return False
-    return (info.get("names") == [f.name for f in train.frames] and info.get("retrieval") == retrieval
-            and {k: info.get("config", {}).get(k) for k in config.map_settings()} == config.map_settings()
-            and (retrieval != "posenet" or info.get("model") == _model_id(model_path)))
+    return (
+        info.get("names") == [f.name for f in train.frames]
+        and info.get("retrieval") == retrieval
+        and {k: info.get("config", {}).get(k) for k in config.map_settings()} == config.map_settings()
+        and (retrieval != "posenet" or info.get("model") == _model_id(model_path))
+    )
 
 
 def _model_id(model_path: Path) -> dict:
@@ -140,8 +157,15 @@ def _model_id(model_path: Path) -> dict:
     return {"path": str(Path(model_path).resolve()), "bytes": st.st_size, "mtime": st.st_mtime}
 
 
-def load_or_build_map(map_dir: Path, train: Dataset, predictor: Predictor, retrieval: str, model_path: Path,
-                      config: PeerConfig, quiet: bool) -> tuple[SiftMap, dict]:
+def load_or_build_map(
+    map_dir: Path,
+    train: Dataset,
+    predictor: Predictor,
+    retrieval: str,
+    model_path: Path,
+    config: PeerConfig,
+    quiet: bool,
+) -> tuple[SiftMap, dict]:
     build = {"reused": True}
     if not map_matches(map_dir, train, retrieval, model_path, config):
         t0 = time.perf_counter()
@@ -159,8 +183,14 @@ def conditions(config: RobustConfig) -> list[tuple[str, int]]:
     return [(CLEAN, 0)] + [(c, s) for c in config.corruptions for s in config.levels]
 
 
-def run_robustness(model_path: str | Path, dataset_path: str | Path, split: str, config: RobustConfig,
-                   map_dir: str | Path | None = None, quiet: bool = False) -> dict:
+def run_robustness(
+    model_path: str | Path,
+    dataset_path: str | Path,
+    split: str,
+    config: RobustConfig,
+    map_dir: str | Path | None = None,
+    quiet: bool = False,
+) -> dict:
     model_path, dataset_path = Path(model_path), Path(dataset_path)
     load_at_start, t_start = os.getloadavg()[0], time.perf_counter()
     ckpt = load_checkpoint(model_path)
@@ -174,13 +204,27 @@ def run_robustness(model_path: str | Path, dataset_path: str | Path, split: str,
     if config.peer == "sift":
         map_dir = Path(map_dir) if map_dir else model_path.parent / "sift_map"
         peer_config = PeerConfig()
-        sift_map, build = load_or_build_map(map_dir, open_dataset(dataset_path, "train"), predictor,
-                                            config.retrieval, model_path, peer_config, quiet)
+        sift_map, build = load_or_build_map(
+            map_dir,
+            open_dataset(dataset_path, "train"),
+            predictor,
+            config.retrieval,
+            model_path,
+            peer_config,
+            quiet,
+        )
         localizer = SiftLocalizer(sift_map, peer_config)
-        peer_info = {"map_dir": str(map_dir), "map_build": build, "retrieval": config.retrieval,
-                     "config": peer_config.to_dict(), "map_file_bytes": (map_dir / MAP_FILE).stat().st_size,
-                     "map_folder_bytes": folder_bytes(map_dir), "map_ram_bytes": sift_map.nbytes,
-                     "map_points3D": len(sift_map.points3D), "map_observations": len(sift_map.point_index)}
+        peer_info = {
+            "map_dir": str(map_dir),
+            "map_build": build,
+            "retrieval": config.retrieval,
+            "config": peer_config.to_dict(),
+            "map_file_bytes": (map_dir / MAP_FILE).stat().st_size,
+            "map_folder_bytes": folder_bytes(map_dir),
+            "map_ram_bytes": sift_map.nbytes,
+            "map_points3D": len(sift_map.points3D),
+            "map_observations": len(sift_map.point_index),
+        }
     peer_idx = np.arange(0, len(test), max(1, config.peer_every))
 
     results: dict = {m: {} for m in METHODS if m != "sift" or localizer is not None}
@@ -189,40 +233,61 @@ def run_robustness(model_path: str | Path, dataset_path: str | Path, split: str,
     per_frame: dict = {m: {} for m in results}
     for corruption, level in tqdm(conditions(config), desc="robustness", disable=quiet):
         images, _ = corrupt_clip(clean_images, corruption, level, config.seed, test.intrinsics)
-        preds, net_seconds = posenet_predictions(predictor, images)
+        preds, net_times = posenet_predictions(predictor, images)
         raw = [p.pose for p in preds]
-        cells = {"posenet": (errors_with_failures(raw, truth), net_seconds, None)}
+        cells = {"posenet": (errors_with_failures(raw, truth), net_times, None)}
         if config.kalman:
-            filtered, filter_seconds = kalman_poses(ckpt, raw, names, config.fps)
-            cells["posenet_kalman"] = (errors_with_failures(filtered, truth), net_seconds + filter_seconds, None)
+            filtered, filter_times = kalman_poses(ckpt, raw, names, config.fps)
+            cells["posenet_kalman"] = (errors_with_failures(filtered, truth), net_times + filter_times, None)
         if localizer is not None:
-            answers = [localizer.localize(images[i], preds[i].feature if config.retrieval == "posenet" else None)
-                       for i in peer_idx]
-            seconds = np.array([a.seconds for a in answers])
+            answers = [
+                localizer.localize(images[i], preds[i].feature if config.retrieval == "posenet" else None)
+                for i in peer_idx
+            ]
+            times = np.array([[a.seconds, a.cpu_seconds] for a in answers])
             if config.retrieval == "posenet":
-                seconds = seconds + net_seconds[peer_idx]  # the retrieval feature is part of the peer's work
-            cells["sift"] = (errors_with_failures([a.pose for a in answers], [truth[i] for i in peer_idx]),
-                             seconds, np.array([a.registered for a in answers]))
-        for method, ((pos, rot), seconds, registered) in cells.items():
-            results[method].setdefault(corruption, {})[str(level)] = summarize(pos, rot, seconds, registered)
+                times = times + net_times[peer_idx]  # the retrieval feature is part of the peer's work
+            cells["sift"] = (
+                errors_with_failures([a.pose for a in answers], [truth[i] for i in peer_idx]),
+                times,
+                np.array([a.registered for a in answers]),
+            )
+        for method, ((pos, rot), times, registered) in cells.items():
+            results[method].setdefault(corruption, {})[str(level)] = summarize(pos, rot, times, registered)
             per_frame[method].setdefault(corruption, {})[str(level)] = {
-                "position_errors": pos.tolist(), "rotation_errors": rot.tolist()}
+                "position_errors": pos.tolist(),
+                "rotation_errors": rot.tolist(),
+            }
 
-    n_params = sum(t.numel() * t.element_size() for t in list(ckpt.model.parameters()) + list(ckpt.model.buffers()))
+    n_params = sum(
+        t.numel() * t.element_size() for t in list(ckpt.model.parameters()) + list(ckpt.model.buffers())
+    )
     return {
-        "model": str(model_path), "dataset": str(dataset_path), "split": split, "units": test.units,
-        "n_frames": len(test), "success_threshold": {"position": SUCCESS[0], "rotation_deg": SUCCESS[1]},
-        "config": asdict(config), "threads": torch.get_num_threads(), "cpu_count": os.cpu_count(),
+        "model": str(model_path),
+        "dataset": str(dataset_path),
+        "split": split,
+        "units": test.units,
+        "n_frames": len(test),
+        "success_threshold": {"position": SUCCESS[0], "rotation_deg": SUCCESS[1]},
+        "config": asdict(config),
+        "threads": torch.get_num_threads(),
+        "cpu_count": os.cpu_count(),
         # Timings are only comparable on a quiet machine: the 1-minute load average says how quiet it was.
         "load_average": {"start": load_at_start, "end": os.getloadavg()[0]},
         "wall_seconds": time.perf_counter() - t_start,
         "stretches": [[s.start, s.stop] for s in stretches(names)],
         "methods": {
-            "posenet": {"model_file_bytes": model_path.stat().st_size, "parameter_bytes": int(n_params),
-                        "n_queries": len(test)},
+            "posenet": {
+                "model_file_bytes": model_path.stat().st_size,
+                "parameter_bytes": int(n_params),
+                "n_queries": len(test),
+            },
             **({"posenet_kalman": {"n_queries": len(test)}} if config.kalman else {}),
-            **({"sift": {**peer_info, "n_queries": len(peer_idx), "query_indices": peer_idx.tolist()}}
-               if localizer is not None else {}),
+            **(
+                {"sift": {**peer_info, "n_queries": len(peer_idx), "query_indices": peer_idx.tolist()}}
+                if localizer is not None
+                else {}
+            ),
         },
         "results": results,
         "per_frame": per_frame,
@@ -231,6 +296,7 @@ def run_robustness(model_path: str | Path, dataset_path: str | Path, split: str,
 
 def to_json(result: dict) -> str:
     """JSON with infinite errors written as null (strict JSON has no Infinity)."""
+
     def clean(x):
         if isinstance(x, float) and not np.isfinite(x):
             return None

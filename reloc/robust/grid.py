@@ -19,8 +19,9 @@ def _label(text: str, width: int, height: int) -> np.ndarray:
     return tile
 
 
-def corruption_grid(image: np.ndarray, names: list[str] | None = None, seed: int = 0,
-                    tile_width: int = 240) -> np.ndarray:
+def corruption_grid(
+    image: np.ndarray, names: list[str] | None = None, seed: int = 0, tile_width: int = 240
+) -> np.ndarray:
     """RGB uint8 grid; every tile is corrupted at full resolution, then shrunk to ``tile_width``."""
     names = names or list(CORRUPTIONS)
     h, w = image.shape[:2]

@@ -34,8 +34,9 @@ def clip_name(corruption: str, level: int) -> str:
     return CLEAN if corruption == CLEAN else f"{corruption}_{level}"
 
 
-def corrupt_clip(images: list[np.ndarray], corruption: str, level: int, seed: int,
-                 intrinsics: Intrinsics | None) -> tuple[list[np.ndarray], Intrinsics | None]:
+def corrupt_clip(
+    images: list[np.ndarray], corruption: str, level: int, seed: int, intrinsics: Intrinsics | None
+) -> tuple[list[np.ndarray], Intrinsics | None]:
     """Corrupt every frame of a clip. The lens change (zoom) draws one lens per clip: a camera does not
     change its focal length between frames, and the clip's intrinsics stay one set."""
     if corruption == CLEAN:
@@ -56,29 +57,41 @@ def image_file_names(names: list[str]) -> list[str]:
     return [str(Path(n).with_suffix(".png")) for n in flat]
 
 
-def transforms_json(dataset: Dataset, file_paths: list[str], intrinsics: Intrinsics | None,
-                    extra: dict) -> dict:
+def transforms_json(
+    dataset: Dataset, file_paths: list[str], intrinsics: Intrinsics | None, extra: dict
+) -> dict:
     meta: dict = {}
     if intrinsics is not None:
         distortion = dataset_distortion(dataset)
-        meta = {"camera_model": "OPENCV" if any(distortion) else "PINHOLE", "fl_x": intrinsics.fx,
-                "fl_y": intrinsics.fy, "cx": intrinsics.cx, "cy": intrinsics.cy,
-                "w": intrinsics.width, "h": intrinsics.height}
+        meta = {
+            "camera_model": "OPENCV" if any(distortion) else "PINHOLE",
+            "fl_x": intrinsics.fx,
+            "fl_y": intrinsics.fy,
+            "cx": intrinsics.cx,
+            "cy": intrinsics.cy,
+            "w": intrinsics.width,
+            "h": intrinsics.height,
+        }
         if any(distortion):
             meta.update(dict(zip(("k1", "k2", "p1", "p2"), distortion)))
-    frames = [{"file_path": path, "transform_matrix": pose_to_nerfstudio(f.pose).tolist(), "original_name": f.name}
-              for path, f in zip(file_paths, dataset.frames)]
+    frames = [
+        {"file_path": path, "transform_matrix": pose_to_nerfstudio(f.pose).tolist(), "original_name": f.name}
+        for path, f in zip(file_paths, dataset.frames)
+    ]
     return {**meta, **extra, "frames": frames, "train_filenames": [], "test_filenames": file_paths}
 
 
-def write_image_folder(folder: Path, dataset: Dataset, images: list[np.ndarray], intrinsics: Intrinsics | None,
-                       extra: dict) -> None:
+def write_image_folder(
+    folder: Path, dataset: Dataset, images: list[np.ndarray], intrinsics: Intrinsics | None, extra: dict
+) -> None:
     (folder / "images").mkdir(parents=True)
     paths = [f"images/{n}" for n in image_file_names([f.name for f in dataset.frames])]
     for path, image in zip(paths, images):
         if not cv2.imwrite(str(folder / path), cv2.cvtColor(image, cv2.COLOR_RGB2BGR)):
             raise OSError(f"cannot write {folder / path}")
-    (folder / "transforms.json").write_text(json.dumps(transforms_json(dataset, paths, intrinsics, extra), indent=1))
+    (folder / "transforms.json").write_text(
+        json.dumps(transforms_json(dataset, paths, intrinsics, extra), indent=1)
+    )
 
 
 def write_video(path: Path, images: list[np.ndarray], numbers: np.ndarray, fps: float) -> None:
@@ -101,22 +114,38 @@ def write_video(path: Path, images: list[np.ndarray], numbers: np.ndarray, fps: 
         container.mux(stream.encode(None))
 
 
-def make_clips(dataset: Dataset, out: str | Path, corruptions: list[str], levels: list[int], seed: int = 0,
-               fps: float = 10.0, video: bool = True, images: bool = True, clean: bool = False,
-               quiet: bool = False) -> list[dict]:
+def make_clips(
+    dataset: Dataset,
+    out: str | Path,
+    corruptions: list[str],
+    levels: list[int],
+    seed: int = 0,
+    fps: float = 10.0,
+    video: bool = True,
+    images: bool = True,
+    clean: bool = False,
+    quiet: bool = False,
+) -> list[dict]:
     """Write the clips; each appears whole (written to a temporary name, then renamed)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     source = [load_rgb(f.image_path) for f in dataset.frames]
     numbers = frame_numbers([f.name for f in dataset.frames])
-    save_grid(source[len(source) // 2], out / "grid.png", corruptions, seed)
+    if corruptions:
+        save_grid(source[len(source) // 2], out / "grid.png", corruptions, seed)
     jobs = ([(CLEAN, 0)] if clean else []) + [(c, s) for c in corruptions for s in levels]
     written = []
     for corruption, level in tqdm(jobs, desc="clips", disable=quiet):
         frames, intr = corrupt_clip(source, corruption, level, seed, dataset.intrinsics)
         name = clip_name(corruption, level)
-        extra = {"corruption": corruption, "severity": level, "seed": seed, "source": str(dataset.root),
-                 "source_split": dataset.split, "fps": fps}
+        extra = {
+            "corruption": corruption,
+            "severity": level,
+            "seed": seed,
+            "source": str(dataset.root),
+            "source_split": dataset.split,
+            "fps": fps,
+        }
         entry = {"name": name, **extra, "frames": len(frames)}
         tmp = Path(tempfile.mkdtemp(prefix=f".{name}.", dir=out))
         try:

@@ -67,7 +67,9 @@ class CameraModel:
     params: tuple[float, ...]
 
     def pycolmap(self):
-        return pycolmap.Camera(model=self.model, width=self.width, height=self.height, params=list(self.params))
+        return pycolmap.Camera(
+            model=self.model, width=self.width, height=self.height, params=list(self.params)
+        )
 
     def scaled_to(self, width: int, height: int) -> CameraModel:
         """Same lens at another image size (distortion is in normalised coordinates: unchanged)."""
@@ -170,13 +172,27 @@ class SiftMap:
     @property
     def nbytes(self) -> int:
         """Memory of the arrays a localizer holds (RAM footprint of the map)."""
-        return sum(a.nbytes for a in (self.global_descriptors, self.offsets, self.point_index,
-                                      self.descriptors, self.points3D))
+        return sum(
+            a.nbytes
+            for a in (
+                self.global_descriptors,
+                self.offsets,
+                self.point_index,
+                self.descriptors,
+                self.points3D,
+            )
+        )
 
     def save(self, folder: Path) -> None:
         folder.mkdir(parents=True, exist_ok=True)
-        np.savez_compressed(folder / MAP_FILE, global_descriptors=self.global_descriptors, offsets=self.offsets,
-                            point_index=self.point_index, descriptors=self.descriptors, points3D=self.points3D)
+        np.savez_compressed(
+            folder / MAP_FILE,
+            global_descriptors=self.global_descriptors,
+            offsets=self.offsets,
+            point_index=self.point_index,
+            descriptors=self.descriptors,
+            points3D=self.points3D,
+        )
         manifest = {"names": self.names, "camera": asdict(self.camera), **self.info}
         (folder / MANIFEST).write_text(json.dumps(manifest, indent=1))
 
@@ -189,8 +205,16 @@ class SiftMap:
         arrays = np.load(folder / MAP_FILE)
         cam = manifest.pop("camera")
         camera = CameraModel(cam["model"], int(cam["width"]), int(cam["height"]), tuple(cam["params"]))
-        return cls(manifest.pop("names"), camera, arrays["global_descriptors"], arrays["offsets"],
-                   arrays["point_index"], arrays["descriptors"], arrays["points3D"], manifest)
+        return cls(
+            manifest.pop("names"),
+            camera,
+            arrays["global_descriptors"],
+            arrays["offsets"],
+            arrays["point_index"],
+            arrays["descriptors"],
+            arrays["points3D"],
+            manifest,
+        )
 
 
 def folder_bytes(folder: Path) -> int:
@@ -209,13 +233,21 @@ def _reconstruction_with_known_poses(db, frames_by_name: dict):
     for image in db.read_all_images():
         q_wxyz, t = pose_to_colmap(frames_by_name[image.name].pose)
         cam_from_world = pycolmap.Rigid3d(pycolmap.Rotation3d(np.r_[q_wxyz[1:], q_wxyz[:1]]), t)
-        rec.add_image_with_trivial_frame(pycolmap.Image(name=image.name, camera_id=image.camera_id,
-                                                        image_id=image.image_id), cam_from_world)
+        rec.add_image_with_trivial_frame(
+            pycolmap.Image(name=image.name, camera_id=image.camera_id, image_id=image.image_id),
+            cam_from_world,
+        )
     return rec
 
 
-def build_map(train: Dataset, out_dir: str | Path, global_descriptors: np.ndarray | None = None,
-              config: PeerConfig = PeerConfig(), retrieval: str = "thumbnail", quiet: bool = False) -> SiftMap:
+def build_map(
+    train: Dataset,
+    out_dir: str | Path,
+    global_descriptors: np.ndarray | None = None,
+    config: PeerConfig = PeerConfig(),
+    retrieval: str = "thumbnail",
+    quiet: bool = False,
+) -> SiftMap:
     """Triangulate a SIFT map of ``train`` at its known poses and save it to ``out_dir``.
 
     ``global_descriptors`` (one row per training frame, e.g. PoseNet's 2048-d features) choose the map's
@@ -234,8 +266,9 @@ def build_map(train: Dataset, out_dir: str | Path, global_descriptors: np.ndarra
     work = Path(tempfile.mkdtemp(prefix="sift_map_"))
     try:
         db_path = work / "database.db"
-        reader = pycolmap.ImageReaderOptions(camera_model=camera.model,
-                                             camera_params=",".join(f"{p!r}" for p in camera.params))
+        reader = pycolmap.ImageReaderOptions(
+            camera_model=camera.model, camera_params=",".join(f"{p!r}" for p in camera.params)
+        )
         pycolmap.Database.open(db_path).close()  # import_images wants an existing database
         pycolmap.import_images(db_path, train.root, pycolmap.CameraMode.SINGLE, names, reader)
         extractor = sift_extractor(config)
@@ -255,8 +288,12 @@ def build_map(train: Dataset, out_dir: str | Path, global_descriptors: np.ndarra
         matching.num_threads = config.num_threads
         if not quiet:
             print(f"map: matching {len(pairs)} image pairs", flush=True)
-        pycolmap.match_image_pairs(db_path, matching, pycolmap.ImportedPairingOptions(match_list_path=work / "pairs.txt"),
-                                   device=pycolmap.Device.cpu)
+        pycolmap.match_image_pairs(
+            db_path,
+            matching,
+            pycolmap.ImportedPairingOptions(match_list_path=work / "pairs.txt"),
+            device=pycolmap.Device.cpu,
+        )
         t_matching = time.perf_counter() - t0 - t_features
 
         with pycolmap.Database.open(db_path) as db:
@@ -269,13 +306,19 @@ def build_map(train: Dataset, out_dir: str | Path, global_descriptors: np.ndarra
 
         sift_map = _compact_map(rec, names, descriptors, camera, global_descriptors)
         sift_map.info = {
-            "dataset": str(train.root), "split": train.split, "retrieval": retrieval, "config": config.to_dict(),
-            "n_pairs": len(pairs), "n_points3D": len(sift_map.points3D),
+            "dataset": str(train.root),
+            "split": train.split,
+            "retrieval": retrieval,
+            "config": config.to_dict(),
+            "n_pairs": len(pairs),
+            "n_points3D": len(sift_map.points3D),
             "n_observations": len(sift_map.point_index),
             "mean_reprojection_error_px": float(rec.compute_mean_reprojection_error()),
             "seconds": {"features": t_features, "matching": t_matching, "triangulation": t_triangulation},
         }
-        staging = Path(tempfile.mkdtemp(prefix=".sift_map_", dir=out_dir.parent if out_dir.parent.exists() else None))
+        staging = Path(
+            tempfile.mkdtemp(prefix=".sift_map_", dir=out_dir.parent if out_dir.parent.exists() else None)
+        )
         sift_map.save(staging)
         rec.write_binary(str(_mkdir(staging / "sparse")))
         if out_dir.exists():
@@ -292,8 +335,13 @@ def _mkdir(path: Path) -> Path:
     return path
 
 
-def _compact_map(rec, names: list[str], descriptors: dict[str, np.ndarray], camera: CameraModel,
-                 global_descriptors: np.ndarray) -> SiftMap:
+def _compact_map(
+    rec,
+    names: list[str],
+    descriptors: dict[str, np.ndarray],
+    camera: CameraModel,
+    global_descriptors: np.ndarray,
+) -> SiftMap:
     point_ids = sorted(rec.points3D.keys())
     row_of_point = {pid: r for r, pid in enumerate(point_ids)}
     points = np.array([rec.points3D[pid].xyz for pid in point_ids], dtype=np.float64).reshape(-1, 3)
@@ -301,16 +349,25 @@ def _compact_map(rec, names: list[str], descriptors: dict[str, np.ndarray], came
     offsets, rows, descs = [0], [], []
     for name in names:
         image = by_name.get(name)
-        idx = [] if image is None else [(k, row_of_point[p.point3D_id]) for k, p in enumerate(image.points2D)
-                                         if p.has_point3D()]
+        idx = (
+            []
+            if image is None
+            else [(k, row_of_point[p.point3D_id]) for k, p in enumerate(image.points2D) if p.has_point3D()]
+        )
         if idx:
             kp_idx, prow = np.array(idx).T
             rows.append(prow.astype(np.int32))
             descs.append(descriptors[name][kp_idx])
         offsets.append(offsets[-1] + len(idx))
-    return SiftMap(names, camera, global_descriptors, np.array(offsets, dtype=np.int64),
-                   np.concatenate(rows) if rows else np.zeros(0, np.int32),
-                   np.concatenate(descs) if descs else np.zeros((0, 128), np.uint8), points)
+    return SiftMap(
+        names,
+        camera,
+        global_descriptors,
+        np.array(offsets, dtype=np.int64),
+        np.concatenate(rows) if rows else np.zeros(0, np.int32),
+        np.concatenate(descs) if descs else np.zeros((0, 128), np.uint8),
+        points,
+    )
 
 
 # ----------------------------------------------------------------------------- localization
@@ -319,7 +376,8 @@ class PeerResult:
     pose: Pose | None  # None: not registered
     num_matches: int
     num_inliers: int
-    seconds: float
+    seconds: float  # wall time
+    cpu_seconds: float  # CPU time of the process (all threads): not inflated by other work on the machine
 
     @property
     def registered(self) -> bool:
@@ -333,9 +391,13 @@ class SiftLocalizer:
         self.extractor = sift_extractor(config)
         self.matcher = sift_matcher(config)
         # Per-image descriptor blocks wrapped once, so a query only pays for matching.
-        self._blocks = [pycolmap.FeatureDescriptors(pycolmap.FeatureExtractorType.SIFT,
-                                                    np.ascontiguousarray(sift_map.descriptors[sift_map.image_rows(i)]))
-                        for i in range(len(sift_map.names))]
+        self._blocks = [
+            pycolmap.FeatureDescriptors(
+                pycolmap.FeatureExtractorType.SIFT,
+                np.ascontiguousarray(sift_map.descriptors[sift_map.image_rows(i)]),
+            )
+            for i in range(len(sift_map.names))
+        ]
         self._empty_keypoints = pycolmap.FeatureKeypoints()
 
     def correspondences(self, rgb: np.ndarray, neighbours: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -346,7 +408,9 @@ class SiftLocalizer:
         for i in neighbours:
             if len(self.map.descriptors[self.map.image_rows(int(i))]) == 0 or len(xy) == 0:
                 continue
-            m = self.matcher.match(self._empty_keypoints, descriptors, self._empty_keypoints, self._blocks[int(i)])
+            m = self.matcher.match(
+                self._empty_keypoints, descriptors, self._empty_keypoints, self._blocks[int(i)]
+            )
             if len(m) == 0:
                 continue
             rows = self.map.point_index[self.map.image_rows(int(i))][m[:, 1]]
@@ -356,15 +420,17 @@ class SiftLocalizer:
             return np.zeros((0, 2)), np.zeros((0, 3))
         return np.concatenate(p2d).astype(np.float64), np.concatenate(p3d)
 
-    def localize(self, rgb: np.ndarray, global_descriptor: np.ndarray | None = None,
-                 camera: CameraModel | None = None) -> PeerResult:
+    def localize(
+        self, rgb: np.ndarray, global_descriptor: np.ndarray | None = None, camera: CameraModel | None = None
+    ) -> PeerResult:
         """Pose of one RGB query. ``camera``: the query's camera (default: the map's, at the query's size)."""
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         h, w = rgb.shape[:2]
         camera = camera or self.map.camera.scaled_to(w, h)
         g = thumbnail_descriptor(rgb) if global_descriptor is None else global_descriptor
-        neighbours = nearest_by_descriptor(np.asarray(g, np.float32), self.map.global_descriptors,
-                                           self.config.query_neighbours)
+        neighbours = nearest_by_descriptor(
+            np.asarray(g, np.float32), self.map.global_descriptors, self.config.query_neighbours
+        )
         p2d, p3d = self.correspondences(rgb, neighbours)
         pose, inliers = None, 0
         if len(p2d) >= max(4, self.config.min_inliers):
@@ -377,7 +443,7 @@ class SiftLocalizer:
                 if inliers >= self.config.min_inliers:
                     m = answer["cam_from_world"].matrix()
                     pose = pose_from_world_to_camera(m[:, :3], m[:, 3])
-        return PeerResult(pose, len(p2d), inliers, time.perf_counter() - t0)
+        return PeerResult(pose, len(p2d), inliers, time.perf_counter() - t0, time.process_time() - c0)
 
 
 def pycolmap_keypoint_xy(keypoints) -> np.ndarray:

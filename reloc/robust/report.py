@@ -23,39 +23,58 @@ def _load(result: dict) -> str:
     if not load:
         return ""
     busy = max(load["start"], load["end"]) > 0.75 * result["cpu_count"]  # more than this run on the CPUs
-    return (f" (load average {load['start']:.1f} at the start, {load['end']:.1f} at the end"
-            + ("; other work shared the CPUs, so the times per query are inflated" if busy else "")
-            + f"; {result['wall_seconds'] / 60:.1f} min in all)")
+    return (
+        f" (load average {load['start']:.1f} at the start, {load['end']:.1f} at the end"
+        + ("; other work shared the CPUs, so the times per query are inflated" if busy else "")
+        + f"; {result['wall_seconds'] / 60:.1f} min in all)"
+    )
 
 
 def _cell(r: dict) -> str:
-    return f"{_num(r['position_median'], 2)} / {_num(r['rotation_median'], 1)}° / {100 * r['success_rate']:.0f}%"
+    return (
+        f"{_num(r['position_median'], 2)} / {_num(r['rotation_median'], 1)}° / {100 * r['success_rate']:.0f}%"
+    )
 
 
 def clean_table(result: dict) -> list[str]:
     u = result["units"]
     methods = result["methods"]
-    lines = [(f"| method | position median ({u}) | rotation median (°) | success | registered | "
-             "median over registered | ms / query | memory |"), "|---|---|---|---|---|---|---|---|"]
+    lines = [
+        (
+            f"| method | position median ({u}) | rotation median (°) | success | registered | "
+            "median over registered | ms / query (wall; CPU) | memory |"
+        ),
+        "|---|---|---|---|---|---|---|---|",
+    ]
     for m, cells in result["results"].items():
         r = cells["clean"]["0"]
         reg = f"{100 * r['registration_rate']:.0f}%" if "registration_rate" in r else "100%"
-        reg_med = (f"{_num(r['position_median_registered'], 3)} {u} / {_num(r['rotation_median_registered'], 2)}°"
-                   if "registration_rate" in r else "-")
+        reg_med = (
+            f"{_num(r['position_median_registered'], 3)} {u} / {_num(r['rotation_median_registered'], 2)}°"
+            if "registration_rate" in r
+            else "-"
+        )
         if m == "sift":
             s = methods["sift"]
             mem = f"map {_mib(s['map_file_bytes'])} on disk ({_mib(s['map_folder_bytes'])} with the COLMAP model)"
         else:
             p = methods["posenet"]
             mem = f"model {_mib(p['model_file_bytes'])} on disk ({_mib(p['parameter_bytes'])} of weights)"
-        lines.append(f"| {LABELS[m]} | {_num(r['position_median'], 3)} | {_num(r['rotation_median'], 2)} | "
-                     f"{100 * r['success_rate']:.0f}% | {reg} | {reg_med} | {r['ms_per_query']:.1f} | {mem} |")
+        lines.append(
+            f"| {LABELS[m]} | {_num(r['position_median'], 3)} | {_num(r['rotation_median'], 2)} | "
+            f"{100 * r['success_rate']:.0f}% | {reg} | {reg_med} | {r['ms_per_query']:.1f}; "
+            f"{r['cpu_ms_per_query']:.1f} | {mem} |"
+        )
     return lines
 
 
 def corruption_table(result: dict, corruption: str) -> list[str]:
     methods = list(result["results"])
-    head = "| level | " + " | ".join(LABELS[m] for m in methods) + (" | SIFT registered |" if "sift" in methods else " |")
+    head = (
+        "| level | "
+        + " | ".join(LABELS[m] for m in methods)
+        + (" | SIFT registered |" if "sift" in methods else " |")
+    )
     lines = [head, "|---|" + "---|" * (len(methods) + ("sift" in methods))]
     levels = ["0"] + sorted(next(iter(result["results"].values()))[corruption], key=int)
     for level in levels:
@@ -73,22 +92,38 @@ def markdown(result: dict) -> str:
     cfg = result["config"]
     methods = result["methods"]
     corruptions = [c for c in next(iter(result["results"].values())) if c != "clean"]
-    lines = [f"# Robustness: {result['dataset']} [{result['split']}], {result['n_frames']} frames", "",
-             (f"Model `{result['model']}`; seed {cfg['seed']}; {result['threads']} torch threads on "
-             f"{result['cpu_count']} CPUs{_load(result)}. Errors in {u} and degrees; success = within {t['position']:g} {u} "
-             f"and {t['rotation_deg']:g}°. A query the SIFT peer cannot register counts as a failure with infinite "
-             "error (∞ median: more than half failed).")]
+    lines = [
+        f"# Robustness: {result['dataset']} [{result['split']}], {result['n_frames']} frames",
+        "",
+        (
+            f"Model `{result['model']}`; seed {cfg['seed']}; {result['threads']} torch threads on "
+            f"{result['cpu_count']} CPUs{_load(result)}. Errors in {u} and degrees; success = within {t['position']:g} {u} "
+            f"and {t['rotation_deg']:g}°. A query the SIFT peer cannot register counts as a failure with infinite "
+            "error (∞ median: more than half failed)."
+        ),
+    ]
     if "sift" in methods:
         s = methods["sift"]
-        lines.append(f"SIFT peer: retrieval by {s['retrieval']} descriptor, {s['config']['query_neighbours']} "
-                     f"neighbours per query, map of {s['map_points3D']} points; run on {s['n_queries']} of "
-                     f"{result['n_frames']} frames (`--peer-every {cfg['peer_every']}`). Under `zoom` it assumes the "
-                     "map's camera (the new intrinsics are unknown to it, as to PoseNet).")
+        lines.append(
+            f"SIFT peer: retrieval by {s['retrieval']} descriptor, {s['config']['query_neighbours']} "
+            f"neighbours per query, map of {s['map_points3D']} points; run on {s['n_queries']} of "
+            f"{result['n_frames']} frames (`--peer-every {cfg['peer_every']}`). Under `zoom` it assumes the "
+            "map's camera (the new intrinsics are unknown to it, as to PoseNet)."
+        )
     if "posenet_kalman" in result["results"]:
-        lines.append(f"PoseNet + Kalman: reloc.filter along the {len(result['stretches'])} sequential "
-                     "stretches of the split, restarted at each.")
-    lines += ["", "## Clean images", "", *clean_table(result), "",
-              "## Per corruption (position median / rotation median / success)", ""]
+        lines.append(
+            f"PoseNet + Kalman: reloc.filter along the {len(result['stretches'])} sequential "
+            "stretches of the split, restarted at each."
+        )
+    lines += [
+        "",
+        "## Clean images",
+        "",
+        *clean_table(result),
+        "",
+        "## Per corruption (position median / rotation median / success)",
+        "",
+    ]
     for c in corruptions:
         lines += [f"### {c}", "", *corruption_table(result, c), ""]
     return "\n".join(lines)
@@ -104,19 +139,34 @@ def plot_severity(result: dict, path: str | Path) -> Path:
 
     res = result["results"]
     corruptions = [c for c in next(iter(res.values())) if c != "clean"]
-    fig, axes = plt.subplots(2, len(corruptions), figsize=(2.6 * len(corruptions), 5.2), squeeze=False, sharey="row")
+    fig, axes = plt.subplots(
+        2, len(corruptions), figsize=(2.6 * len(corruptions), 5.2), squeeze=False, sharey="row"
+    )
     for col, c in enumerate(corruptions):
-        for row, (key, label) in enumerate((("position_median", f"median position error ({result['units']})"),
-                                            ("rotation_median", "median rotation error (°)"))):
+        for row, (key, label) in enumerate(
+            (
+                ("position_median", f"median position error ({result['units']})"),
+                ("rotation_median", "median rotation error (°)"),
+            )
+        ):
             ax = axes[row, col]
             for m, cells in res.items():
                 levels = [0] + sorted(int(k) for k in cells[c])
-                vals = np.array([cells["clean"]["0"][key]] + [cells[c][str(k)][key] for k in levels[1:]], float)
+                vals = np.array(
+                    [cells["clean"]["0"][key]] + [cells[c][str(k)][key] for k in levels[1:]], float
+                )
                 finite = np.isfinite(vals)
                 ax.plot(np.array(levels)[finite], vals[finite], "o-", color=COLOURS[m], label=LABELS[m], ms=3)
                 if (~finite).any():
-                    ax.plot(np.array(levels)[~finite], np.ones((~finite).sum()), "x", color=COLOURS[m], ms=8,
-                            transform=ax.get_xaxis_transform(), clip_on=False)
+                    ax.plot(
+                        np.array(levels)[~finite],
+                        np.ones((~finite).sum()),
+                        "x",
+                        color=COLOURS[m],
+                        ms=8,
+                        transform=ax.get_xaxis_transform(),
+                        clip_on=False,
+                    )
             ax.set_yscale("log")
             ax.grid(alpha=0.3, which="both")
             ax.set_xticks(range(6))
@@ -127,8 +177,10 @@ def plot_severity(result: dict, path: str | Path) -> Path:
             if col == 0:
                 ax.set_ylabel(label)
     axes[0, 0].legend(fontsize=7, loc="upper left")
-    fig.suptitle("median error vs severity (x on the top edge: infinite, more than half the queries failed)",
-                 fontsize=9)
+    fig.suptitle(
+        "median error vs severity (x on the top edge: infinite, more than half the queries failed)",
+        fontsize=9,
+    )
     fig.tight_layout()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
