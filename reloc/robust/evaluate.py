@@ -28,7 +28,7 @@ from tqdm import tqdm
 from reloc.checkpoint import Checkpoint, load_checkpoint
 from reloc.datasets import Dataset, open_dataset
 from reloc.geometry import Pose, pose_errors
-from reloc.predict import Predictor
+from reloc.predict import Prediction, Predictor
 from reloc.preprocess import load_rgb
 from reloc.robust.corruptions import SEVERITIES
 from reloc.robust.make import CLEAN, corrupt_clip
@@ -102,28 +102,31 @@ def posenet_predictions(predictor: Predictor, images: list[np.ndarray]) -> tuple
     return preds, np.array(times)
 
 
-def scene_filter(ckpt: Checkpoint, fps: float):
-    """The Kalman filter exactly as ``reloc.run`` tunes it for a source of ``fps`` frames per second
-    (noise levels from the scene extent and the training walk's motion)."""
+def stream_filter(ckpt: Checkpoint, fps: float):
+    """The Kalman filter and its per-frame confidence exactly as ``reloc.run`` sets them up for a source of
+    ``fps`` frames per second (noise from the scene extent, the training walk's motion and each frame's
+    feature distance to the training images)."""
     from types import SimpleNamespace
 
-    from reloc.run import make_filter
+    from reloc.run import make_confidence, make_filter
 
-    return make_filter(ckpt, SimpleNamespace(fps=fps), 1, None)
+    return make_filter(ckpt, SimpleNamespace(fps=fps), 1, None), make_confidence(ckpt)
 
 
 def kalman_poses(
-    ckpt: Checkpoint, raw: list[Pose], names: list[str], fps: float
+    ckpt: Checkpoint, preds: list[Prediction], names: list[str], fps: float
 ) -> tuple[list[Pose], np.ndarray]:
-    """Filter each sequential stretch from its own start; returns poses and (wall, CPU) seconds per frame."""
+    """Filter each sequential stretch from its own start, as ``reloc.run`` streams it; returns poses and
+    (wall, CPU) seconds per frame."""
     numbers = frame_numbers(names)
     out: list[Pose] = []
     times = []
     for stretch in stretches(names):
-        pose_filter = scene_filter(ckpt, fps)
-        for pose, n in zip(raw[stretch], numbers[stretch]):
+        pose_filter, confidence = stream_filter(ckpt, fps)
+        for pred, n in zip(preds[stretch], numbers[stretch]):
             t0 = clock()
-            out.append(pose_filter.step(pose, float(n) / fps).pose)
+            scale = 1.0 if confidence is None else confidence.noise_scale(pred.feature)
+            out.append(pose_filter.step(pred.pose, float(n) / fps, scale).pose)
             times.append(clock() - t0)
     return out, np.array(times)
 
@@ -237,7 +240,7 @@ def run_robustness(
         raw = [p.pose for p in preds]
         cells = {"posenet": (errors_with_failures(raw, truth), net_times, None)}
         if config.kalman:
-            filtered, filter_times = kalman_poses(ckpt, raw, names, config.fps)
+            filtered, filter_times = kalman_poses(ckpt, preds, names, config.fps)
             cells["posenet_kalman"] = (errors_with_failures(filtered, truth), net_times + filter_times, None)
         if localizer is not None:
             answers = [

@@ -1,0 +1,152 @@
+"""Acceptance of automatic labelling on the rooftop walk: does ``reloc.label`` recover the reference poses?
+
+    python pipelines/rooftop_label.py folder [--out datasets/rooftop_label]
+    python pipelines/rooftop_label.py video  [--out DIR]      # encodes the frames to a video first
+    python pipelines/rooftop_label.py check DATASET            # only compare an existing output
+
+``folder`` labels ../shared/data/rooftop/images (302 frames, 480x270) as an image folder; ``video`` encodes
+those frames into an H.264 video at 10 fps in a temporary folder and labels it with ``--fps 10`` (the
+sharpest frame of each 0.1 s window = every frame; video frame k is frame_{k+1:05d}.png). Both then align
+our camera centres to the reference ``transforms.json`` centres with a similarity (Umeyama) and report:
+frames registered, camera-centre RMSE (absolute and as % of the scene extent = the largest side of the
+reference centres' bounding box), median / max rotation difference, reprojection error, points, timings,
+and the machine load (`uptime`) next to the wall time, since the CPU is shared.
+Pass: >= 95 % registered, RMSE <= 1 % of extent, median rotation difference <= 1 degree.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from reloc.datasets import open_dataset
+from reloc.geometry import rotation_error_deg, umeyama_sim3
+from reloc.label import LabelConfig, label
+from reloc.sfm import SfmOptions
+
+REFERENCE = ROOT.parent / "shared" / "data" / "rooftop"
+VIDEO_FPS = 10
+
+
+def load_average() -> str:
+    return " ".join(f"{v:.2f}" for v in os.getloadavg())
+
+
+def encode_video(images: list[Path], path: Path, fps: int = VIDEO_FPS) -> Path:
+    """H.264 (yuv420p, crf 18): what a phone would give, not a lossless copy."""
+    import av
+
+    with av.open(str(path), "w") as container:
+        stream = container.add_stream("libx264", rate=fps, options={"crf": "18"})
+        first = cv2.imread(str(images[0]))
+        stream.height, stream.width = first.shape[:2]
+        stream.pix_fmt = "yuv420p"
+        for image in images:
+            rgb = cv2.cvtColor(cv2.imread(str(image)), cv2.COLOR_BGR2RGB)
+            for packet in stream.encode(av.VideoFrame.from_ndarray(rgb, format="rgb24")):
+                container.mux(packet)
+        for packet in stream.encode():
+            container.mux(packet)
+    return path
+
+
+def reference_name(name: str, from_video: bool) -> str:
+    """Our image name -> the reference file name."""
+    if not from_video:
+        return Path(name).name
+    index = int(re.search(r"frame_(\d+)", name).group(1))
+    return f"frame_{index + 1:05d}.png"
+
+
+def compare(dataset: Path, from_video: bool, total: int) -> dict:
+    ref = {Path(f.name).name: f.pose for f in open_dataset(REFERENCE, "all").frames}
+    ours = {reference_name(f.name, from_video): f.pose for f in open_dataset(dataset, "all").frames}
+    names = sorted(ours)
+    A, B = np.array([ours[n].position for n in names]), np.array([ref[n].position for n in names])
+    sim = umeyama_sim3(A, B)
+    err = np.linalg.norm(sim.apply_points(A) - B, axis=1)
+    rot = np.array([rotation_error_deg(sim.apply_pose(ours[n]), ref[n]) for n in names])
+    extent = float(np.ptp(np.array([p.position for p in ref.values()]), axis=0).max())
+    rmse = float(np.sqrt((err**2).mean()))
+    out = {
+        "registered": len(names), "frames": total, "registered_pct": 100 * len(names) / total,
+        "rmse": rmse, "extent": extent, "rmse_pct_extent": 100 * rmse / extent,
+        "position_error_median": float(np.median(err)), "position_error_max": float(err.max()),
+        "rotation_diff_median_deg": float(np.median(rot)), "rotation_diff_max_deg": float(rot.max()),
+    }
+    out["pass"] = bool(out["registered_pct"] >= 95 and out["rmse_pct_extent"] <= 1
+                       and out["rotation_diff_median_deg"] <= 1)
+    return out
+
+
+def print_result(mode: str, result: dict, report: dict | None) -> None:
+    print(f"\n== rooftop labelling, {mode} ==")
+    print(f"registered            {result['registered']} / {result['frames']} ({result['registered_pct']:.1f} %)")
+    print(f"centre RMSE (Sim3)    {result['rmse']:.4f} units = {result['rmse_pct_extent']:.3f} % of extent "
+          f"{result['extent']:.2f} (median {result['position_error_median']:.4f}, max "
+          f"{result['position_error_max']:.4f})")
+    print(f"rotation difference   median {result['rotation_diff_median_deg']:.3f} deg, max "
+          f"{result['rotation_diff_max_deg']:.3f} deg")
+    if report:
+        print(f"reprojection error    {report['mean_reprojection_error_px']:.3f} px, {report['points3D']} points, "
+              f"models {report['models_found']}")
+        print("wall time             " + ", ".join(f"{k} {v:.0f}s" for k, v in report["seconds"].items()))
+        print(f"load average          {result['load_before']} (before), {result['load_after']} (after); "
+              f"{os.cpu_count()} cores")
+    print("PASS" if result["pass"] else "FAIL")
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("mode", choices=("folder", "video", "check"))
+    p.add_argument("dataset", nargs="?", help="with 'check': the dataset folder to compare")
+    p.add_argument("--out", type=Path, help="output dataset (default: datasets/rooftop_label for folder, a "
+                   "temporary folder for video)")
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--json", type=Path, help="write the numbers here")
+    args = p.parse_args()
+    images = sorted((REFERENCE / "images").glob("frame_*.png"))
+    report, result = None, None
+    load_before = load_average()
+    if args.mode == "check":
+        dataset = Path(args.dataset)
+        meta = json.loads((dataset / "label.json").read_text()) if (dataset / "label.json").is_file() else {}
+        from_video = Path(meta.get("source", "")).is_file() or bool(re.search(r"frame_\d{6}", str(
+            next((dataset / "images").iterdir()))))
+        result = compare(dataset, from_video, meta.get("frames", len(images)))
+        report = meta or None
+    else:
+        cfg = LabelConfig(fps=VIDEO_FPS if args.mode == "video" else 2.0, overwrite=True,
+                          sfm=SfmOptions(threads=args.threads))
+        with tempfile.TemporaryDirectory(prefix="rooftop_label_") as tmp:
+            if args.mode == "folder":
+                source, out = REFERENCE / "images", args.out or ROOT / "datasets" / "rooftop_label"
+            else:
+                t0 = time.perf_counter()
+                source = encode_video(images, Path(tmp) / "rooftop.mp4")
+                print(f"encoded {len(images)} frames into {source} in {time.perf_counter() - t0:.1f}s")
+                out = args.out or Path(tmp) / "rooftop_label_video"
+            report = label(source, out, cfg, quiet=False)
+            result = compare(out, args.mode == "video", report["frames"])
+    result.update(mode=args.mode, load_before=load_before, load_after=load_average(),
+                  seconds=report.get("seconds") if report else None)
+    print_result(args.mode, result, report)
+    if args.json:
+        args.json.write_text(json.dumps(result, indent=1) + "\n")
+    return 0 if result["pass"] else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

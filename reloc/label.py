@@ -1,0 +1,463 @@
+"""Label a place automatically: ``python -m reloc.label VIDEO --out datasets/NAME``.
+
+Structure from motion (pycolmap) on a video of the place gives every frame a camera pose; the frames and
+poses become a dataset folder that ``reloc.train`` and ``reloc.evaluate`` open directly:
+
+    VIDEO or image folder ─► sharpest frame per 1/fps window ─► SIFT ─► pairs (video neighbours +
+    loop closures by retrieval) ─► matching ─► incremental mapping (largest model kept)
+    [--test-video ─► its frames registered into the same model, train poses fixed]
+    ─► world frame (up = +z, optional metric scale) ─► OUT/ (COLMAP model, images, poses, split)
+
+Output (written to a temporary folder beside OUT and renamed at the end, so a failure leaves nothing):
+    OUT/sparse/0/{cameras,images,points3D,...}.bin  the COLMAP model (COLMAP, pycolmap, nerfstudio read it)
+    OUT/images/                 the frames (test-video frames under images/test/)
+    OUT/train.txt, OUT/test.txt image names of each split
+    OUT/poses.txt               name x y z qw qx qy qz: camera-to-world, OpenCV camera axes
+    OUT/intrinsics.json         per camera: COLMAP model and parameters, fx fy cx cy, size, images
+    OUT/label.json              the run: inputs, options, registration, reasons, stats, timings, units
+    OUT/database.db             COLMAP features and matches (reusable for SIFT localisation)
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import sys
+import tempfile
+import time
+from contextlib import contextmanager
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from reloc import sfm
+from reloc.geometry import Pose
+from reloc.keyframes import Keyframe, KeyframeError, count_distinct, keyframes, thumbnail
+
+DEFAULT_FPS = 2.0
+TEST_FOLDER = "test"
+
+
+class LabelError(ValueError):
+    """Input that cannot become a dataset; the message says why."""
+
+
+@dataclass
+class LabelConfig:
+    fps: float = DEFAULT_FPS
+    max_size: int = 1280  # longest side of the frames written to the dataset (SfM runs on them too)
+    min_registered: float = 0.5  # fail below this fraction of frames in the largest model
+    test_block: int = 10  # without a test video: blocks of test_block frames...
+    test_every: int = 4  # ...of which every test_every-th (the 4th, 8th, ...) is test
+    align_up: bool = True
+    scale: float = 1.0
+    known_distance: tuple[str, str, float] | None = None  # two frame names and their distance
+    units: str | None = None
+    keep_database: bool = True
+    overwrite: bool = False
+    verbose: bool = False  # COLMAP's own log lines
+    rrd: str | None = None
+    sfm: sfm.SfmOptions = field(default_factory=sfm.SfmOptions)
+
+
+# ----------------------------------------------------------------------------- stages
+class Stages:
+    """Wall time and CPU time (all threads) per stage, and a progress bar for each. CPU time is the
+    number to compare across runs on a shared machine; wall time depends on the load."""
+
+    def __init__(self, quiet: bool):
+        self.quiet, self.seconds, self.cpu_seconds = quiet, {}, {}
+
+    @contextmanager
+    def stage(self, name: str, total: int | None = None, unit: str = "it"):
+        bar = tqdm(total=total, desc=f"{name:<10}", unit=unit, disable=self.quiet, leave=True,
+                   dynamic_ncols=True)
+        t0, c0 = time.perf_counter(), time.process_time()
+        try:
+            yield bar
+        finally:
+            bar.close()
+            self.seconds[name] = self.seconds.get(name, 0.0) + time.perf_counter() - t0
+            self.cpu_seconds[name] = self.cpu_seconds.get(name, 0.0) + time.process_time() - c0
+
+
+def resize_longest(rgb: np.ndarray, max_size: int) -> np.ndarray:
+    h, w = rgb.shape[:2]
+    if max(h, w) <= max_size:
+        return rgb
+    s = max_size / max(h, w)
+    return cv2.resize(rgb, (round(w * s), round(h * s)), interpolation=cv2.INTER_AREA)
+
+
+def frame_name(frame: Keyframe, prefix: str, from_video: bool) -> str:
+    """Video frames are named by their frame number; folder images keep their file name."""
+    if from_video:
+        return f"{prefix}frame_{frame.index:06d}.jpg"
+    return prefix + frame.source_name
+
+
+def write_frames(source: Path, images_dir: Path, prefix: str, cfg: LabelConfig, stages: Stages) -> list[str]:
+    """Write the keyframes of a video or image folder under ``images_dir/prefix``; return their names."""
+    try:
+        frames, expected = keyframes(source, cfg.fps)
+    except KeyframeError as e:
+        raise LabelError(str(e)) from None
+    from_video = Path(source).is_file()
+    (images_dir / prefix).mkdir(parents=True, exist_ok=True)
+    names, thumbs = [], []
+    with stages.stage("frames" if not prefix else "frames/test", expected, "frame") as bar:
+        try:
+            for frame in frames:
+                rgb = resize_longest(frame.rgb, cfg.max_size)
+                name = frame_name(frame, prefix, from_video)
+                params = [cv2.IMWRITE_JPEG_QUALITY, 95] if name.lower().endswith((".jpg", ".jpeg")) else []
+                if not cv2.imwrite(str(images_dir / name), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), params):
+                    raise LabelError(f"cannot write {images_dir / name}")
+                names.append(name)
+                thumbs.append(thumbnail(rgb))
+                bar.update(1)
+        except KeyframeError as e:
+            raise LabelError(str(e)) from None
+    if len(names) < 3:
+        raise LabelError(f"{source}: only {len(names)} frame(s) at {cfg.fps:g} Hz; structure from motion "
+                         "needs at least 3 (use a longer video or a higher --fps)")
+    if count_distinct(thumbs) < 3:
+        raise LabelError(f"{source}: the {len(names)} frames show (nearly) the same image; the camera must "
+                         "move through the place for structure from motion to work")
+    return names
+
+
+def block_split(names: list[str], block: int, every: int) -> tuple[list[str], list[str]]:
+    """Blocks of ``block`` consecutive frames; every ``every``-th block (the last of each group) is test.
+    Like the rooftop reference: frames 31-40, 71-80, ... of a 1-based sequence are test."""
+    test = [n for i, n in enumerate(names) if (i // block) % every == every - 1]
+    test_set = set(test)
+    return [n for n in names if n not in test_set], test
+
+
+# ----------------------------------------------------------------------------- world frame
+def world_transform(poses: dict[str, Pose], cfg: LabelConfig) -> tuple[float, np.ndarray, np.ndarray, dict]:
+    """Sim3 (scale, R, t) applied to the model: up -> +z, camera centroid -> origin, optional scale."""
+    centres = np.array([p.position for p in poses.values()])
+    R = np.eye(3)
+    info = {"up_axis": None}
+    if cfg.align_up:
+        up = sfm.up_direction(list(poses.values()))
+        R = sfm.rotation_taking(up, np.array([0.0, 0.0, 1.0]))
+        info = {"up_axis": "+z", "estimated_up_in_sfm_frame": up.round(6).tolist()}
+    scale = cfg.scale
+    if cfg.known_distance:
+        a, b, metres = cfg.known_distance
+        missing = [n for n in (a, b) if n not in poses]
+        if missing:
+            raise LabelError(f"--known-distance: frame {missing[0]} is not registered "
+                             f"(registered names look like {next(iter(poses))})")
+        d = sfm.distance(poses[a], poses[b])
+        if d < 1e-9:
+            raise LabelError(f"--known-distance: frames {a} and {b} have the same camera centre")
+        scale = float(metres) / d
+        info["known_distance"] = {"frames": [a, b], "distance": float(metres), "sfm_distance": d}
+    info["scale"] = scale
+    t = -scale * R @ centres.mean(0)
+    return scale, R, t, info
+
+
+def units_of(cfg: LabelConfig) -> str:
+    if cfg.units:
+        return cfg.units
+    return "m" if cfg.known_distance else ("scaled units" if cfg.scale != 1.0 else "units")
+
+
+# ----------------------------------------------------------------------------- writing
+def write_pose_list(path: Path, poses: dict[str, Pose], units: str) -> None:
+    header = ("# name x y z qw qx qy qz -- camera-to-world, OpenCV camera axes (x right, y down, z forward), "
+              f"positions in {units}")
+    lines = [header]
+    for name in sorted(poses):
+        p = poses[name]
+        lines.append(" ".join([name, *(f"{v:.9f}" for v in (*p.position, *p.quaternion))]))
+    path.write_text("\n".join(lines) + "\n")
+
+
+def camera_records(rec) -> list[dict]:
+    by_camera: dict[int, list[str]] = {}
+    for im in rec.images.values():
+        if im.has_pose:
+            by_camera.setdefault(im.camera_id, []).append(im.name)
+    out = []
+    for camera_id, names in sorted(by_camera.items()):
+        cam = rec.cameras[camera_id]
+        out.append({
+            "camera_id": camera_id, "model": cam.model.name, "params": [float(v) for v in cam.params],
+            "params_info": cam.params_info, "fx": cam.focal_length_x, "fy": cam.focal_length_y,
+            "cx": cam.principal_point_x, "cy": cam.principal_point_y, "width": cam.width,
+            "height": cam.height, "num_images": len(names), "first_image": min(names),
+        })
+    return out
+
+
+def record_reconstruction(rec, poses: dict[str, Pose], path: str, test_names: set[str]) -> None:
+    """Rerun recording of the model: sparse points (coloured) and one camera frustum per frame."""
+    import rerun as rr
+
+    from reloc.geometry import quat_wxyz_to_xyzw
+
+    stream = rr.RecordingStream("reloc_label")
+    stream.save(path)
+    stream.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+    points = rec.points3D.values()
+    stream.log("world/points", rr.Points3D([p.xyz for p in points], colors=[p.color for p in points],
+                                           radii=0.01), static=True)
+    centres = np.array([poses[n].position for n in sorted(poses)])
+    stream.log("world/trajectory", rr.LineStrips3D([centres]), static=True)
+    for image in rec.images.values():
+        if not image.has_pose:
+            continue
+        pose, cam = poses[image.name], image.camera
+        group = "test" if image.name in test_names else "train"
+        entity = f"world/cameras/{group}/{Path(image.name).stem}"
+        stream.log(entity, rr.Transform3D(translation=pose.position,
+                                          quaternion=quat_wxyz_to_xyzw(pose.quaternion)), static=True)
+        stream.log(f"{entity}/image", rr.Pinhole(focal_length=[cam.focal_length_x, cam.focal_length_y],
+                                                 principal_point=[cam.principal_point_x, cam.principal_point_y],
+                                                 resolution=[cam.width, cam.height], image_plane_distance=0.2),
+                   static=True)
+    stream.flush()
+
+
+# ----------------------------------------------------------------------------- the pipeline
+def match_everything(db: Path, work: Path, names: list[str], test_names: list[str], cfg: LabelConfig,
+                     stages: Stages) -> dict:
+    """Video neighbours within each video, then retrieval: loop closures for every loop_period-th frame,
+    and for every test-video frame its most similar frames (which ties the two videos together)."""
+    o = cfg.sfm
+    pairs = sfm.unique_pairs(sfm.sequential_pairs(names, o.overlap, o.quadratic_overlap)
+                             + sfm.sequential_pairs(test_names, o.overlap, o.quadratic_overlap))
+    with stages.stage("matching", len(pairs), "pair") as bar:
+        sfm.match_pairs(db, pairs, work, o, progress=bar.update)
+    queries = names[:: max(1, o.loop_period)] + test_names if o.loop_candidates > 0 else []
+    if queries:
+        # the nearest neighbours in time come back first; ask for enough to reach past them
+        num_images = o.loop_candidates + 2 * o.overlap
+        with stages.stage("loops", len(queries), "query") as bar:
+            vocabulary = sfm.build_vocabulary(db, work / "vocabulary.bin", o)
+            sfm.match_by_retrieval(db, vocabulary, queries, num_images, work, o, progress=bar.update)
+    return {"sequential_pairs": len(pairs), "retrieval_queries": len(queries),
+            "verified_pairs": sfm.num_verified_pairs(db, o.min_num_matches)}
+
+
+def build_dataset(source: Path, tmp: Path, cfg: LabelConfig, test_source: Path | None, stages: Stages) -> dict:
+    images, work = tmp / "images", tmp / "work"
+    work.mkdir(parents=True)
+    names = write_frames(source, images, "", cfg, stages)
+    test_names = write_frames(test_source, images, f"{TEST_FOLDER}/", cfg, stages) if test_source else []
+    db = work / "database.db"
+    o = cfg.sfm
+    with stages.stage("features", len(names) + len(test_names), "image") as bar:
+        sfm.extract_features(db, images, names, o, progress=bar.update)
+        if test_names:  # one camera per video
+            sfm.extract_features(db, images, test_names, o, progress=bar.update)
+    matching = match_everything(db, work, names, test_names, cfg, stages)
+
+    with stages.stage("mapping", len(names), "image") as bar:
+        try:
+            model, models = sfm.reconstruct(db, images, work / "models", o, names, progress=bar.update)
+        except sfm.SfmError as e:
+            raise LabelError(f"{source}: structure from motion failed: {e}") from None
+    n_reg = sum(1 for im in model.images.values() if im.has_pose)
+    if n_reg < cfg.min_registered * len(names):
+        raise LabelError(f"{source}: structure from motion registered only {n_reg} of {len(names)} frames "
+                         f"in its largest model (below --min-registered {cfg.min_registered:g}); the frames "
+                         "do not overlap enough to reconstruct one scene")
+    if test_names:
+        with stages.stage("register", len(test_names), "image") as bar:
+            model = sfm.register_images(db, images, model, work / "register", o, progress=bar.update)
+
+    with stages.stage("write", None, "step") as bar:
+        scale, R, t, world = world_transform(sfm.camera_poses(model), cfg)
+        sfm.transform_model(model, scale, R, t)
+        poses = sfm.camera_poses(model)
+        units = units_of(cfg)
+        if test_names:
+            train, test = [n for n in names if n in poses], [n for n in test_names if n in poses]
+            split_rule = "train: the frames of the main video; test: the frames of --test-video"
+        else:
+            train, test = block_split(names, cfg.test_block, cfg.test_every)
+            train, test = [n for n in train if n in poses], [n for n in test if n in poses]
+            split_rule = (f"blocks of {cfg.test_block} consecutive frames (in input order); every "
+                          f"{cfg.test_every}th block is test")
+        # drop unregistered frames from the dataset folder: every image there has a pose
+        for name in set(names + test_names) - set(poses):
+            (images / name).unlink()
+        model_dir = tmp / "sparse" / "0"
+        model_dir.mkdir(parents=True)
+        model.write(str(model_dir))
+        (tmp / "train.txt").write_text("".join(f"{n}\n" for n in train))
+        (tmp / "test.txt").write_text("".join(f"{n}\n" for n in test))
+        write_pose_list(tmp / "poses.txt", poses, units)
+        (tmp / "intrinsics.json").write_text(json.dumps(camera_records(model), indent=1) + "\n")
+        reasons = sfm.unregistered_reasons(db, names + test_names, model, models, o)
+        report = {
+            "source": str(source), "test_source": str(test_source) if test_source else None,
+            "fps": cfg.fps, "frames": len(names), "test_frames": len(test_names),
+            "registered": sum(n in poses for n in names),
+            "test_registered": sum(n in poses for n in test_names),
+            "train": len(train), "test": len(test), "split_rule": split_rule,
+            "units": units, "world": world, **sfm.reconstruction_stats(model),
+            "models_found": [r.num_reg_images() for r in models],
+            "matching": matching, "unregistered": reasons,
+            "options": {k: v for k, v in asdict(cfg).items() if k != "sfm"} | {"sfm": asdict(o)},
+        }
+        if cfg.rrd:
+            record_reconstruction(model, poses, cfg.rrd, set(test_names))
+        bar.update(1)
+    if cfg.keep_database:
+        shutil.move(str(db), str(tmp / "database.db"))
+    shutil.rmtree(work)
+    return report
+
+
+def label(source: str | Path, out: str | Path, cfg: LabelConfig | None = None,
+          test_source: str | Path | None = None, quiet: bool = True) -> dict:
+    """Build the dataset folder ``out`` from a video or image folder; returns the report (also written to
+    ``out/label.json``). Raises LabelError; on any failure ``out`` is left as it was."""
+    cfg = cfg or LabelConfig()
+    source, out = Path(source), Path(out)
+    for path in (source, test_source):
+        if path is not None and not Path(path).exists():
+            raise LabelError(f"video or image folder not found: {path}")
+    if out.exists() and not cfg.overwrite:
+        raise LabelError(f"{out} already exists (use --overwrite to replace it)")
+    if cfg.fps <= 0:
+        raise LabelError(f"--fps must be positive, got {cfg.fps:g}")
+    cv2.setNumThreads(max(1, cfg.sfm.threads))
+    sfm.set_colmap_logging(cfg.verbose)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".partial", dir=out.parent))
+    stages = Stages(quiet)
+    try:
+        report = build_dataset(source, tmp, cfg, Path(test_source) if test_source else None, stages)
+        report["seconds"] = {k: round(v, 2) for k, v in stages.seconds.items()}
+        report["seconds"]["total"] = round(sum(stages.seconds.values()), 2)
+        report["cpu_seconds"] = {k: round(v, 2) for k, v in stages.cpu_seconds.items()}
+        report["cpu_seconds"]["total"] = round(sum(stages.cpu_seconds.values()), 2)
+        report["load_average"] = [round(v, 2) for v in os.getloadavg()]
+        (tmp / "label.json").write_text(json.dumps(report, indent=1) + "\n")
+        if out.exists():  # --overwrite: swap in the new folder, then drop the old one
+            old = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".old", dir=out.parent))
+            os.replace(out, old / out.name)
+            os.replace(tmp, out)
+            shutil.rmtree(old)
+        else:
+            os.replace(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return report
+
+
+# ----------------------------------------------------------------------------- CLI
+def format_report(r: dict, out: Path) -> str:
+    lines = [f"wrote {out}",
+             f"  frames registered: {r['registered']} / {r['frames']}"
+             + (f"   test video: {r['test_registered']} / {r['test_frames']}" if r["test_frames"] else ""),
+             f"  split: {r['train']} train / {r['test']} test ({r['split_rule']})",
+             (f"  3D points: {r['points3D']}   mean reprojection error: "
+              f"{r['mean_reprojection_error_px']:.3f} px   mean track length: {r['mean_track_length']:.2f}"),
+             (f"  units: {r['units']}   up: {r['world']['up_axis'] or 'as reconstructed'}"
+              f"   models found: {r['models_found']}"),
+             "  wall time: " + ", ".join(f"{k} {v:.1f}s" for k, v in r["seconds"].items()),
+             "  CPU time:  " + ", ".join(f"{k} {v:.1f}s" for k, v in r["cpu_seconds"].items())
+             + f"   (load average {' '.join(map(str, r['load_average']))})"]
+    reasons = r["unregistered"]
+    if reasons:
+        counts: dict[str, int] = {}
+        for why in reasons.values():
+            counts[why] = counts.get(why, 0) + 1
+        lines.append(f"  not registered ({len(reasons)}):")
+        lines += [f"    {n} x {why}" for why, n in sorted(counts.items(), key=lambda kv: -kv[1])]
+    return "\n".join(lines)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    d, s = LabelConfig(), sfm.SfmOptions()
+    p = argparse.ArgumentParser(
+        prog="python -m reloc.label", formatter_class=argparse.RawDescriptionHelpFormatter,
+        description=__doc__,
+        epilog="Default --fps 2: the PoseNet paper's rate; at walking speed frames are then ~0.7 m apart, "
+               "enough parallax for triangulation, while SfM time stays proportional to a few frames per "
+               "second of video (30 Hz neighbours are near duplicates that add time, not information).")
+    p.add_argument("source", help="video file, or a folder of images (all used, in name order)")
+    p.add_argument("--out", required=True, help="dataset folder to create")
+    p.add_argument("--fps", type=float, default=d.fps, help="frames per second kept from a video: the "
+                   "sharpest (variance of Laplacian) of each 1/fps window")
+    p.add_argument("--test-video", help="second video (or folder) of the same place, registered into the "
+                   "same model: its frames become the test split")
+    p.add_argument("--max-size", type=int, default=d.max_size, help="longest image side written and used")
+    p.add_argument("--camera-model", default=s.camera_model, help="COLMAP camera model, shared per video")
+    p.add_argument("--camera-params", default="", help="known intrinsics in the model's order at the "
+                   "written image size, e.g. SIMPLE_RADIAL 'f,cx,cy,k'; kept fixed (default: estimated)")
+    p.add_argument("--overlap", type=int, default=s.overlap, help="video neighbours matched per frame")
+    p.add_argument("--no-quadratic", action="store_true", help="do not also match frames 2^k apart")
+    p.add_argument("--loop-candidates", type=int, default=s.loop_candidates,
+                   help="far-away frames matched per loop-closure query (0 = no loop closure)")
+    p.add_argument("--scale", type=float, default=d.scale, help="multiply all positions by this factor")
+    p.add_argument("--known-distance", nargs=3, metavar=("FRAME_A", "FRAME_B", "DISTANCE"),
+                   help="metric scale from the distance between two frames' camera centres (frame names "
+                        "as written to OUT/images, e.g. frame_000010.jpg); units default to m")
+    p.add_argument("--units", help="name of the position units (default: 'units', or 'm' with --known-distance)")
+    p.add_argument("--no-up", dest="align_up", action="store_false",
+                   help="keep the SfM orientation instead of turning the estimated up to +z")
+    p.add_argument("--min-registered", type=float, default=d.min_registered,
+                   help="fail when the largest model has fewer than this fraction of the frames")
+    p.add_argument("--threads", type=int, default=s.threads)
+    p.add_argument("--seed", type=int, default=s.seed)
+    p.add_argument("--rrd", help="also save a Rerun recording of the reconstruction here")
+    p.add_argument("--no-database", dest="keep_database", action="store_false",
+                   help="do not keep OUT/database.db (features and matches)")
+    p.add_argument("--overwrite", action="store_true", help="replace OUT if it exists")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.add_argument("--verbose", action="store_true", help="show COLMAP's log")
+    return p
+
+
+def config_from_args(args) -> LabelConfig:
+    o = sfm.SfmOptions(threads=args.threads, max_image_size=max(args.max_size, 1), camera_model=args.camera_model,
+                       camera_params=args.camera_params, overlap=args.overlap,
+                       quadratic_overlap=not args.no_quadratic, loop_candidates=args.loop_candidates,
+                       seed=args.seed)
+    known = None
+    if args.known_distance:
+        a, b, dist = args.known_distance
+        try:
+            known = (a, b, float(dist))
+        except ValueError:
+            raise LabelError(f"--known-distance: {dist!r} is not a number") from None
+    return LabelConfig(fps=args.fps, max_size=args.max_size, min_registered=args.min_registered,
+                       align_up=args.align_up, scale=args.scale, known_distance=known, units=args.units,
+                       keep_database=args.keep_database, overwrite=args.overwrite, verbose=args.verbose,
+                       rrd=args.rrd, sfm=o)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        cfg = config_from_args(args)
+        report = label(args.source, args.out, cfg, args.test_video, quiet=args.quiet)
+    except LabelError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("error: interrupted; nothing was written", file=sys.stderr)
+        return 130
+    print(format_report(report, Path(args.out)))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,188 @@
+"""Automatic labelling: frame selection, split, world frame, and SfM on a few real rooftop frames."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from reloc.datasets import open_dataset
+from reloc.geometry import Pose, rotation_error_deg, rotvec_to_quat, umeyama_sim3
+from reloc.keyframes import count_distinct, sharpest_per_window, sharpness, thumbnail, video_keyframes
+from reloc.label import LabelConfig, LabelError, block_split, label, main
+from reloc.sfm import SfmOptions, rotation_taking, sequential_pairs, unique_pairs, up_direction
+from reloc.stream.sources import SourceFrame
+
+# 32 consecutive frames up the staircase: every fourth is held out as a separate "test walk".
+STRETCH = [f"frame_{i:05d}.png" for i in range(19, 51)]
+TEST_SUBSET = STRETCH[3::4]  # 8 frames
+SUBSET = [n for n in STRETCH if n not in TEST_SUBSET]  # 24 frames
+
+
+def encode_video(path: Path, frames: list[np.ndarray], fps: int = 10) -> Path:
+    import av
+
+    with av.open(str(path), "w") as container:
+        stream = container.add_stream("libx264", rate=fps)
+        stream.height, stream.width = frames[0].shape[:2]
+        stream.pix_fmt = "yuv420p"
+        for rgb in frames:
+            for packet in stream.encode(av.VideoFrame.from_ndarray(rgb, format="rgb24")):
+                container.mux(packet)
+        for packet in stream.encode():
+            container.mux(packet)
+    return path
+
+
+def leftovers(parent: Path) -> list[str]:
+    return [p.name for p in parent.iterdir() if p.name.startswith(".")]
+
+
+# ----------------------------------------------------------------------------- pure functions
+def test_block_split_mimics_the_rooftop_reference(rooftop):
+    names = [f"images/frame_{i:05d}.png" for i in range(1, 303)]
+    train, test = block_split(names, block=10, every=4)
+    assert test == (rooftop / "test.txt").read_text().split()
+    assert train == (rooftop / "train.txt").read_text().split()
+
+
+def test_sequential_pairs_window_and_quadratic_steps():
+    names = [f"f{i:02d}" for i in range(40)]
+    pairs = sequential_pairs(names, overlap=3, quadratic=True)
+    assert ("f00", "f01") in pairs and ("f00", "f03") in pairs and ("f00", "f04") in pairs
+    assert ("f00", "f05") not in pairs  # 5 is neither within the window nor a power of two
+    assert len(unique_pairs(pairs + [(b, a) for a, b in pairs])) == len(pairs)
+
+
+def test_up_direction_ignores_a_constant_pitch():
+    # Cameras turning around world +z (up), all pitched 20 degrees down, no roll.
+    world_from_level = np.array([[1.0, 0, 0], [0, 0, 1], [0, -1, 0]])  # OpenCV camera looking along +y
+    pitch = Pose(np.zeros(3), rotvec_to_quat([np.radians(-20), 0, 0])).rotation
+    poses = []
+    for yaw in np.linspace(0, 2.5, 12):
+        R = Pose(np.zeros(3), rotvec_to_quat([0, 0, yaw])).rotation @ world_from_level @ pitch
+        poses.append(Pose.from_camera_to_world(np.c_[R, np.zeros(3)]))
+    np.testing.assert_allclose(up_direction(poses), [0, 0, 1], atol=1e-6)
+    R = rotation_taking(np.array([0.0, 1, 0]), np.array([0.0, 0, 1]))
+    np.testing.assert_allclose(R @ [0, 1, 0], [0, 0, 1], atol=1e-12)
+    np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-12)
+
+
+def test_sharpest_frame_of_each_window_is_kept(rooftop):
+    sharp = cv2.cvtColor(cv2.imread(str(rooftop / "images" / "frame_00050.png")), cv2.COLOR_BGR2RGB)
+    blurred = cv2.GaussianBlur(sharp, (9, 9), 3)
+    assert sharpness(sharp) > 3 * sharpness(blurred)
+    # 10 Hz stream, 2 Hz windows: the sharp frame sits at a different place in each window of five
+    frames = [SourceFrame(i, i / 10, f"frame {i}", sharp if i % 5 == (i // 5) % 5 else blurred)
+              for i in range(20)]
+    kept = list(sharpest_per_window(frames, fps=2))
+    assert [k.index for k in kept] == [0, 6, 12, 18]
+
+
+def test_video_keyframes_are_numbered_by_video_frame(tmp_path, rooftop):
+    rgbs = [cv2.cvtColor(cv2.imread(str(rooftop / "images" / n)), cv2.COLOR_BGR2RGB) for n in SUBSET[:10]]
+    video = encode_video(tmp_path / "walk.mp4", rgbs, fps=10)
+    frames, expected = video_keyframes(video, fps=2)
+    kept = list(frames)
+    assert expected == 2 and len(kept) == 2
+    assert kept[0].index in range(5) and kept[1].index in range(5, 10)
+    assert count_distinct([thumbnail(k.rgb) for k in kept]) == 2
+
+
+# ----------------------------------------------------------------------------- SfM on real frames
+@pytest.fixture(scope="module")
+def small_walk(rooftop, tmp_path_factory):
+    """24 rooftop frames as the main "video" (a folder) and 6 others as a separate test walk."""
+    root = tmp_path_factory.mktemp("walk")
+    for folder, names in (("train", SUBSET), ("test", TEST_SUBSET)):
+        (root / folder).mkdir()
+        for n in names:
+            shutil.copy(rooftop / "images" / n, root / folder / n)
+    out = root / "datasets" / "walk"
+    cfg = LabelConfig(sfm=SfmOptions(threads=2, overlap=6, loop_candidates=4))
+    report = label(root / "train", out, cfg, test_source=root / "test")
+    return out, report
+
+
+def test_label_registers_the_walk_and_matches_the_reference(small_walk, rooftop):
+    out, report = small_walk
+    assert report["registered"] >= 0.9 * len(SUBSET)
+    assert report["test_registered"] >= 6
+    assert report["mean_reprojection_error_px"] < 1.5 and report["points3D"] > 1000
+    assert set(report["seconds"]) >= {"frames", "features", "matching", "mapping", "register"}
+    # Our camera centres, aligned by a similarity to the reference ones, lie on them.
+    ref = {Path(f.name).name: f.pose for f in open_dataset(rooftop, "all").frames}
+    ours = {Path(f.name).name: f.pose for f in open_dataset(out, "all").frames}
+    names = sorted(ours)
+    A, B = np.array([ours[n].position for n in names]), np.array([ref[n].position for n in names])
+    sim = umeyama_sim3(A, B)
+    extent = np.ptp(B, axis=0).max()
+    rmse = np.sqrt((np.linalg.norm(sim.apply_points(A) - B, axis=1) ** 2).mean())
+    rot = [rotation_error_deg(sim.apply_pose(ours[n]), ref[n]) for n in names]
+    assert rmse < 0.02 * extent, (rmse, extent)
+    assert np.median(rot) < 2.0
+
+
+def test_label_output_is_a_dataset_folder(small_walk):
+    out, report = small_walk
+    train, test = open_dataset(out, "train"), open_dataset(out, "test")
+    assert train.format == "colmap"
+    assert {f.name for f in test.frames} <= {f"test/{n}" for n in TEST_SUBSET}
+    assert len(train) == report["registered"] and len(test) == report["test_registered"]
+    assert train.intrinsics.width == 480 and 300 < train.intrinsics.fx < 550  # estimated; truth ~419
+    # the pose list says the same as the COLMAP model
+    rows = [line.split() for line in (out / "poses.txt").read_text().splitlines() if not line.startswith("#")]
+    listed = {r[0]: Pose(np.array(r[1:4], float), np.array(r[4:8], float)) for r in rows}
+    for f in train.frames + test.frames:
+        np.testing.assert_allclose(listed[f.name].position, f.pose.position, atol=1e-6)
+        assert rotation_error_deg(listed[f.name], f.pose) < 1e-3
+    cameras = json.loads((out / "intrinsics.json").read_text())
+    assert len(cameras) == 2  # one camera per video
+    # up is +z: the camera y axes (down in the image) point down on average
+    down = np.mean([f.pose.rotation[:, 1] for f in train.frames], axis=0)
+    assert down[2] < -0.8
+    assert not leftovers(out.parent)
+
+
+# ----------------------------------------------------------------------------- bad input
+def test_missing_input_is_one_clear_error(tmp_path, capsys):
+    assert main([str(tmp_path / "nope.mp4"), "--out", str(tmp_path / "out"), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error:") and "not found" in err and "Traceback" not in err
+    assert not (tmp_path / "out").exists()
+
+
+def test_video_of_one_repeated_frame_is_refused(tmp_path, rooftop, capsys):
+    rgb = cv2.cvtColor(cv2.imread(str(rooftop / "images" / "frame_00050.png")), cv2.COLOR_BGR2RGB)
+    video = encode_video(tmp_path / "still.mp4", [rgb] * 30, fps=10)
+    out = tmp_path / "datasets" / "still"
+    assert main([str(video), "--out", str(out), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "same image" in err and err.count("\n") == 1
+    assert not out.exists() and not leftovers(out.parent)
+
+
+def test_unrelated_images_are_refused(tmp_path, sevenscenes, capsys):
+    folder = tmp_path / "unrelated"
+    folder.mkdir()
+    rng = np.random.default_rng(0)
+    for i, src in enumerate(sorted(sevenscenes.glob("seq-*/frame-*.color.jpg"))[::3]):
+        cv2.imwrite(str(folder / f"a{i}.png"), cv2.resize(cv2.imread(str(src)), (320, 240)))
+    for i in range(3):  # and some noise
+        cv2.imwrite(str(folder / f"n{i}.png"), rng.integers(0, 255, (240, 320, 3), dtype=np.uint8))
+    out = tmp_path / "datasets" / "unrelated"
+    assert main([str(folder), "--out", str(out), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error:") and "structure from motion" in err
+    assert not out.exists() and not leftovers(out.parent)
+
+
+def test_existing_output_is_not_overwritten(tmp_path, rooftop):
+    out = tmp_path / "exists"
+    out.mkdir()
+    with pytest.raises(LabelError, match="already exists"):
+        label(rooftop / "images", out)
