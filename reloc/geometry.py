@@ -148,7 +148,7 @@ class Pose:
         return R_wc, -R_wc @ self.position
 
     @classmethod
-    def from_camera_to_world(cls, T: np.ndarray) -> "Pose":
+    def from_camera_to_world(cls, T: np.ndarray) -> Pose:
         T = np.asarray(T, dtype=np.float64)
         if T.shape not in ((4, 4), (3, 4)):
             raise ValueError(f"expected a 4x4 or 3x4 matrix, got shape {T.shape}")

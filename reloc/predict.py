@@ -37,7 +37,7 @@ class Predictor:
         self.crop_intrinsics = crop_intrinsics
 
     @classmethod
-    def from_checkpoint(cls, ckpt, bf16: bool = False) -> "Predictor":
+    def from_checkpoint(cls, ckpt, bf16: bool = False) -> Predictor:
         rotate = ckpt.meta.get("config", {}).get("crop_rotation", False)
         return cls(ckpt.model, ckpt.preprocessor(), bf16, ckpt.intrinsics if rotate else None)
 

@@ -32,7 +32,7 @@ class PreprocessConfig:
         return asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict) -> "PreprocessConfig":
+    def from_dict(cls, d: dict) -> PreprocessConfig:
         return cls(int(d["short_side"]), int(d["crop_size"]), tuple(d["mean"]), tuple(d["std"]),
                    bool(d.get("squash", False)))
 

@@ -8,7 +8,14 @@ import numpy as np
 import pytest
 
 from reloc.datasets import DatasetError, detect_format, open_dataset, parse_dataset_spec
-from reloc.geometry import Pose, pose_errors, pose_from_nerfstudio, pose_to_cambridge, pose_to_colmap, quat_to_rotmat
+from reloc.geometry import (
+    Pose,
+    pose_errors,
+    pose_from_nerfstudio,
+    pose_to_cambridge,
+    pose_to_colmap,
+    quat_to_rotmat,
+)
 
 
 def test_rooftop_nerfstudio_split_and_intrinsics(rooftop):

@@ -9,7 +9,7 @@ from reloc.geometry import Pose, rotation_error_deg
 from reloc.losses import BetaLoss, LearnedWeightingLoss, orientation_term
 from reloc.model import PoseNet
 from reloc.predict import Predictor
-from reloc.preprocess import Preprocessor, PreprocessConfig, dense_offsets, load_rgb
+from reloc.preprocess import PreprocessConfig, Preprocessor, dense_offsets, load_rgb
 
 
 def test_pretrained_weights_load_strictly_and_are_confident_on_real_frames(rooftop):

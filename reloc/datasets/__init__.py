@@ -55,5 +55,13 @@ def parse_dataset_spec(spec: str, default_split: str = "test") -> tuple[Path, st
     return Path(spec), default_split
 
 
-__all__ = ["Dataset", "DatasetError", "Frame", "Intrinsics", "open_dataset", "detect_format",
-           "parse_dataset_spec", "READERS"]
+__all__ = [
+    "READERS",
+    "Dataset",
+    "DatasetError",
+    "Frame",
+    "Intrinsics",
+    "detect_format",
+    "open_dataset",
+    "parse_dataset_spec",
+]

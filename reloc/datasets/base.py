@@ -25,7 +25,7 @@ class Intrinsics:
     width: int
     height: int
 
-    def scaled_to(self, width: int, height: int) -> "Intrinsics":
+    def scaled_to(self, width: int, height: int) -> Intrinsics:
         sx, sy = width / self.width, height / self.height
         return Intrinsics(self.fx * sx, self.fy * sy, self.cx * sx, self.cy * sy, width, height)
 
@@ -36,7 +36,7 @@ class Intrinsics:
         return {k: getattr(self, k) for k in ("fx", "fy", "cx", "cy", "width", "height")}
 
     @classmethod
-    def from_dict(cls, d: dict) -> "Intrinsics":
+    def from_dict(cls, d: dict) -> Intrinsics:
         return cls(float(d["fx"]), float(d["fy"]), float(d["cx"]), float(d["cy"]),
                    int(d["width"]), int(d["height"]))
 

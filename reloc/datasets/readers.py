@@ -17,7 +17,12 @@ from reloc.datasets.base import (
     parse_floats,
     require_file,
 )
-from reloc.geometry import pose_from_cambridge, pose_from_nerfstudio, pose_from_sevenscenes, pose_from_world_to_camera
+from reloc.geometry import (
+    pose_from_cambridge,
+    pose_from_nerfstudio,
+    pose_from_sevenscenes,
+    pose_from_world_to_camera,
+)
 
 SPLITS = ("train", "test", "all")
 
