@@ -55,6 +55,7 @@ class LabelConfig:
     test_block: int = 10  # without a test video: blocks of test_block frames...
     test_every: int = 4  # ...of which every test_every-th (the 4th, 8th, ...) is test
     align_up: bool = True
+    speed_factor: float = 8.0  # drop frames whose camera moves faster than this x the median (0 = keep all)
     scale: float = 1.0
     known_distance: tuple[str, str, float] | None = None  # two frame names and their distance
     units: str | None = None
@@ -269,6 +270,7 @@ def build_dataset(source: Path, tmp: Path, cfg: LabelConfig, test_source: Path |
             model, models = sfm.reconstruct(db, images, work / "models", o, names, progress=bar.update)
         except sfm.SfmError as e:
             raise LabelError(f"{source}: structure from motion failed: {e}") from None
+    rejected = sfm.reject_jumps(model, names, cfg.speed_factor) if cfg.speed_factor > 0 else {}
     n_reg = sum(1 for im in model.images.values() if im.has_pose)
     if n_reg < cfg.min_registered * len(names):
         raise LabelError(f"{source}: structure from motion registered only {n_reg} of {len(names)} frames "
@@ -276,7 +278,10 @@ def build_dataset(source: Path, tmp: Path, cfg: LabelConfig, test_source: Path |
                          "do not overlap enough to reconstruct one scene")
     if test_names:
         with stages.stage("register", len(test_names), "image") as bar:
-            model = sfm.register_images(db, images, model, work / "register", o, progress=bar.update)
+            model = sfm.register_images(db, images, model, test_names, work / "register", o,
+                                           progress=bar.update)
+        if cfg.speed_factor > 0:
+            rejected |= sfm.reject_jumps(model, test_names, cfg.speed_factor)
 
     with stages.stage("write", None, "step") as bar:
         scale, R, t, world = world_transform(sfm.camera_poses(model), cfg)
@@ -301,7 +306,7 @@ def build_dataset(source: Path, tmp: Path, cfg: LabelConfig, test_source: Path |
         (tmp / "test.txt").write_text("".join(f"{n}\n" for n in test))
         write_pose_list(tmp / "poses.txt", poses, units)
         (tmp / "intrinsics.json").write_text(json.dumps(camera_records(model), indent=1) + "\n")
-        reasons = sfm.unregistered_reasons(db, names + test_names, model, models, o)
+        reasons = sfm.unregistered_reasons(db, names + test_names, model, models, o) | rejected
         report = {
             "source": str(source), "test_source": str(test_source) if test_source else None,
             "fps": cfg.fps, "frames": len(names), "test_frames": len(test_names),
@@ -413,6 +418,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--units", help="name of the position units (default: 'units', or 'm' with --known-distance)")
     p.add_argument("--no-up", dest="align_up", action="store_false",
                    help="keep the SfM orientation instead of turning the estimated up to +z")
+    p.add_argument("--speed-factor", type=float, default=d.speed_factor,
+                   help="drop frames whose camera centre would move faster than this many times the median "
+                        "speed of the video (teleports of frames registered from far-away points); 0 = off")
     p.add_argument("--min-registered", type=float, default=d.min_registered,
                    help="fail when the largest model has fewer than this fraction of the frames")
     p.add_argument("--threads", type=int, default=s.threads)
@@ -439,7 +447,8 @@ def config_from_args(args) -> LabelConfig:
         except ValueError:
             raise LabelError(f"--known-distance: {dist!r} is not a number") from None
     return LabelConfig(fps=args.fps, max_size=args.max_size, min_registered=args.min_registered,
-                       align_up=args.align_up, scale=args.scale, known_distance=known, units=args.units,
+                       align_up=args.align_up, speed_factor=args.speed_factor, scale=args.scale,
+                       known_distance=known, units=args.units,
                        keep_database=args.keep_database, overwrite=args.overwrite, verbose=args.verbose,
                        rrd=args.rrd, sfm=o)
 

@@ -133,13 +133,17 @@ def build_vocabulary(database: Path, path: Path, opts: SfmOptions, sample: int =
     place a small vocabulary of the place itself retrieves just as well."""
     pycolmap = _pycolmap()
     with pycolmap.Database.open(str(database)) as db:
-        stacked = np.concatenate([db.read_descriptors(im.image_id).to_float().data
-                                  for im in db.read_all_images() if db.num_keypoints_for_image(im.image_id)])
+        per_image = [db.read_descriptors(im.image_id).to_float().data
+                     for im in db.read_all_images() if db.num_keypoints_for_image(im.image_id)]
+    stacked = np.concatenate(per_image)
+    # about 8 words per image (a few hundred images: the full vocabulary), 100 descriptors per word
+    words = int(min(opts.vocabulary_words, max(64, 8 * len(per_image))))
     rng = np.random.default_rng(opts.seed)
-    training = np.ascontiguousarray(stacked[rng.choice(len(stacked), min(sample, len(stacked)), replace=False)])
+    take = min(sample, 100 * words, len(stacked))
+    training = np.ascontiguousarray(stacked[rng.choice(len(stacked), take, replace=False)])
     index = pycolmap.VisualIndex.create(128, 64)
     build = pycolmap.VisualIndex.BuildOptions()
-    build.num_visual_words = int(min(opts.vocabulary_words, max(16, len(training) // 50)))
+    build.num_visual_words = words
     build.num_iterations, build.num_threads = 20, opts.threads
     index.build(build, pycolmap.FeatureDescriptorsFloat(pycolmap.FeatureExtractorType.SIFT, training))
     index.write(str(path))
@@ -269,17 +273,18 @@ def reconstruct(database: Path, image_dir: Path, out_dir: Path, opts: SfmOptions
     return ranked[0], ranked
 
 
-def register_images(database: Path, image_dir: Path, model, work_dir: Path, opts: SfmOptions,
-                    progress: Callable[[int], None] | None = None):
-    """Register the database images that ``model`` lacks into it, with the model's existing poses held
-    fixed (their frame stays the ground truth of the first sequence). Images that cannot be registered
-    are left out. Returns the extended reconstruction."""
+def register_images(database: Path, image_dir: Path, model, new_names: Sequence[str], work_dir: Path,
+                    opts: SfmOptions, progress: Callable[[int], None] | None = None):
+    """Register ``new_names`` (images of the database) into ``model`` with the model's existing poses held
+    fixed, so they stay the ground truth frame of the first sequence. Images that cannot be registered
+    are left out; no other database image is added. Returns the extended reconstruction."""
     pycolmap = _pycolmap()
     input_dir, out_dir = Path(work_dir) / "register_in", Path(work_dir) / "register_out"
     input_dir.mkdir(parents=True, exist_ok=True)
     out_dir.mkdir(parents=True, exist_ok=True)
     model.write(str(input_dir))
-    options = _pipeline_options(opts, None)
+    registered = [im.name for im in model.images.values() if im.has_pose]
+    options = _pipeline_options(opts, registered + list(new_names))
     options.fix_existing_frames = True
     options.multiple_models = False  # grow the given model only
     callback = (lambda: progress(1)) if progress else None
