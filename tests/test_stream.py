@@ -113,6 +113,8 @@ def test_bad_sources_raise_one_clear_error(tmp_path):
                           ("nothing*.png", "no image files match"), ("nowhere:test", "not found")]:
         with pytest.raises(SourceError, match=message):
             open_source(str(tmp_path / spec))
+    with pytest.raises(SourceError, match="cannot open camera 99"):
+        open_source(None, camera=99)
 
 
 def test_truncated_video_is_a_clear_error(tmp_path):

@@ -211,7 +211,12 @@ class CameraSource(Source):
     def __init__(self, index: int, every: int = 1, max_frames: int | None = None):
         import cv2
 
-        self._cap = cv2.VideoCapture(index)
+        level = cv2.utils.logging.getLogLevel()
+        cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)  # our one error line, not OpenCV's
+        try:
+            self._cap = cv2.VideoCapture(index)
+        finally:
+            cv2.utils.logging.setLogLevel(level)
         if not self._cap.isOpened():
             raise SourceError(f"cannot open camera {index}")
         self.fps = self._cap.get(cv2.CAP_PROP_FPS) or DEFAULT_IMAGE_FPS
