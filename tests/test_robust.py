@@ -244,7 +244,13 @@ def test_eval_end_to_end_on_a_mini_dataset(tmp_path, mini_map):
     for method in ("posenet", "posenet_kalman", "sift"):
         for corruption, level in (("clean", "0"), ("night", "2"), ("zoom", "2")):
             cell = result["results"][method][corruption][level]
-            assert {"position_median", "rotation_median", "success_rate", "ms_per_query", "cpu_ms_per_query"} <= set(cell)
+            assert {
+                "position_median",
+                "rotation_median",
+                "success_rate",
+                "ms_per_query",
+                "cpu_ms_per_query",
+            } <= set(cell)
     clean_sift = result["results"]["sift"]["clean"]["0"]
     assert clean_sift["registration_rate"] >= 0.75 and clean_sift["position_median"] < 0.2
     assert (out / "robust_severity.png").stat().st_size > 10_000

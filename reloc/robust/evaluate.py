@@ -3,14 +3,16 @@ corruption and level of a test split.
 
 Methods (keys of ``results``):
   * ``posenet``: one centre crop per frame, one frame at a time (as in streaming);
-  * ``posenet_kalman``: the same predictions through reloc.filter's Kalman filter, run along the test
-    split's sequential stretches (it restarts at every gap in the frame numbers);
+  * ``posenet_kalman``: the same predictions through reloc.filter's Kalman filter set up as
+    ``reloc.run`` sets it up (incl. its per-frame feature confidence), run along the test split's
+    sequential stretches (restarted at each);
   * ``sift``: the structure-based peer (reloc.robust.peer). Its time per query includes the PoseNet
     forward pass when retrieval uses PoseNet's feature. A query it cannot register counts as a
     failure with infinite error.
 
 Success means within ``SUCCESS`` (1 unit and 10°). Medians with more than half the queries failed
-are infinite (``null`` in JSON).
+are infinite (``null`` in JSON). ``ms_per_query`` is the median wall time per query, ``cpu_ms_per_query``
+the median CPU time of the process (both threads) per query.
 """
 
 from __future__ import annotations
@@ -70,8 +72,10 @@ def summarize(
         "position_median": float(np.median(pos)),
         "rotation_median": float(np.median(rot)),
         "success_rate": float(ok.mean()),
-        "ms_per_query": 1000.0 * float(np.mean(times[:, 0])),
-        "cpu_ms_per_query": 1000.0 * float(np.mean(times[:, 1])),
+        # Medians: a query preempted by another job on the machine should not set the typical latency.
+        "ms_per_query": 1000.0 * float(np.median(times[:, 0])),
+        "cpu_ms_per_query": 1000.0 * float(np.median(times[:, 1])),
+        "ms_per_query_mean": 1000.0 * float(np.mean(times[:, 0])),
         "n_queries": len(pos),
     }
     if registered is not None:

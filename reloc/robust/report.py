@@ -42,7 +42,7 @@ def clean_table(result: dict) -> list[str]:
     lines = [
         (
             f"| method | position median ({u}) | rotation median (°) | success | registered | "
-            "median over registered | ms / query (wall; CPU) | memory |"
+            "median over registered | ms / query (median wall; CPU) | memory |"
         ),
         "|---|---|---|---|---|---|---|---|",
     ]
