@@ -93,16 +93,19 @@ def compare(dataset: Path, from_video: bool, total: int) -> dict:
 
 def print_result(mode: str, result: dict, report: dict | None) -> None:
     print(f"\n== rooftop labelling, {mode} ==")
-    print(f"registered            {result['registered']} / {result['frames']} ({result['registered_pct']:.1f} %)")
+    print(f"registered            {result['registered']} / {result['frames']} "
+          f"({result['registered_pct']:.1f} %)")
     print(f"centre RMSE (Sim3)    {result['rmse']:.4f} units = {result['rmse_pct_extent']:.3f} % of extent "
           f"{result['extent']:.2f} (median {result['position_error_median']:.4f}, max "
           f"{result['position_error_max']:.4f})")
     print(f"rotation difference   median {result['rotation_diff_median_deg']:.3f} deg, max "
           f"{result['rotation_diff_max_deg']:.3f} deg")
     if report:
-        print(f"reprojection error    {report['mean_reprojection_error_px']:.3f} px, {report['points3D']} points, "
-              f"models {report['models_found']}")
+        print(f"reprojection error    {report['mean_reprojection_error_px']:.3f} px, "
+              f"{report['points3D']} points, models {report['models_found']}")
         print("wall time             " + ", ".join(f"{k} {v:.0f}s" for k, v in report["seconds"].items()))
+        if "cpu_seconds" in report:
+            print("CPU time (all threads) " + ", ".join(f"{k} {v:.0f}s" for k, v in report["cpu_seconds"].items()))
         print(f"load average          {result['load_before']} (before), {result['load_after']} (after); "
               f"{os.cpu_count()} cores")
     print("PASS" if result["pass"] else "FAIL")
@@ -141,7 +144,8 @@ def main() -> int:
             report = label(source, out, cfg, quiet=False)
             result = compare(out, args.mode == "video", report["frames"])
     result.update(mode=args.mode, load_before=load_before, load_after=load_average(),
-                  seconds=report.get("seconds") if report else None)
+                  seconds=report.get("seconds") if report else None,
+                  cpu_seconds=report.get("cpu_seconds") if report else None)
     print_result(args.mode, result, report)
     if args.json:
         args.json.write_text(json.dumps(result, indent=1) + "\n")

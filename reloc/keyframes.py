@@ -123,7 +123,8 @@ def keyframes(path: Path, fps: float) -> tuple[Iterator[Keyframe], int | None]:
 def thumbnail(rgb: np.ndarray, width: int = 64) -> np.ndarray:
     h, w = rgb.shape[:2]
     grey = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
-    return cv2.resize(grey, (width, max(1, round(h * width / w))), interpolation=cv2.INTER_AREA).astype(np.float32)
+    small = cv2.resize(grey, (width, max(1, round(h * width / w))), interpolation=cv2.INTER_AREA)
+    return small.astype(np.float32)
 
 
 def count_distinct(thumbnails: list[np.ndarray], threshold: float = 2.0) -> int:

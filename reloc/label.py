@@ -110,12 +110,17 @@ def write_frames(source: Path, images_dir: Path, prefix: str, cfg: LabelConfig, 
         raise LabelError(str(e)) from None
     from_video = Path(source).is_file()
     (images_dir / prefix).mkdir(parents=True, exist_ok=True)
-    names, thumbs = [], []
+    names, thumbs, first_shape = [], [], None
     with stages.stage("frames" if not prefix else "frames/test", expected, "frame") as bar:
         try:
             for frame in frames:
                 rgb = resize_longest(frame.rgb, cfg.max_size)
                 name = frame_name(frame, prefix, from_video)
+                if thumbs and rgb.shape != first_shape:  # one camera per video: one image size
+                    raise LabelError(f"{source}: {name} is {rgb.shape[1]}x{rgb.shape[0]}, the first frame "
+                                     f"{first_shape[1]}x{first_shape[0]}; all frames of one video must "
+                                     "have the same size")
+                first_shape = rgb.shape
                 params = [cv2.IMWRITE_JPEG_QUALITY, 95] if name.lower().endswith((".jpg", ".jpeg")) else []
                 if not cv2.imwrite(str(images_dir / name), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), params):
                     raise LabelError(f"cannot write {images_dir / name}")
@@ -213,21 +218,27 @@ def record_reconstruction(rec, poses: dict[str, Pose], path: str, test_names: se
     stream.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
     points = rec.points3D.values()
     stream.log("world/points", rr.Points3D([p.xyz for p in points], colors=[p.color for p in points],
-                                           radii=0.01), static=True)
-    centres = np.array([poses[n].position for n in sorted(poses)])
-    stream.log("world/trajectory", rr.LineStrips3D([centres]), static=True)
+                                           radii=rr.Radius.ui_points(1.5)), static=True)
+    for group in ("train", "test"):  # each video's path, in frame order
+        names = sorted(n for n in poses if (n in test_names) == (group == "test"))
+        if len(names) > 1:
+            strip = np.array([poses[n].position for n in names])
+            stream.log(f"world/trajectory/{group}", rr.LineStrips3D([strip]), static=True)
+    centres = np.array([p.position for p in poses.values()])
+    frustum = 0.03 * float(np.ptp(centres, axis=0).max())  # frustum size: a small fraction of the scene
     for image in rec.images.values():
         if not image.has_pose:
             continue
         pose, cam = poses[image.name], image.camera
         group = "test" if image.name in test_names else "train"
         entity = f"world/cameras/{group}/{Path(image.name).stem}"
-        stream.log(entity, rr.Transform3D(translation=pose.position,
-                                          quaternion=quat_wxyz_to_xyzw(pose.quaternion)), static=True)
-        stream.log(f"{entity}/image", rr.Pinhole(focal_length=[cam.focal_length_x, cam.focal_length_y],
-                                                 principal_point=[cam.principal_point_x, cam.principal_point_y],
-                                                 resolution=[cam.width, cam.height], image_plane_distance=0.2),
-                   static=True)
+        rotation = rr.Quaternion(xyzw=quat_wxyz_to_xyzw(pose.quaternion))
+        stream.log(entity, rr.Transform3D(translation=pose.position, quaternion=rotation), static=True)
+        pinhole = rr.Pinhole(focal_length=[cam.focal_length_x, cam.focal_length_y],
+                             principal_point=[cam.principal_point_x, cam.principal_point_y],
+                             resolution=[cam.width, cam.height], camera_xyz=rr.ViewCoordinates.RDF,
+                             image_plane_distance=frustum)
+        stream.log(f"{entity}/image", pinhole, static=True)
     stream.flush()
 
 
@@ -252,7 +263,8 @@ def match_everything(db: Path, work: Path, names: list[str], test_names: list[st
             "verified_pairs": sfm.num_verified_pairs(db, o.min_num_matches)}
 
 
-def build_dataset(source: Path, tmp: Path, cfg: LabelConfig, test_source: Path | None, stages: Stages) -> dict:
+def build_dataset(source: Path, tmp: Path, cfg: LabelConfig, test_source: Path | None,
+                  stages: Stages) -> dict:
     images, work = tmp / "images", tmp / "work"
     work.mkdir(parents=True)
     names = write_frames(source, images, "", cfg, stages)
@@ -346,7 +358,10 @@ def label(source: str | Path, out: str | Path, cfg: LabelConfig | None = None,
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".partial", dir=out.parent))
     stages = Stages(quiet)
     try:
-        report = build_dataset(source, tmp, cfg, Path(test_source) if test_source else None, stages)
+        try:
+            report = build_dataset(source, tmp, cfg, Path(test_source) if test_source else None, stages)
+        except (sfm.SfmError, RuntimeError) as e:  # pycolmap reports its failures as RuntimeError
+            raise LabelError(f"{source}: structure from motion failed: {e}") from None
         report["seconds"] = {k: round(v, 2) for k, v in stages.seconds.items()}
         report["seconds"]["total"] = round(sum(stages.seconds.values()), 2)
         report["cpu_seconds"] = {k: round(v, 2) for k, v in stages.cpu_seconds.items()}
@@ -415,7 +430,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--known-distance", nargs=3, metavar=("FRAME_A", "FRAME_B", "DISTANCE"),
                    help="metric scale from the distance between two frames' camera centres (frame names "
                         "as written to OUT/images, e.g. frame_000010.jpg); units default to m")
-    p.add_argument("--units", help="name of the position units (default: 'units', or 'm' with --known-distance)")
+    p.add_argument("--units", help="name of the position units "
+                   "(default: 'units', or 'm' with --known-distance)")
     p.add_argument("--no-up", dest="align_up", action="store_false",
                    help="keep the SfM orientation instead of turning the estimated up to +z")
     p.add_argument("--speed-factor", type=float, default=d.speed_factor,
@@ -435,8 +451,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def config_from_args(args) -> LabelConfig:
-    o = sfm.SfmOptions(threads=args.threads, max_image_size=max(args.max_size, 1), camera_model=args.camera_model,
-                       camera_params=args.camera_params, overlap=args.overlap,
+    o = sfm.SfmOptions(threads=args.threads, max_image_size=max(args.max_size, 1),
+                       camera_model=args.camera_model, camera_params=args.camera_params, overlap=args.overlap,
                        quadratic_overlap=not args.no_quadratic, loop_candidates=args.loop_candidates,
                        seed=args.seed)
     known = None

@@ -151,7 +151,8 @@ def build_vocabulary(database: Path, path: Path, opts: SfmOptions, sample: int =
 
 
 def match_by_retrieval(database: Path, vocabulary: Path, query_names: Sequence[str], num_images: int,
-                       work_dir: Path, opts: SfmOptions, progress: Callable[[int], None] | None = None) -> None:
+                       work_dir: Path, opts: SfmOptions,
+                       progress: Callable[[int], None] | None = None) -> None:
     """Match every query image with the ``num_images`` database images most similar to it (COLMAP's
     vocabulary-tree matcher); pairs matched before are skipped. Used for loop closures and to tie a
     second video to the first. (pycolmap 4.2's VisualIndex.query returns no scores, so retrieval and
@@ -264,8 +265,9 @@ def reconstruct(database: Path, image_dir: Path, out_dir: Path, opts: SfmOptions
     pycolmap = _pycolmap()
     out_dir.mkdir(parents=True, exist_ok=True)
     callback = (lambda: progress(1)) if progress else None
-    models = pycolmap.incremental_mapping(str(database), str(image_dir), str(out_dir),
-                                          options=_pipeline_options(opts, names), next_image_callback=callback)
+    options = _pipeline_options(opts, names)
+    models = pycolmap.incremental_mapping(str(database), str(image_dir), str(out_dir), options=options,
+                                          next_image_callback=callback)
     if not models:
         raise SfmError("no initial image pair could be reconstructed (too little overlap or parallax "
                        "between the frames, or too few features)")
@@ -320,7 +322,8 @@ def unregistered_reasons(database: Path, names: Sequence[str], model, other_mode
         elif pairs.get(name, 0) == 0:
             reasons[name] = "no verified match with any other frame"
         elif name in elsewhere:
-            reasons[name] = f"in a separate, smaller model ({elsewhere[name]} frames) not connected to the largest"
+            reasons[name] = (f"in a separate, smaller model ({elsewhere[name]} frames) not connected to "
+                             "the largest")
         else:
             reasons[name] = "its pose could not be estimated from the 3D points it sees"
     return reasons

@@ -103,7 +103,7 @@ def small_walk(rooftop, tmp_path_factory):
         for n in names:
             shutil.copy(rooftop / "images" / n, root / folder / n)
     out = root / "datasets" / "walk"
-    cfg = LabelConfig(sfm=SfmOptions(threads=2, overlap=6, loop_candidates=4))
+    cfg = LabelConfig(rrd=str(root / "walk.rrd"), sfm=SfmOptions(threads=2, overlap=6, loop_candidates=4))
     report = label(root / "train", out, cfg, test_source=root / "test")
     return out, report
 
@@ -148,6 +148,7 @@ def test_label_output_is_a_dataset_folder(small_walk):
     down = np.mean([f.pose.rotation[:, 1] for f in train.frames], axis=0)
     assert down[2] < -0.8
     assert not leftovers(out.parent)
+    assert (out.parent.parent / "walk.rrd").stat().st_size > 10_000  # points and camera frustums
 
 
 # ----------------------------------------------------------------------------- bad input
