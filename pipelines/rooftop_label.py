@@ -62,6 +62,15 @@ def encode_video(images: list[Path], path: Path, fps: int = VIDEO_FPS) -> Path:
     return path
 
 
+def known_intrinsics() -> dict:
+    """The reference calibration as --camera-model OPENCV --camera-params would give it."""
+    meta = json.loads((REFERENCE / "transforms.json").read_text())
+    k = 480 / meta["w"]  # the shared frames are the capture downscaled to 480x270
+    params = [meta["fl_x"] * k, meta["fl_y"] * k, meta["cx"] * k, meta["cy"] * k,
+              meta["k1"], meta["k2"], meta["p1"], meta["p2"]]
+    return {"camera_model": "OPENCV", "camera_params": ",".join(f"{v:.6g}" for v in params)}
+
+
 def reference_name(name: str, from_video: bool) -> str:
     """Our image name -> the reference file name."""
     if not from_video:
@@ -118,6 +127,10 @@ def main() -> int:
     p.add_argument("--out", type=Path, help="output dataset (default: datasets/rooftop_label for folder, a "
                    "temporary folder for video)")
     p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--mapper", choices=("global", "incremental"), default="global")
+    p.add_argument("--known-intrinsics", action="store_true",
+                   help="give the capture's calibration (transforms.json, scaled to 480x270) as a user would "
+                        "with --camera-model OPENCV --camera-params; default: estimated")
     p.add_argument("--json", type=Path, help="write the numbers here")
     args = p.parse_args()
     images = sorted((REFERENCE / "images").glob("frame_*.png"))
@@ -131,8 +144,9 @@ def main() -> int:
         result = compare(dataset, from_video, meta.get("frames", len(images)))
         report = meta or None
     else:
+        camera = known_intrinsics() if args.known_intrinsics else {}
         cfg = LabelConfig(fps=VIDEO_FPS if args.mode == "video" else 2.0, overwrite=True,
-                          sfm=SfmOptions(threads=args.threads))
+                          sfm=SfmOptions(threads=args.threads, mapper=args.mapper, **camera))
         with tempfile.TemporaryDirectory(prefix="rooftop_label_") as tmp:
             if args.mode == "folder":
                 source, out = REFERENCE / "images", args.out or ROOT / "datasets" / "rooftop_label"
@@ -143,7 +157,8 @@ def main() -> int:
                 out = args.out or Path(tmp) / "rooftop_label_video"
             report = label(source, out, cfg, quiet=False)
             result = compare(out, args.mode == "video", report["frames"])
-    result.update(mode=args.mode, load_before=load_before, load_after=load_average(),
+    result.update(mode=args.mode, mapper=args.mapper, known_intrinsics=args.known_intrinsics,
+                  load_before=load_before, load_after=load_average(),
                   seconds=report.get("seconds") if report else None,
                   cpu_seconds=report.get("cpu_seconds") if report else None)
     print_result(args.mode, result, report)

@@ -4,7 +4,9 @@ Structure from motion (pycolmap) on a video of the place gives every frame a cam
 poses become a dataset folder that ``reloc.train`` and ``reloc.evaluate`` open directly:
 
     VIDEO or image folder ─► sharpest frame per 1/fps window ─► SIFT ─► pairs (video neighbours +
-    loop closures by retrieval) ─► matching ─► incremental mapping (largest model kept)
+    loop closures by retrieval) ─► matching ─► focal length from the view graph ─► global mapping
+    (largest model kept) ─► drop frames that jump away from their neighbours ─► grow the missing
+    frames back from their neighbours (PnP) ─► bundle adjustment
     [--test-video ─► its frames registered into the same model, train poses fixed]
     ─► world frame (up = +z, optional metric scale) ─► OUT/ (COLMAP model, images, poses, split)
 
@@ -55,7 +57,8 @@ class LabelConfig:
     test_block: int = 10  # without a test video: blocks of test_block frames...
     test_every: int = 4  # ...of which every test_every-th (the 4th, 8th, ...) is test
     align_up: bool = True
-    speed_factor: float = 8.0  # drop frames whose camera moves faster than this x the median (0 = keep all)
+    recalibrate: bool = False  # with estimated intrinsics: map again from the self-calibrated camera
+    speed_factor: float = 4.0  # drop frames whose camera moves faster than this x the median (0 = keep all)
     scale: float = 1.0
     known_distance: tuple[str, str, float] | None = None  # two frame names and their distance
     units: str | None = None
@@ -243,6 +246,11 @@ def record_reconstruction(rec, poses: dict[str, Pose], path: str, test_names: se
 
 
 # ----------------------------------------------------------------------------- the pipeline
+def has_pose(model, name: str) -> bool:
+    image = model.find_image_with_name(name)
+    return image is not None and image.has_pose
+
+
 def match_everything(db: Path, work: Path, names: list[str], test_names: list[str], cfg: LabelConfig,
                      stages: Stages) -> dict:
     """Video neighbours within each video, then retrieval: loop closures for every loop_period-th frame,
@@ -263,6 +271,28 @@ def match_everything(db: Path, work: Path, names: list[str], test_names: list[st
             "verified_pairs": sfm.num_verified_pairs(db, o.min_num_matches)}
 
 
+def map_and_repair(db: Path, images: Path, out_dir: Path, names: list[str], cfg: LabelConfig,
+                   stages: Stages, tag: str) -> tuple:
+    """Map, drop frames that jump away from their neighbours, grow the missing ones back, drop those
+    that still jump. Returns (largest model, all models, {name: reason} of the frames dropped)."""
+    o = cfg.sfm
+    with stages.stage(f"mapping{tag}", len(names), "image") as bar:
+        try:
+            model, models = sfm.reconstruct(db, images, out_dir, o, names, progress=bar.update,
+                                            calibrate=not tag)
+        except sfm.SfmError as e:
+            raise LabelError(f"{images}: structure from motion failed: {e}") from None
+    rejected = sfm.reject_jumps(model, names, cfg.speed_factor) if cfg.speed_factor > 0 else {}
+    missing = sum(1 for n in names if not has_pose(model, n))
+    if missing:  # frames left out or rejected: grow them back from their registered neighbours
+        with stages.stage(f"reregister{tag}", missing, "image") as bar:
+            sfm.register_missing(db, model, names, o, progress=bar.update)
+        if cfg.speed_factor > 0:
+            rejected = {n: r for n, r in rejected.items() if not has_pose(model, n)}
+            rejected |= sfm.reject_jumps(model, names, cfg.speed_factor)
+    return model, models, rejected
+
+
 def build_dataset(source: Path, tmp: Path, cfg: LabelConfig, test_source: Path | None,
                   stages: Stages) -> dict:
     images, work = tmp / "images", tmp / "work"
@@ -277,12 +307,13 @@ def build_dataset(source: Path, tmp: Path, cfg: LabelConfig, test_source: Path |
             sfm.extract_features(db, images, test_names, o, progress=bar.update)
     matching = match_everything(db, work, names, test_names, cfg, stages)
 
-    with stages.stage("mapping", len(names), "image") as bar:
-        try:
-            model, models = sfm.reconstruct(db, images, work / "models", o, names, progress=bar.update)
-        except sfm.SfmError as e:
-            raise LabelError(f"{source}: structure from motion failed: {e}") from None
-    rejected = sfm.reject_jumps(model, names, cfg.speed_factor) if cfg.speed_factor > 0 else {}
+    model, models, rejected = map_and_repair(db, images, work / "models", names, cfg, stages, "")
+    if cfg.recalibrate and not o.camera_params and o.mapper == "global":
+        # Second pass from the self-calibrated camera: global mapping is only as good as its focal prior
+        # (rooftop: 0.51 % of the extent with the true calibration, 1.22 % estimated). Off by default: on
+        # the rooftop video it gave 1.58 %, no better than one pass.
+        sfm.copy_cameras_to_database(model, db)
+        model, models, rejected = map_and_repair(db, images, work / "models2", names, cfg, stages, "2")
     n_reg = sum(1 for im in model.images.values() if im.has_pose)
     if n_reg < cfg.min_registered * len(names):
         raise LabelError(f"{source}: structure from motion registered only {n_reg} of {len(names)} frames "
@@ -422,6 +453,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--camera-model", default=s.camera_model, help="COLMAP camera model, shared per video")
     p.add_argument("--camera-params", default="", help="known intrinsics in the model's order at the "
                    "written image size, e.g. SIMPLE_RADIAL 'f,cx,cy,k'; kept fixed (default: estimated)")
+    p.add_argument("--mapper", choices=["global", "incremental"], default=s.mapper,
+                   help="global SfM (GLOMAP, default: faster and, on video, more robust) or COLMAP's "
+                        "incremental mapper")
+    p.add_argument("--recalibrate", action="store_true",
+                   help="estimated intrinsics: map a second time from the self-calibrated camera")
     p.add_argument("--overlap", type=int, default=s.overlap, help="video neighbours matched per frame")
     p.add_argument("--no-quadratic", action="store_true", help="do not also match frames 2^k apart")
     p.add_argument("--loop-candidates", type=int, default=s.loop_candidates,
@@ -454,7 +490,7 @@ def config_from_args(args) -> LabelConfig:
     o = sfm.SfmOptions(threads=args.threads, max_image_size=max(args.max_size, 1),
                        camera_model=args.camera_model, camera_params=args.camera_params, overlap=args.overlap,
                        quadratic_overlap=not args.no_quadratic, loop_candidates=args.loop_candidates,
-                       seed=args.seed)
+                       seed=args.seed, mapper=args.mapper)
     known = None
     if args.known_distance:
         a, b, dist = args.known_distance
@@ -463,7 +499,8 @@ def config_from_args(args) -> LabelConfig:
         except ValueError:
             raise LabelError(f"--known-distance: {dist!r} is not a number") from None
     return LabelConfig(fps=args.fps, max_size=args.max_size, min_registered=args.min_registered,
-                       align_up=args.align_up, speed_factor=args.speed_factor, scale=args.scale,
+                       align_up=args.align_up, recalibrate=args.recalibrate, speed_factor=args.speed_factor,
+                       scale=args.scale,
                        known_distance=known, units=args.units,
                        keep_database=args.keep_database, overwrite=args.overwrite, verbose=args.verbose,
                        rrd=args.rrd, sfm=o)

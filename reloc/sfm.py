@@ -46,6 +46,12 @@ class SfmOptions:
     loop_candidates: int = 10  # ...and is matched with this many most similar far-away frames
     vocabulary_words: int = 1024  # size of the scene's own visual vocabulary
     min_num_matches: int = 15  # verified inliers for a pair to count
+    # Global SfM (GLOMAP: rotation averaging, then all positions at once) instead of COLMAP's incremental
+    # mapper. On the rooftop walk (480x270, repeated lattice railings, far skyline) incremental mapping
+    # let wrong registrations grow into broken models (81 % registered, centre RMSE 29 % of the extent,
+    # 637 s); global mapping registered every frame in 72 s with the error confined to the first stairs.
+    mapper: str = "global"  # or "incremental"
+    reregister_min_inliers: int = 15  # PnP inliers to re-register a frame next to registered ones
     seed: int = 0  # fixes RANSAC and the mapper's choices, so reruns give the same model
 
 
@@ -65,9 +71,10 @@ def _pycolmap():
 
 
 def set_colmap_logging(verbose: bool) -> None:
-    """COLMAP logs every image at INFO level; keep warnings only unless ``verbose``."""
+    """COLMAP logs every image at INFO level and Ceres warns of every rejected solver step; keep errors
+    only unless ``verbose`` (the report says what registered and why the rest did not)."""
     pycolmap = _pycolmap()
-    pycolmap.logging.minloglevel = pycolmap.logging.INFO if verbose else pycolmap.logging.WARNING
+    pycolmap.logging.minloglevel = pycolmap.logging.INFO if verbose else pycolmap.logging.ERROR
 
 
 def image_ids_by_name(database: Path) -> dict[str, int]:
@@ -257,17 +264,68 @@ def _pipeline_options(opts: SfmOptions, names: Sequence[str] | None):
     return options
 
 
+def _global_options(opts: SfmOptions, names: Sequence[str] | None):
+    pycolmap = _pycolmap()
+    options = pycolmap.GlobalPipelineOptions()
+    options.num_threads = opts.threads
+    options.random_seed = opts.seed
+    options.min_num_matches = opts.min_num_matches
+    options.mapper.global_positioning.use_gpu = False  # CPU build: skip the fallback warnings
+    options.mapper.bundle_adjustment.ceres.use_gpu = False
+    if opts.camera_params:  # known intrinsics stay as given
+        options.mapper.bundle_adjustment.refine_focal_length = False
+        options.mapper.bundle_adjustment.refine_extra_params = False
+    if names:
+        options.image_names = list(names)
+    return options
+
+
+def calibrate_focal_lengths(database: Path, opts: SfmOptions) -> None:
+    """Estimate each camera's focal length from the fundamental matrices of its verified pairs (COLMAP's
+    view-graph calibrator) and upgrade the pairs to calibrated geometry. Global mapping needs a good focal
+    prior; the default guess (1.2 x the image size) broke the rooftop model (RMSE 26 % of the extent),
+    the calibrated one (412 px, true 419) did not."""
+    pycolmap = _pycolmap()
+    options = pycolmap.ViewGraphCalibrationOptions()
+    options.random_seed = opts.seed
+    if not pycolmap.calibrate_view_graph(str(database), options):
+        raise SfmError("the focal length could not be estimated from the frame pairs (too few verified "
+                       "pairs); give the intrinsics with --camera-params")
+
+
+def copy_cameras_to_database(model, database: Path) -> None:
+    """Write the model's (bundle-adjusted) cameras into the database as focal-length priors for a
+    second mapping pass."""
+    pycolmap = _pycolmap()
+    with pycolmap.Database.open(str(database)) as db:
+        for camera in model.cameras.values():
+            camera.has_prior_focal_length = True
+            db.update_camera(camera)
+
+
 def reconstruct(database: Path, image_dir: Path, out_dir: Path, opts: SfmOptions,
-                names: Sequence[str] | None = None, progress: Callable[[int], None] | None = None):
-    """Incremental mapping of ``names`` (default: every image of the database). Returns
+                names: Sequence[str] | None = None, progress: Callable[[int], None] | None = None,
+                calibrate: bool = True):
+    """Map ``names`` (default: every image of the database) with the mapper of ``opts``. Returns
     ``(largest, models)``: the reconstruction with most registered images and the list of all models
-    found, largest first. Raises SfmError when no model could be started."""
+    found, largest first. ``calibrate``: estimate the focal length from the view graph first (global
+    mapping with unknown intrinsics). Raises SfmError when no model could be started."""
     pycolmap = _pycolmap()
     out_dir.mkdir(parents=True, exist_ok=True)
-    callback = (lambda: progress(1)) if progress else None
-    options = _pipeline_options(opts, names)
-    models = pycolmap.incremental_mapping(str(database), str(image_dir), str(out_dir), options=options,
-                                          next_image_callback=callback)
+    if opts.mapper == "global":
+        if calibrate and not opts.camera_params:
+            calibrate_focal_lengths(database, opts)
+        models = pycolmap.global_mapping(str(database), str(image_dir), str(out_dir),
+                                         options=_global_options(opts, names))
+        if progress and models:
+            progress(max(r.num_reg_images() for r in models.values()))
+    elif opts.mapper == "incremental":
+        callback = (lambda: progress(1)) if progress else None
+        models = pycolmap.incremental_mapping(str(database), str(image_dir), str(out_dir),
+                                              options=_pipeline_options(opts, names),
+                                              next_image_callback=callback)
+    else:
+        raise SfmError(f"unknown mapper {opts.mapper!r}: choose global or incremental")
     if not models:
         raise SfmError("no initial image pair could be reconstructed (too little overlap or parallax "
                        "between the frames, or too few features)")
@@ -295,6 +353,66 @@ def register_images(database: Path, image_dir: Path, model, new_names: Sequence[
     if not models:
         return model
     return max(models.values(), key=lambda r: r.num_reg_images())
+
+
+def register_missing(database: Path, model, names_in_order: Sequence[str], opts: SfmOptions,
+                     progress: Callable[[int], None] | None = None, reach: int = 2,
+                     max_sweeps: int = 3) -> list[str]:
+    """Register the frames of one video that ``model`` lacks, growing from their registered neighbours
+    (at most ``reach`` frames away) backwards and forwards by PnP on the model's points, triangulating
+    each new frame's points for the next; then retriangulate and bundle-adjust everything. This recovers
+    frames that global mapping left out or that :func:`reject_jumps` removed (rooftop: the first 18
+    stairs frames see too few 3D points until their neighbours' points are triangulated). Modifies
+    ``model`` in place; returns the names added."""
+    pycolmap = _pycolmap()
+    ids = {im.name: im.image_id for im in model.images.values()}
+    order = [n for n in names_in_order if n in ids]
+    position = {n: k for k, n in enumerate(order)}
+    missing = [n for n in order if not model.images[ids[n]].has_pose]
+    if not missing:
+        return []
+    with pycolmap.Database.open(str(database)) as db:
+        cache_options = pycolmap.DatabaseCacheOptions()
+        cache_options.min_num_matches = opts.min_num_matches
+        cache = pycolmap.DatabaseCache.create(db, cache_options)
+    mapper = pycolmap.IncrementalMapper(cache)
+    mapper.begin_reconstruction(model)
+    options = pycolmap.IncrementalMapperOptions()
+    options.num_threads, options.random_seed = opts.threads, opts.seed
+    options.abs_pose_min_num_inliers = opts.reregister_min_inliers
+    known = bool(opts.camera_params)
+    options.abs_pose_refine_focal_length = options.abs_pose_refine_extra_params = not known
+    triangulation = pycolmap.IncrementalTriangulatorOptions()
+    for image in list(model.images.values()):  # more points for the missing frames to see
+        if image.has_pose:
+            mapper.triangulate_image(triangulation, image.image_id)
+
+    def registered(k: int) -> bool:
+        return 0 <= k < len(order) and model.images[ids[order[k]]].has_pose
+
+    added: list[str] = []
+    for _ in range(max_sweeps):
+        before = len(added)
+        for name in list(reversed(missing)) + missing:  # backwards from later frames, then forwards
+            k = position[name]
+            if registered(k) or not any(registered(k + d) for d in range(-reach, reach + 1) if d):
+                continue
+            if mapper.register_next_image(options, ids[name]):
+                mapper.triangulate_image(triangulation, ids[name])
+                added.append(name)
+                if progress:
+                    progress(1)
+        if len(added) == before:
+            break
+    if added:
+        bundle = pycolmap.BundleAdjustmentOptions()
+        bundle.refine_principal_point = False
+        bundle.refine_focal_length = bundle.refine_extra_params = not known
+        mapper.complete_and_merge_tracks(triangulation)
+        mapper.retriangulate(triangulation)
+        mapper.iterative_global_refinement(5, 0.0005, options, bundle, triangulation, False)
+    mapper.end_reconstruction(False)
+    return added
 
 
 def reconstruction_stats(rec) -> dict:
@@ -331,16 +449,19 @@ def unregistered_reasons(database: Path, names: Sequence[str], model, other_mode
 
 # ----------------------------------------------------------------------------- sanity of video poses
 def consistent_chain(centres: np.ndarray, frame_numbers: Sequence[int], max_speed: float,
-                     window: int = 60) -> list[int]:
+                     window: int = 60, max_gap_credit: int = 3) -> list[int]:
     """Indices of the longest chain of frames, in video order, along which the camera never moves faster
     than ``max_speed`` (distance per frame number). Dynamic programming over the ``window`` previous
-    frames, so a frame may be skipped."""
+    frames, so a frame may be skipped; a link over skipped frames is allowed at most ``max_gap_credit``
+    frames' worth of distance, so that a piece of the video placed far away cannot be joined to the rest
+    by skipping the few frames in between (rooftop: the first stairs, 12 units off, joined over 3 frames)."""
     n = len(centres)
     length, previous = np.ones(n, int), np.full(n, -1)
     for j in range(n):
         for i in range(max(0, j - window), j):
             gap = frame_numbers[j] - frame_numbers[i]
-            if length[i] + 1 > length[j] and np.linalg.norm(centres[j] - centres[i]) <= max_speed * gap:
+            reach = max_speed * min(gap, max_gap_credit)
+            if length[i] + 1 > length[j] and np.linalg.norm(centres[j] - centres[i]) <= reach:
                 length[j], previous[j] = length[i] + 1, i
     chain, j = [], int(np.argmax(length)) if n else -1
     while j >= 0:
@@ -349,7 +470,7 @@ def consistent_chain(centres: np.ndarray, frame_numbers: Sequence[int], max_spee
     return chain[::-1]
 
 
-def reject_jumps(rec, names_in_order: Sequence[str], speed_factor: float = 8.0) -> dict[str, str]:
+def reject_jumps(rec, names_in_order: Sequence[str], speed_factor: float = 4.0) -> dict[str, str]:
     """Deregister the frames of one video whose camera centre jumps away from its neighbours in time.
 
     A hand-held camera moves smoothly, but a frame that sees only far-away points (a pan across a
@@ -366,6 +487,7 @@ def reject_jumps(rec, names_in_order: Sequence[str], speed_factor: float = 8.0) 
     spread = np.median(np.linalg.norm(centres - np.median(centres, axis=0), axis=1))
     speed = max(float(np.median(steps)), 1e-3 * float(spread))  # a camera that mostly stands still
     keep = set(consistent_chain(centres, numbers, speed_factor * speed))
+    keep -= set(off_the_path(centres, numbers, keep, speed))
     rejected = {}
     for k, (_, name) in enumerate(ordered):
         if k not in keep:
@@ -373,6 +495,20 @@ def reject_jumps(rec, names_in_order: Sequence[str], speed_factor: float = 8.0) 
             rejected[name] = ("pose rejected: its camera centre jumps away from the neighbouring frames "
                               "(registered from far-away points only, so its position is unreliable)")
     return rejected
+
+
+def off_the_path(centres: np.ndarray, numbers: Sequence[int], keep: set[int], speed: float,
+                 max_offset: float = 2.5) -> list[int]:
+    """Kept frames whose centre lies more than ``max_offset`` median steps from the midpoint of their two
+    direct neighbours: a single misplaced frame, too close for the speed test (a hand-held camera cannot
+    leave its path and come back within two frames; a sharp turn at full speed gives about 0.7 steps)."""
+    out = []
+    for k in range(1, len(centres) - 1):
+        if {k - 1, k, k + 1} <= keep and numbers[k + 1] - numbers[k - 1] == 2:
+            offset = np.linalg.norm(centres[k] - (centres[k - 1] + centres[k + 1]) / 2)
+            if offset > max_offset * speed:
+                out.append(k)
+    return out
 
 
 # ----------------------------------------------------------------------------- world frame

@@ -14,7 +14,17 @@ from reloc.datasets import open_dataset
 from reloc.geometry import Pose, rotation_error_deg, rotvec_to_quat, umeyama_sim3
 from reloc.keyframes import count_distinct, sharpest_per_window, sharpness, thumbnail, video_keyframes
 from reloc.label import LabelConfig, LabelError, block_split, label, main
-from reloc.sfm import SfmOptions, rotation_taking, sequential_pairs, unique_pairs, up_direction
+from reloc.sfm import (
+    SfmOptions,
+    camera_poses,
+    consistent_chain,
+    off_the_path,
+    register_missing,
+    rotation_taking,
+    sequential_pairs,
+    unique_pairs,
+    up_direction,
+)
 from reloc.stream.sources import SourceFrame
 
 # 32 consecutive frames up the staircase: every fourth is held out as a separate "test walk".
@@ -72,6 +82,22 @@ def test_up_direction_ignores_a_constant_pitch():
     np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-12)
 
 
+def test_a_piece_of_the_walk_placed_far_away_is_not_joined_over_a_short_gap():
+    # 40 frames walking along x at 0.3 a frame; frames 0-9 were placed 12 units off, 10-11 are missing
+    numbers = [k for k in range(40) if k not in (10, 11)]
+    centres = np.array([[0.3 * k + (12.0 if k < 10 else 0.0), 0, 0] for k in numbers])
+    chain = consistent_chain(centres, numbers, max_speed=4 * 0.3)
+    assert [numbers[i] for i in chain] == list(range(12, 40))
+
+
+def test_a_single_frame_off_the_path_is_found_but_a_sharp_turn_is_not():
+    numbers = list(range(30))
+    path = [[0.3 * k, 0, 0] if k < 15 else [4.2, 0.3 * (k - 14), 0] for k in numbers]  # 90 degree turn
+    centres = np.array(path, float)
+    centres[22] += [1.0, 0, 0]  # 3.3 steps sideways
+    assert off_the_path(centres, numbers, set(range(30)), speed=0.3) == [22]
+
+
 def test_sharpest_frame_of_each_window_is_kept(rooftop):
     sharp = cv2.cvtColor(cv2.imread(str(rooftop / "images" / "frame_00050.png")), cv2.COLOR_BGR2RGB)
     blurred = cv2.GaussianBlur(sharp, (9, 9), 3)
@@ -108,8 +134,6 @@ def small_walk(rooftop, tmp_path_factory):
     return out, report
 
 
-@pytest.mark.xfail(strict=False, reason="issue 4 open: on the rooftop subset the labelled camera centres do not yet "
-                   "match the reference within 2 % of the extent after Sim3 (RMSE about 2.8 of 6.5 units)")
 def test_label_registers_the_walk_and_matches_the_reference(small_walk, rooftop):
     out, report = small_walk
     assert report["registered"] >= 0.8 * len(SUBSET)
@@ -124,9 +148,41 @@ def test_label_registers_the_walk_and_matches_the_reference(small_walk, rooftop)
     sim = umeyama_sim3(A, B)
     extent = np.ptp(B, axis=0).max()
     rmse = np.sqrt((np.linalg.norm(sim.apply_points(A) - B, axis=1) ** 2).mean())
-    rot = [rotation_error_deg(sim.apply_pose(ours[n]), ref[n]) for n in names]
     assert rmse < 0.02 * extent, (rmse, extent)
-    assert np.median(rot) < 2.0
+    # Rotations relative to the first frame: a similarity fitted to 26 nearly collinear centres has a
+    # rotation uncertain by about 2 degrees, which would show as the same offset on every frame.
+    first = names[0]
+    rot = [rotation_error_deg(Pose.from_camera_to_world(np.c_[ours[first].rotation.T @ ours[n].rotation,
+                                                              np.zeros(3)]),
+                              Pose.from_camera_to_world(np.c_[ref[first].rotation.T @ ref[n].rotation,
+                                                              np.zeros(3)])) for n in names[1:]]
+    assert np.median(rot) < 1.0, rot
+
+
+def test_register_missing_grows_frames_back_from_their_neighbours(small_walk):
+    import pycolmap
+
+    out, _ = small_walk
+    model = pycolmap.Reconstruction(str(out / "sparse" / "0"))
+    before = camera_poses(model)
+    names = sorted(n for n in before if not n.startswith("test/"))
+    dropped = names[10:13]  # three frames in a row, regrown from both sides
+    kept = [n for n in names if n not in dropped]
+    for name in dropped:
+        model.deregister_frame(model.find_image_with_name(name).frame_id)
+    added = register_missing(out / "database.db", model, names, SfmOptions(threads=1))  # 1: repeatable
+    assert sorted(added) == dropped
+    after = camera_poses(model)
+    # the final bundle adjustment moves the whole model a little: compare in the frame of the kept frames
+    sim = umeyama_sim3(np.array([after[n].position for n in kept]), np.array([before[n].position for n in kept]))
+    extent = np.ptp([p.position for p in before.values()], axis=0).max()
+    anchor = names[9]  # rotations relative to a kept neighbour do not depend on the alignment
+    for name in dropped:
+        assert np.linalg.norm(sim.apply_points(after[name].position[None])[0] - before[name].position) < 0.02 * extent
+        turn_before = before[anchor].rotation.T @ before[name].rotation
+        turn_after = after[anchor].rotation.T @ after[name].rotation
+        angle = np.degrees(np.arccos(np.clip((np.trace(turn_before.T @ turn_after) - 1) / 2, -1, 1)))
+        assert angle < 1.0
 
 
 def test_label_output_is_a_dataset_folder(small_walk):
