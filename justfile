@@ -29,8 +29,9 @@ bench-filter:
     {{py}} pipelines/rooftop_filter.py
 
 # label the rooftop frames with pycolmap and compare to the reference poses
-bench-label:
-    {{py}} pipelines/rooftop_label.py
+# (just bench-label video, just bench-label folder --known-intrinsics)
+bench-label MODE="folder" *ARGS:
+    {{py}} pipelines/rooftop_label.py {{MODE}} {{ARGS}}
 
 # robustness table: corruptions x severities, PoseNet vs SIFT peer
 bench-robust:

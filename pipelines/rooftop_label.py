@@ -3,6 +3,7 @@
     python pipelines/rooftop_label.py folder [--out datasets/rooftop_label]
     python pipelines/rooftop_label.py video  [--out DIR]      # encodes the frames to a video first
     python pipelines/rooftop_label.py check DATASET            # only compare an existing output
+    ... folder|video --known-intrinsics                         # the capture's calibration, as a user gives it
 
 ``folder`` labels ../shared/data/rooftop/images (302 frames, 480x270) as an image folder; ``video`` encodes
 those frames into an H.264 video at 10 fps in a temporary folder and labels it with ``--fps 10`` (the

@@ -276,12 +276,9 @@ def map_and_repair(db: Path, images: Path, out_dir: Path, names: list[str], cfg:
     """Map, drop frames that jump away from their neighbours, grow the missing ones back, drop those
     that still jump. Returns (largest model, all models, {name: reason} of the frames dropped)."""
     o = cfg.sfm
-    with stages.stage(f"mapping{tag}", len(names), "image") as bar:
-        try:
-            model, models = sfm.reconstruct(db, images, out_dir, o, names, progress=bar.update,
-                                            calibrate=not tag)
-        except sfm.SfmError as e:
-            raise LabelError(f"{images}: structure from motion failed: {e}") from None
+    with stages.stage(f"mapping{tag}", len(names), "image") as bar:  # SfmError: label() names the source
+        model, models = sfm.reconstruct(db, images, out_dir, o, names, progress=bar.update,
+                                        calibrate=not tag)
     rejected = sfm.reject_jumps(model, names, cfg.speed_factor) if cfg.speed_factor > 0 else {}
     missing = sum(1 for n in names if not has_pose(model, n))
     if missing:  # frames left out or rejected: grow them back from their registered neighbours

@@ -22,7 +22,8 @@ def _load(result: dict) -> str:
     load = result.get("load_average")
     if not load:
         return ""
-    busy = max(load["start"], load["end"]) > 0.75 * result["cpu_count"]  # more than this run on the CPUs
+    # this run alone keeps the load near the core count (its threads); well above it, others were running
+    busy = max(load["start"], load["end"]) > result["cpu_count"] + 0.5
     return (
         f" (load average {load['start']:.1f} at the start, {load['end']:.1f} at the end"
         + ("; other work shared the CPUs, so the times per query are inflated" if busy else "")
