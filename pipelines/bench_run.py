@@ -23,9 +23,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+from common import ROOT, default_model  # also puts the project root on sys.path
 
 from reloc.checkpoint import load_checkpoint
 from reloc.datasets import open_dataset
@@ -37,16 +35,6 @@ from reloc.stream.timing import streaming_threads
 from reloc.stream.tum import WithGroundTruth, write_tum
 
 FPS = 30
-
-
-def default_model() -> Path:
-    final = ROOT / "runs" / "rooftop" / "model.pt"
-    if final.is_file():
-        return final
-    candidates = sorted((ROOT / "runs").glob("*/model.pt"), key=lambda p: p.stat().st_mtime)
-    if not candidates:
-        raise SystemExit("error: no runs/*/model.pt; train one (just bench-rooftop) or pass --model")
-    return candidates[-1]
 
 
 def make_video(data: Path, folder: Path) -> tuple[Path, Path, int]:

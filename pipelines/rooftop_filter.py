@@ -20,9 +20,7 @@ import sys
 from pathlib import Path
 
 import torch
-
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+from common import ROOT, default_model  # also puts the project root on sys.path
 
 from reloc.checkpoint import load_checkpoint
 from reloc.predict import Predictor
@@ -30,16 +28,6 @@ from reloc.run import make_confidence, make_filter
 from reloc.stream.loop import StreamLoop
 from reloc.stream.sources import open_source
 from reloc.stream.summary import accuracy, segments
-
-
-def default_model() -> Path:
-    final = ROOT / "runs" / "rooftop" / "model.pt"
-    if final.is_file():
-        return final
-    candidates = sorted((ROOT / "runs").glob("*/model.pt"), key=lambda p: p.stat().st_mtime)
-    if not candidates:
-        raise SystemExit("error: no runs/*/model.pt; train one (just bench-rooftop) or pass --model")
-    return candidates[-1]
 
 
 def evaluate_filter(model: Path, data: Path, bf16: bool = False, overrides: dict | None = None) -> dict:

@@ -12,25 +12,13 @@ OUT/robust_severity.png, OUT/grid.png and, with --clips, the night_3 clip under 
 from __future__ import annotations
 
 import argparse
-import glob
-import os
 import sys
 import time
 from pathlib import Path
 
+from common import ROOT, default_model
+
 from reloc.robust.__main__ import main as robust
-
-ROOT = Path(__file__).resolve().parents[1]
-
-
-def default_model() -> str:
-    final = ROOT / "runs" / "rooftop" / "model.pt"
-    if final.is_file():
-        return str(final)
-    models = glob.glob(str(ROOT / "runs" / "*" / "model.pt"))
-    if not models:
-        sys.exit("error: no runs/*/model.pt; train one with python pipelines/rooftop.py")
-    return max(models, key=os.path.getmtime)
 
 
 def main() -> int:
@@ -44,7 +32,7 @@ def main() -> int:
     p.add_argument("--levels", default="1-5")
     p.add_argument("--clips", action="store_true", help="also write the night_3 clip (mp4 + frames)")
     args = p.parse_args()
-    model = args.model or default_model()
+    model = args.model or str(default_model())
     out = Path(args.out) if args.out else Path(model).parent / "robust"
     t0 = time.perf_counter()
     common = ["--seed", "0"]

@@ -1,0 +1,21 @@
+"""What the pipeline scripts share: the project root and the model they evaluate by default."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:  # the scripts run as `python pipelines/NAME.py`, not installed
+    sys.path.insert(0, str(ROOT))
+
+
+def default_model() -> Path:
+    """runs/rooftop/model.pt (what pipelines/rooftop.py trains), else the newest runs/*/model.pt."""
+    final = ROOT / "runs" / "rooftop" / "model.pt"
+    if final.is_file():
+        return final
+    candidates = sorted((ROOT / "runs").glob("*/model.pt"), key=lambda p: p.stat().st_mtime)
+    if not candidates:
+        raise SystemExit("error: no runs/*/model.pt; train one (just bench-rooftop) or pass --model")
+    return candidates[-1]
