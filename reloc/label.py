@@ -272,13 +272,14 @@ def match_everything(db: Path, work: Path, names: list[str], test_names: list[st
 
 
 def map_and_repair(db: Path, images: Path, out_dir: Path, names: list[str], cfg: LabelConfig,
-                   stages: Stages, tag: str) -> tuple:
+                   stages: Stages, tag: str = "", calibrate: bool = True) -> tuple:
     """Map, drop frames that jump away from their neighbours, grow the missing ones back, drop those
-    that still jump. Returns (largest model, all models, {name: reason} of the frames dropped)."""
+    that still jump. ``tag`` suffixes the stage names of a second pass; ``calibrate``: estimate the
+    focal length first. Returns (largest model, all models, {name: reason} of the frames dropped)."""
     o = cfg.sfm
     with stages.stage(f"mapping{tag}", len(names), "image") as bar:  # SfmError: label() names the source
         model, models = sfm.reconstruct(db, images, out_dir, o, names, progress=bar.update,
-                                        calibrate=not tag)
+                                        calibrate=calibrate)
     rejected = sfm.reject_jumps(model, names, cfg.speed_factor) if cfg.speed_factor > 0 else {}
     missing = sum(1 for n in names if not has_pose(model, n))
     if missing:  # frames left out or rejected: grow them back from their registered neighbours
@@ -304,13 +305,14 @@ def build_dataset(source: Path, tmp: Path, cfg: LabelConfig, test_source: Path |
             sfm.extract_features(db, images, test_names, o, progress=bar.update)
     matching = match_everything(db, work, names, test_names, cfg, stages)
 
-    model, models, rejected = map_and_repair(db, images, work / "models", names, cfg, stages, "")
+    model, models, rejected = map_and_repair(db, images, work / "models", names, cfg, stages)
     if cfg.recalibrate and not o.camera_params and o.mapper == "global":
         # Second pass from the self-calibrated camera: global mapping is only as good as its focal prior
         # (rooftop: 0.51 % of the extent with the true calibration, 1.22 % estimated). Off by default: on
         # the rooftop video it gave 1.58 %, no better than one pass.
         sfm.copy_cameras_to_database(model, db)
-        model, models, rejected = map_and_repair(db, images, work / "models2", names, cfg, stages, "2")
+        model, models, rejected = map_and_repair(db, images, work / "models2", names, cfg, stages, "2",
+                                                  calibrate=False)
     n_reg = sum(1 for im in model.images.values() if im.has_pose)
     if n_reg < cfg.min_registered * len(names):
         raise LabelError(f"{source}: structure from motion registered only {n_reg} of {len(names)} frames "

@@ -247,36 +247,34 @@ def num_verified_pairs(database: Path, min_inliers: int) -> int:
 
 
 # ----------------------------------------------------------------------------- mapping
-def _pipeline_options(opts: SfmOptions, names: Sequence[str] | None):
-    pycolmap = _pycolmap()
-    options = pycolmap.IncrementalPipelineOptions()
+def _shared_options(options, opts: SfmOptions, names: Sequence[str] | None):
+    """What the incremental and the global pipeline options have in common."""
     options.num_threads = opts.threads
     options.random_seed = opts.seed
     options.min_num_matches = opts.min_num_matches
+    if names:
+        options.image_names = list(names)
+    return options
+
+
+def _pipeline_options(opts: SfmOptions, names: Sequence[str] | None):
+    options = _shared_options(_pycolmap().IncrementalPipelineOptions(), opts, names)
     # COLMAP 4's fallback registers frames from 2D-2D geometry alone; on low-parallax video it let
     # badly scaled poses into the model, so every frame here must see triangulated points.
     options.structure_less_registration_fallback = False
     if opts.camera_params:  # known intrinsics stay as given
         options.ba_refine_focal_length = False
         options.ba_refine_extra_params = False
-    if names:
-        options.image_names = list(names)
     return options
 
 
 def _global_options(opts: SfmOptions, names: Sequence[str] | None):
-    pycolmap = _pycolmap()
-    options = pycolmap.GlobalPipelineOptions()
-    options.num_threads = opts.threads
-    options.random_seed = opts.seed
-    options.min_num_matches = opts.min_num_matches
+    options = _shared_options(_pycolmap().GlobalPipelineOptions(), opts, names)
     options.mapper.global_positioning.use_gpu = False  # CPU build: skip the fallback warnings
     options.mapper.bundle_adjustment.ceres.use_gpu = False
     if opts.camera_params:  # known intrinsics stay as given
         options.mapper.bundle_adjustment.refine_focal_length = False
         options.mapper.bundle_adjustment.refine_extra_params = False
-    if names:
-        options.image_names = list(names)
     return options
 
 
