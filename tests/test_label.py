@@ -129,7 +129,8 @@ def small_walk(rooftop, tmp_path_factory):
         for n in names:
             shutil.copy(rooftop / "images" / n, root / folder / n)
     out = root / "datasets" / "walk"
-    cfg = LabelConfig(rrd=str(root / "walk.rrd"), sfm=SfmOptions(threads=2, overlap=6, loop_candidates=4))
+    # one thread: multi-threaded bundle adjustment is not repeatable, and the checks below are strict
+    cfg = LabelConfig(rrd=str(root / "walk.rrd"), sfm=SfmOptions(threads=1, overlap=6, loop_candidates=4))
     report = label(root / "train", out, cfg, test_source=root / "test")
     return out, report
 
