@@ -97,7 +97,9 @@ def read_payload(path: str | Path) -> dict:
 def load_checkpoint(path: str | Path) -> Checkpoint:
     payload = read_payload(path)
     model = PoseNet(payload["backbone"], pretrained=False, dropout=payload["meta"].get("dropout", 0.0),
-                    spatial_grid=payload["meta"].get("spatial_grid", 0))
+                    spatial_grid=payload["meta"].get("spatial_grid", 0),
+                    feature_norm=payload["meta"].get("feature_norm", False),
+                    anchors=payload["meta"].get("anchors", 0))
     try:
         model.load_state_dict(payload["state_dict"], strict=True)
     except RuntimeError as e:

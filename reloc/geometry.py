@@ -287,3 +287,11 @@ def crop_camera_rotation(dx: float, dy: float, fx: float, fy: float) -> np.ndarr
     q_yaw = np.array([np.cos(yaw / 2), 0.0, np.sin(yaw / 2), 0.0])
     q_pitch = np.array([np.cos(-pitch / 2), np.sin(-pitch / 2), 0.0, 0.0])
     return quat_multiply(q_yaw, q_pitch)
+
+
+def random_view_rotation(max_deg: float, rng: np.random.Generator) -> np.ndarray:
+    """Quaternion (w, x, y, z) of a random turn of a handheld camera, R_orig_virtual as in
+    crop_camera_rotation: yaw (about the camera's y axis) up to ``max_deg``, pitch (x) up to a third of
+    it (frames are wider than tall), roll (z) up to a sixth."""
+    yaw, pitch, roll = np.radians(max_deg) * rng.uniform(-1, 1, 3) * np.array([1.0, 1 / 3, 1 / 6])
+    return rotvec_to_quat(np.array([pitch, yaw, roll]))

@@ -26,6 +26,18 @@ def autocast(enabled: bool):
     return torch.autocast("cpu", dtype=torch.bfloat16) if enabled else contextlib.nullcontext()
 
 
+def dense_position(out: dict[str, np.ndarray]) -> np.ndarray:
+    """The position from many crops: their mean, or with an anchor head the anchor the crops vote for
+    (mean softmax) refined by the mean of its offsets; averaging crops that picked different anchors
+    would land between places."""
+    if "anchor_logits" not in out:
+        return out["position"].mean(0)
+    logits = out["anchor_logits"] - out["anchor_logits"].max(1, keepdims=True)
+    probs = np.exp(logits) / np.exp(logits).sum(1, keepdims=True)
+    best = int(probs.mean(0).argmax())
+    return out["anchor_positions"][:, best].mean(0)
+
+
 class Predictor:
     def __init__(self, model: PoseNet, preprocessor: Preprocessor, bf16: bool = False,
                  crop_intrinsics: Intrinsics | None = None):
@@ -45,7 +57,8 @@ class Predictor:
     def forward(self, batch: torch.Tensor) -> dict[str, np.ndarray]:
         with autocast(self.bf16):
             out = self.model(batch)
-        return {k: out[k].float().numpy() for k in ("position", "quaternion", "feature")}
+        keys = ("position", "quaternion", "feature", "anchor_logits", "anchor_positions")
+        return {k: out[k].float().numpy() for k in keys if k in out}
 
     def predict_center(self, images: list[np.ndarray]) -> list[Prediction]:
         """One centre crop per image, all images in one batch."""
@@ -66,7 +79,7 @@ class Predictor:
             quats = np.stack([quat_multiply(q, quat_conjugate(crop_camera_rotation(*crop_centre_shift(o, resized.shape, c),
                                                                                    fx, fy)))
                               for q, o in zip(quats, offsets)])
-        pose = Pose(out["position"].mean(0), average_quaternions(quats))
+        pose = Pose(dense_position(out), average_quaternions(quats))
         return Prediction(pose, out["feature"].mean(0))
 
     def predict(self, images: list[np.ndarray], crops: str = "center", n_crops: int = 128) -> list[Prediction]:

@@ -75,6 +75,20 @@ def focal_in_resized(fx: float, fy: float, width: int, height: int, resized_shap
     return fx * resized_shape[1] / width, fy * resized_shape[0] / height
 
 
+def rotate_view(rgb: np.ndarray, R_orig_virtual: np.ndarray, fx: float, fy: float, cx: float, cy: float,
+                fill: int = 127) -> np.ndarray:
+    """The image the same camera would have taken after turning by ``R_orig_virtual`` (about its centre).
+
+    A pure rotation needs no depth: virtual pixel u' sees the ray R K^-1 u' of the original camera, so
+    the view is exact wherever the original image covers it; the rest is filled with mid grey (zero
+    after normalisation)."""
+    K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+    H = K @ np.asarray(R_orig_virtual, dtype=np.float64) @ np.linalg.inv(K)  # virtual pixel -> original pixel
+    h, w = rgb.shape[:2]
+    return cv2.warpPerspective(rgb, H, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                               borderMode=cv2.BORDER_CONSTANT, borderValue=(fill, fill, fill))
+
+
 def center_offset(shape: tuple[int, ...], crop: int) -> tuple[int, int]:
     return (shape[0] - crop) // 2, (shape[1] - crop) // 2
 

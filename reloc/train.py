@@ -14,16 +14,25 @@ import time
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
+import torch.nn.functional as F
 from tqdm import tqdm
 
 import reloc
 from reloc.checkpoint import Checkpoint, CheckpointError, load_checkpoint, read_payload, save_checkpoint
-from reloc.datasets import Dataset, DatasetError, open_dataset
-from reloc.geometry import crop_camera_rotation, pose_errors, quat_multiply
+from reloc.datasets import Dataset, DatasetError, Intrinsics, open_dataset
+from reloc.geometry import (
+    crop_camera_rotation,
+    pose_errors,
+    quat_multiply,
+    quat_to_rotmat,
+    random_view_rotation,
+)
 from reloc.losses import make_loss
 from reloc.model import AUX_WEIGHT, BACKBONES, PoseNet
+from reloc.novel_views import NovelViewConfig, NovelViews
 from reloc.predict import Predictor, autocast
 from reloc.preprocess import (
     ImageReadError,
@@ -34,6 +43,7 @@ from reloc.preprocess import (
     load_rgb,
     mean_image,
     random_offset,
+    rotate_view,
 )
 
 
@@ -56,12 +66,17 @@ class TrainConfig:
     dropout: float = 0.2
     bn_momentum: float = 0.1
     spatial_grid: int = 0  # 0 = global average pooling (paper); k = keep a k x k grid of the feature map
+    anchors: int = 0  # > 0: position = best of this many anchors + offset (AnchorPositionHead) instead of affine
+    anchor_sigma: float = 0.0  # soft anchor targets: Gaussian this many anchor spacings wide; 0 = nearest only
+    feature_norm: bool = False  # regress from the unit-length localization feature (see PoseRegressor)
     jitter: float = 0.2  # brightness/contrast/saturation jitter strength (0 = off)
     mean_image: bool = False  # subtract the per-scene mean image (paper) instead of the ImageNet mean
     short_side: int = 256
     crop_size: int = 224
     squash: bool = True  # keep the whole field of view (see PreprocessConfig.squash)
     crop_rotation: bool = False  # label off-centre crops with the rotated virtual camera (needs intrinsics)
+    novel_views: int = 0  # synthetic views per training frame from other positions (reloc.novel_views)
+    view_rotation: float = 0.0  # synthetic camera turns up to this many degrees of yaw (see ViewRotation)
     val_every: int = 5
     seed: int = 0
     max_steps: int = 0  # stop after this many steps (tests, smoke runs); 0 = no limit
@@ -86,17 +101,84 @@ def photometric_jitter(crop: np.ndarray, strength: float, rng: np.random.Generat
     return np.clip(x, 0, 255).astype(np.uint8)
 
 
-def make_batch(images, idx, preprocessor: Preprocessor, jitter: float, rng) -> tuple[torch.Tensor, list]:
-    """Random crops with photometric jitter, and each crop's (dx, dy) shift from the image centre."""
+@dataclass(frozen=True)
+class ViewRotation:
+    """Synthetic turns of the training cameras: each training image is re-rendered as seen by the same
+    camera turned by a random rotation (exact for any scene, see preprocess.rotate_view) and labelled
+    with that rotated orientation. Test views of a walk often look in directions no training frame
+    looked in at that place; this shows the network such views, and that turning does not move it."""
+
+    max_deg: float
+    fx: float  # intrinsics of the resized training images
+    fy: float
+    cx: float
+    cy: float
+
+    def apply(self, img: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        q = random_view_rotation(self.max_deg, rng)
+        return rotate_view(img, quat_to_rotmat(q), self.fx, self.fy, self.cx, self.cy), q
+
+
+ASSUMED_HFOV_DEG = 60.0  # for datasets without intrinsics (e.g. Cambridge Landmarks' text files)
+
+
+def intrinsics_or_assumed(dataset: Dataset) -> Intrinsics:
+    """The dataset's intrinsics, or a pinhole with a 60 degree field of view when it has none."""
+    if dataset.intrinsics is not None:
+        return dataset.intrinsics
+    h, w = load_rgb(dataset.frames[0].image_path).shape[:2]
+    f = 0.5 * w / np.tan(np.radians(ASSUMED_HFOV_DEG) / 2)
+    return Intrinsics(f, f, w / 2, h / 2, w, h)
+
+
+def view_rotation_for(dataset: Dataset, resized_shape: tuple[int, ...], max_deg: float) -> ViewRotation | None:
+    if max_deg <= 0:
+        return None
+    k = intrinsics_or_assumed(dataset).scaled_to(resized_shape[1], resized_shape[0])
+    return ViewRotation(max_deg, k.fx, k.fy, k.cx, k.cy)
+
+
+def make_batch(images, idx, preprocessor: Preprocessor, jitter: float, rng,
+               view_rotation: ViewRotation | None = None) -> tuple[torch.Tensor, list, np.ndarray]:
+    """Random crops with photometric jitter; each crop's (dx, dy) shift from the image centre; and the
+    rotation (w, x, y, z; identity without ``view_rotation``) by which its camera was turned."""
     c = preprocessor.config.crop_size
-    tensors, shifts = [], []
+    tensors, shifts, turns = [], [], []
     for i in idx:
         img = images[i]
+        turn = np.array([1.0, 0.0, 0.0, 0.0])
+        if view_rotation is not None:
+            img, turn = view_rotation.apply(img, rng)
+        turns.append(turn)
         y, x = random_offset(img.shape, c, rng)
         crop = photometric_jitter(img[y:y + c, x:x + c], jitter, rng)
         tensors.append(preprocessor.normalize(crop[None], img.shape, [(y, x)]))
         shifts.append(crop_centre_shift((y, x), img.shape, c))
-    return torch.cat(tensors), shifts
+    return torch.cat(tensors), shifts, np.stack(turns)
+
+
+def render_novel_views(dataset: Dataset, images: list[np.ndarray], n: int, rng, quiet: bool) -> NovelViews | None:
+    if n <= 0:
+        return None
+    grays = [cv2.cvtColor(load_rgb(f.image_path), cv2.COLOR_RGB2GRAY) for f in dataset.frames]
+    return NovelViews.render(images, grays, [f.pose for f in dataset.frames], intrinsics_or_assumed(dataset),
+                             rng, NovelViewConfig(views_per_frame=n), quiet)
+
+
+def pick_views(images, positions: np.ndarray, quaternions: np.ndarray, idx, views: NovelViews | None, rng):
+    """For each training frame in ``idx``: the frame itself or, equally likely, one of its novel views."""
+    picked, pos, quat = [], [], []
+    for i in idx:
+        j = int(rng.integers(0, len(views.images[i]) + 1)) if views is not None else 0
+        if j == 0:
+            picked.append(images[i])
+            pos.append(positions[i])
+            quat.append(quaternions[i])
+        else:
+            picked.append(views.images[i][j - 1])
+            pos.append(views.poses[i][j - 1].position)
+            quat.append(views.poses[i][j - 1].quaternion)
+    return picked, np.stack(pos).astype(np.float32), np.stack(quat).astype(np.float32)
 
 
 def crop_rotation_targets(quats: np.ndarray, shifts: list, focal: tuple[float, float]) -> np.ndarray:
@@ -147,10 +229,28 @@ def lr_milestones(cfg: TrainConfig) -> list[int]:
     return sorted({max(1, round(cfg.epochs * 2 / 3)), max(1, round(cfg.epochs * 0.9))})
 
 
+def anchor_targets(dist: torch.Tensor, sigma: float) -> torch.Tensor:
+    """Class targets for the anchor head: the nearest anchor (sigma = 0) or a Gaussian over the anchors
+    by distance (sigma in scene units), so that nearby anchors count as nearly right."""
+    if sigma <= 0:
+        return dist.argmin(1)
+    return torch.softmax(-0.5 * (dist / sigma) ** 2, dim=1)
+
+
 def training_loss(model, loss_fn, batch, pos_t, quat_t, cfg: TrainConfig):
     with autocast(cfg.bf16):
         out = model(batch)
-    loss, parts = loss_fn(out["position"], out["quaternion"], pos_t, quat_t)
+    position = out["position"]
+    if "anchor_logits" in out:  # position from the true anchor; the classifier learns to pick it
+        dist = model.anchor_distances(pos_t)
+        target = dist.argmin(1)
+        position = out["anchor_positions"][torch.arange(len(target)), target]
+        targets = anchor_targets(dist, cfg.anchor_sigma * model.anchor_spacing())
+        anchor_loss = F.cross_entropy(out["anchor_logits"], targets)
+    loss, parts = loss_fn(position, out["quaternion"], pos_t, quat_t)
+    if "anchor_logits" in out:
+        loss = loss + anchor_loss
+        parts["l_anchor"] = anchor_loss.item()
     for ax, aq in out.get("aux", []):  # GoogLeNet's auxiliary regressors, training only
         aux_loss, _ = loss_fn(ax, aq, pos_t, quat_t)
         loss = loss + AUX_WEIGHT * aux_loss
@@ -209,7 +309,10 @@ def train(dataset_path: str | Path, out_dir: str | Path, cfg: TrainConfig = Trai
 
     stats = scene_statistics(train_set.positions)
     beta = default_beta(cfg, stats["extent"])
-    model = PoseNet(cfg.backbone, cfg.pretrained, cfg.dropout, stats["center"], stats["scale"], cfg.spatial_grid)
+    model = PoseNet(cfg.backbone, cfg.pretrained, cfg.dropout, stats["center"], stats["scale"], cfg.spatial_grid,
+                    cfg.feature_norm, cfg.anchors)
+    if cfg.anchors:
+        model.set_anchors(train_set.positions)
     model.freeze_backbone_blocks(cfg.freeze)
     set_bn_momentum(model, cfg.bn_momentum)
     loss_fn = make_loss(cfg.loss, beta, float(np.mean(stats["scale"])))
@@ -234,13 +337,15 @@ def train(dataset_path: str | Path, out_dir: str | Path, cfg: TrainConfig = Trai
         if k is None:
             raise DatasetError(f"{dataset_path}: --crop-rotation needs camera intrinsics, which this dataset lacks")
         crop_focal = focal_in_resized(k.fx, k.fy, k.width, k.height, images[0].shape)
-    pos_all = torch.tensor(train_set.positions, dtype=torch.float32)
-    quat_all = torch.tensor(train_set.quaternions, dtype=torch.float32)
+    view_rotation = view_rotation_for(train_set, images[0].shape, cfg.view_rotation)
+    positions, quaternions = train_set.positions, train_set.quaternions
+    novel_views = render_novel_views(train_set, images, cfg.novel_views, rng, quiet)
     steps_per_epoch = int(np.ceil(len(images) / cfg.batch_size))
     meta = {
         "backbone": cfg.backbone, "config": asdict(cfg), "beta": beta, "units": train_set.units,
         "dataset": str(dataset_path), "dataset_format": train_set.format, "n_train": len(train_set),
-        "scene": stats, "dropout": cfg.dropout, "spatial_grid": cfg.spatial_grid, "reloc_version": reloc.__version__,
+        "scene": stats, "dropout": cfg.dropout, "spatial_grid": cfg.spatial_grid,
+        "feature_norm": cfg.feature_norm, "anchors": cfg.anchors, "reloc_version": reloc.__version__,
     }
     ckpt = Checkpoint(model, pcfg, meta, train_set.positions, train_set.quaternions, train_set.intrinsics, mean_img)
     model.train()
@@ -254,11 +359,15 @@ def train(dataset_path: str | Path, out_dir: str | Path, cfg: TrainConfig = Trai
             idx = order[b * cfg.batch_size:(b + 1) * cfg.batch_size]
             if len(idx) < 2:  # a batch of one breaks BatchNorm statistics
                 continue
-            batch, shifts = make_batch(images, idx, preprocessor, cfg.jitter, rng)
-            quat_t = quat_all[idx]
+            picked, pos_t, quat_t = pick_views(images, positions, quaternions, idx, novel_views, rng)
+            batch, shifts, turns = make_batch(picked, range(len(idx)), preprocessor, cfg.jitter, rng, view_rotation)
+            pos_t, quat_t = torch.from_numpy(pos_t), torch.from_numpy(quat_t)
+            if view_rotation is not None:
+                quat_t = torch.tensor(np.stack([quat_multiply(q, t) for q, t in zip(quat_t.numpy(), turns)]),
+                                      dtype=torch.float32)
             if crop_focal is not None:
                 quat_t = torch.tensor(crop_rotation_targets(quat_t.numpy(), shifts, crop_focal), dtype=torch.float32)
-            loss, parts = training_loss(model, loss_fn, batch, pos_all[idx], quat_t, cfg)
+            loss, parts = training_loss(model, loss_fn, batch, pos_t, quat_t, cfg)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
@@ -331,6 +440,15 @@ def build_parser() -> argparse.ArgumentParser:
                    help="bfloat16 autocast on the CPU")
     p.add_argument("--dropout", type=float, default=d.dropout)
     p.add_argument("--bn-momentum", type=float, default=d.bn_momentum)
+    p.add_argument("--anchors", type=int, default=d.anchors, metavar="A",
+                   help="predict the position as one of A anchors spread over the training cameras plus an "
+                        "offset (Saha et al. 2018) instead of the affine regressor (0 = paper)")
+    p.add_argument("--anchor-sigma", type=float, default=d.anchor_sigma,
+                   help="soft anchor targets: a Gaussian over the anchors this many anchor spacings wide "
+                        "(0 = the nearest anchor only)")
+    p.add_argument("--feature-norm", action=argparse.BooleanOptionalAction, default=d.feature_norm,
+                   help="regress the pose from the L2-normalised 2048-d feature, so that weaker activations "
+                        "on unfamiliar views do not pull the pose towards the scene mean")
     p.add_argument("--spatial-grid", type=int, default=d.spatial_grid,
                    help="0: global average pooling before the 2048-d layer (paper); k: keep a k x k grid")
     p.add_argument("--jitter", type=float, default=d.jitter, help="photometric augmentation strength")
@@ -338,6 +456,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="subtract the per-scene mean image (paper) instead of the ImageNet mean")
     p.add_argument("--short-side", type=int, default=d.short_side)
     p.add_argument("--crop-size", type=int, default=d.crop_size)
+    p.add_argument("--novel-views", type=int, default=d.novel_views, metavar="N",
+                   help="render N synthetic views per training frame from nearby positions (SIFT depth "
+                        "triangulated with the training poses; see reloc/novel_views.py)")
+    p.add_argument("--view-rotation", type=float, default=d.view_rotation, metavar="DEG",
+                   help="train also on synthetic views of each camera turned by up to DEG degrees "
+                        "(exact homography; uses the dataset's intrinsics, or a 60 degree field of view)")
     p.add_argument("--crop-rotation", action="store_true",
                    help="label each random crop with the orientation of the virtual camera looking through it")
     p.add_argument("--squash", action=argparse.BooleanOptionalAction, default=d.squash,

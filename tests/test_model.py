@@ -92,3 +92,49 @@ def test_dense_prediction_averages_crops():
     centre = pred.predict_center([img])[0]
     assert isinstance(dense.pose, Pose) and dense.feature.shape == (2048,)
     assert rotation_error_deg(dense.pose, centre.pose) < 30  # same image: nearby poses
+
+
+def test_normalised_feature_head_ignores_the_feature_magnitude():
+    from reloc.model import PoseRegressor
+
+    torch.manual_seed(0)
+    head = PoseRegressor(16, dropout=0.0, normalize=True).eval()
+    x = torch.randn(3, 16)
+    xyz, q, f = head(x)
+    with torch.no_grad():  # twice the activations, same direction
+        head.fc.weight.mul_(2.0)
+        head.fc.bias.mul_(2.0)
+    xyz2, q2, f2 = head(x)
+    torch.testing.assert_close(f2, 2 * f)
+    torch.testing.assert_close(xyz2, xyz)
+    torch.testing.assert_close(q2, q)
+
+
+def test_anchor_head_picks_the_best_anchor_and_refines_it():
+    from reloc.model import farthest_point_anchors
+
+    path = np.stack([np.linspace(0, 10, 50), np.zeros(50), np.zeros(50)], 1)
+    anchors = farthest_point_anchors(path, 6)
+    assert len(anchors) == 6 and np.ptp(anchors[:, 0]) == pytest.approx(10.0)  # both ends are anchors
+    torch.manual_seed(0)
+    model = PoseNet(pretrained=False, dropout=0.0, position_center=(5, 0, 0), position_scale=(3, 1, 1), anchors=6)
+    model.set_anchors(path)
+    np.testing.assert_allclose(model.anchor_index(torch.tensor(anchors, dtype=torch.float32)).numpy(), np.arange(6))
+    model.eval()
+    out = model(torch.randn(2, 3, 64, 64))
+    best = out["anchor_logits"].argmax(1)
+    torch.testing.assert_close(out["position"], out["anchor_positions"][torch.arange(2), best])
+    # anchors are a buffer: a checkpointed state dict brings them back
+    again = PoseNet(pretrained=False, anchors=6)
+    again.load_state_dict(model.state_dict())
+    torch.testing.assert_close(again.anchor_head.anchors, model.anchor_head.anchors)
+
+
+def test_dense_position_votes_for_one_anchor_instead_of_averaging_places():
+    from reloc.predict import dense_position
+
+    logits = np.array([[5.0, 0.0], [4.0, 0.0], [0.0, 3.0]])  # two crops pick anchor 0, one anchor 1
+    candidates = np.array([[[0.0, 0, 0], [10, 0, 0]], [[0.2, 0, 0], [10, 0, 0]], [[0.4, 0, 0], [10, 0, 0]]])
+    out = {"anchor_logits": logits, "anchor_positions": candidates, "position": candidates[[0, 1, 2], [0, 0, 1]]}
+    np.testing.assert_allclose(dense_position(out), [0.2, 0, 0])
+    np.testing.assert_allclose(dense_position({"position": out["position"]}), [(0 + 0.2 + 10) / 3, 0, 0])

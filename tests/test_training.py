@@ -34,7 +34,7 @@ def test_a_few_steps_lower_the_loss(rooftop):
     opt = make_optimizer(model, loss_fn, cfg)
     rng = np.random.default_rng(0)
     idx = np.arange(8)
-    batch, _ = make_batch(images, idx, pre, 0.0, rng)
+    batch, _, _ = make_batch(images, idx, pre, 0.0, rng)
     pos = torch.tensor(np.array([f.pose.position for f in frames]), dtype=torch.float32)
     quat = torch.tensor(np.array([f.pose.quaternion for f in frames]), dtype=torch.float32)
     losses = []
@@ -140,3 +140,37 @@ def test_crop_rotation_targets_turn_towards_the_crop():
     forward = quat_to_rotmat(turned) @ [0, 0, 1]
     assert forward[0] > 0.4 and abs(forward[1]) < 1e-9  # turned right (towards +x), no pitch
     assert Pose([0, 0, 0], turned).quaternion[0] == pytest.approx(np.cos(np.arctan(0.5) / 2))
+
+
+def test_rotate_view_moves_what_the_turned_camera_sees_to_the_centre():
+    from reloc.geometry import quat_to_rotmat, random_view_rotation
+    from reloc.preprocess import rotate_view
+
+    fx, fy, cx, cy = 100.0, 120.0, 64.0, 48.0
+    yaw = np.radians(15)
+    img = np.zeros((96, 128, 3), np.uint8)
+    u = cx + fx * np.tan(yaw)  # where a camera turned right by 15 degrees looks
+    img[44:53, round(u) - 4:round(u) + 5] = 255
+    q = np.array([np.cos(yaw / 2), 0.0, np.sin(yaw / 2), 0.0])  # same convention as crop_camera_rotation
+    warped = rotate_view(img, quat_to_rotmat(q), fx, fy, cx, cy, fill=0)
+    ys, xs = np.nonzero(warped[..., 0] > 128)
+    assert abs(xs.mean() - cx) < 1.0 and abs(ys.mean() - cy) < 1.0
+    assert warped[0, -1, 0] == 0  # the right edge saw beyond the original frame: filled
+    turns = [random_view_rotation(20.0, np.random.default_rng(s)) for s in range(50)]
+    angles = [np.degrees(2 * np.arccos(min(1.0, abs(t[0])))) for t in turns]
+    assert max(angles) <= 20.0 * np.sqrt(1 + 1 / 9 + 1 / 36) + 1e-6 and max(angles) > 5
+
+
+def test_view_rotation_labels_the_batch_with_the_turned_cameras(rooftop):
+    from reloc.train import view_rotation_for
+
+    data = open_dataset(rooftop, "train")
+    pre = Preprocessor(PreprocessConfig(64, 56))
+    images = [pre.resize(train_mod.load_rgb(f.image_path)) for f in data.frames[:4]]
+    turn = view_rotation_for(data, images[0].shape, 20.0)
+    assert turn is not None and turn.fx == pytest.approx(data.intrinsics.fx * images[0].shape[1] / data.intrinsics.width)
+    assert view_rotation_for(data, images[0].shape, 0.0) is None
+    _, _, turns = make_batch(images, np.arange(4), pre, 0.0, np.random.default_rng(0), turn)
+    assert turns.shape == (4, 4) and not np.allclose(turns, [1, 0, 0, 0])
+    _, _, none = make_batch(images, np.arange(4), pre, 0.0, np.random.default_rng(0))
+    np.testing.assert_allclose(none, np.tile([1.0, 0, 0, 0], (4, 1)))
