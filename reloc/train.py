@@ -1,7 +1,8 @@
 """Train PoseNet on a dataset folder: ``python -m reloc.train DATASET --out runs/NAME``.
 
 Data flow: dataset frames -> images resized once (short side 256) and kept in memory -> per step a
-random 224 crop + photometric jitter -> PoseNet -> beta (or learned) loss -> optimiser.
+synthetic camera turn (ViewRotation) + random 224 crop + photometric jitter -> PoseNet -> beta (or
+learned) loss, plus the anchor classification loss of the default anchor head -> optimiser.
 The checkpoint ``OUT/model.pt`` is rewritten atomically after every epoch; ``--resume`` continues it.
 """
 
@@ -66,7 +67,7 @@ class TrainConfig:
     dropout: float = 0.2
     bn_momentum: float = 0.1
     spatial_grid: int = 0  # 0 = global average pooling (paper); k = keep a k x k grid of the feature map
-    anchors: int = 0  # > 0: position = best of this many anchors + offset (AnchorPositionHead) instead of affine
+    anchors: int = 64  # position = best of this many anchors + offset (AnchorPositionHead); 0 = affine (paper)
     anchor_sigma: float = 0.0  # soft anchor targets: Gaussian this many anchor spacings wide; 0 = nearest only
     feature_norm: bool = False  # regress from the unit-length localization feature (see PoseRegressor)
     jitter: float = 0.2  # brightness/contrast/saturation jitter strength (0 = off)
@@ -76,7 +77,7 @@ class TrainConfig:
     squash: bool = True  # keep the whole field of view (see PreprocessConfig.squash)
     crop_rotation: bool = False  # label off-centre crops with the rotated virtual camera (needs intrinsics)
     novel_views: int = 0  # synthetic views per training frame from other positions (reloc.novel_views)
-    view_rotation: float = 0.0  # synthetic camera turns up to this many degrees of yaw (see ViewRotation)
+    view_rotation: float = 20.0  # synthetic camera turns up to this many degrees of yaw (see ViewRotation)
     val_every: int = 5
     seed: int = 0
     max_steps: int = 0  # stop after this many steps (tests, smoke runs); 0 = no limit
@@ -309,9 +310,10 @@ def train(dataset_path: str | Path, out_dir: str | Path, cfg: TrainConfig = Trai
 
     stats = scene_statistics(train_set.positions)
     beta = default_beta(cfg, stats["extent"])
+    n_anchors = min(cfg.anchors, len(train_set))  # a handful of training frames: one anchor each
     model = PoseNet(cfg.backbone, cfg.pretrained, cfg.dropout, stats["center"], stats["scale"], cfg.spatial_grid,
-                    cfg.feature_norm, cfg.anchors)
-    if cfg.anchors:
+                    cfg.feature_norm, n_anchors)
+    if n_anchors:
         model.set_anchors(train_set.positions)
     model.freeze_backbone_blocks(cfg.freeze)
     set_bn_momentum(model, cfg.bn_momentum)
@@ -345,7 +347,7 @@ def train(dataset_path: str | Path, out_dir: str | Path, cfg: TrainConfig = Trai
         "backbone": cfg.backbone, "config": asdict(cfg), "beta": beta, "units": train_set.units,
         "dataset": str(dataset_path), "dataset_format": train_set.format, "n_train": len(train_set),
         "scene": stats, "dropout": cfg.dropout, "spatial_grid": cfg.spatial_grid,
-        "feature_norm": cfg.feature_norm, "anchors": cfg.anchors, "reloc_version": reloc.__version__,
+        "feature_norm": cfg.feature_norm, "anchors": n_anchors, "reloc_version": reloc.__version__,
     }
     ckpt = Checkpoint(model, pcfg, meta, train_set.positions, train_set.quaternions, train_set.intrinsics, mean_img)
     model.train()

@@ -174,3 +174,14 @@ def test_view_rotation_labels_the_batch_with_the_turned_cameras(rooftop):
     assert turns.shape == (4, 4) and not np.allclose(turns, [1, 0, 0, 0])
     _, _, none = make_batch(images, np.arange(4), pre, 0.0, np.random.default_rng(0))
     np.testing.assert_allclose(none, np.tile([1.0, 0, 0, 0], (4, 1)))
+
+
+def test_default_anchor_head_with_fewer_frames_than_anchors(sevenscenes, tmp_path):
+    n_train = len(open_dataset(sevenscenes, "train"))
+    assert n_train < TrainConfig().anchors
+    path = train_mod.train(sevenscenes, tmp_path, TrainConfig(**TINY, epochs=1, max_steps=1, val_every=0),
+                           val_split=None, quiet=True)
+    ckpt = load_checkpoint(path)
+    assert ckpt.meta["anchors"] == n_train == len(ckpt.model.anchor_head.anchors)
+    img = np.zeros((60, 80, 3), np.uint8)
+    assert np.isfinite(Predictor(ckpt.model, ckpt.preprocessor()).predict_dense(img, 4).pose.position).all()
