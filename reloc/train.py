@@ -315,7 +315,7 @@ def train(dataset_path: str | Path, out_dir: str | Path, cfg: TrainConfig = Trai
                     cfg.feature_norm, n_anchors)
     if n_anchors:
         model.set_anchors(train_set.positions)
-    model.freeze_backbone_blocks(cfg.freeze)
+    model.freeze_backbone_blocks(cfg.freeze if cfg.pretrained else 0)  # frozen random weights teach nothing
     set_bn_momentum(model, cfg.bn_momentum)
     loss_fn = make_loss(cfg.loss, beta, float(np.mean(stats["scale"])))
     optimizer = make_optimizer(model, loss_fn, cfg)
@@ -437,7 +437,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--beta", type=float, default=d.beta,
                    help="orientation weight in scene units; 0 = beta-per-unit-extent * scene extent")
     p.add_argument("--beta-per-unit-extent", type=float, default=d.beta_per_unit_extent)
-    p.add_argument("--freeze", type=int, default=d.freeze, help="freeze the first N of 16 backbone blocks")
+    p.add_argument("--freeze", type=int, default=d.freeze,
+                   help="freeze the first N of 16 backbone blocks (efficientnet_lite0 with ImageNet weights; "
+                        "nothing is frozen when training from scratch)")
     p.add_argument("--bf16", action=argparse.BooleanOptionalAction, default=d.bf16,
                    help="bfloat16 autocast on the CPU")
     p.add_argument("--dropout", type=float, default=d.dropout)

@@ -185,3 +185,11 @@ def test_default_anchor_head_with_fewer_frames_than_anchors(sevenscenes, tmp_pat
     assert ckpt.meta["anchors"] == n_train == len(ckpt.model.anchor_head.anchors)
     img = np.zeros((60, 80, 3), np.uint8)
     assert np.isfinite(Predictor(ckpt.model, ckpt.preprocessor()).predict_dense(img, 4).pose.position).all()
+
+
+def test_googlenet_from_scratch_trains_with_the_other_defaults(sevenscenes, tmp_path):
+    cfg = TrainConfig(backbone="googlenet", pretrained=False, short_side=128, crop_size=112, batch_size=4,
+                      epochs=1, max_steps=1, val_every=0)
+    assert cfg.freeze > 0  # ignored from scratch instead of failing: frozen random weights teach nothing
+    ckpt = load_checkpoint(train_mod.train(sevenscenes, tmp_path, cfg, val_split=None, quiet=True))
+    assert ckpt.meta["backbone"] == "googlenet" and ckpt.meta["anchors"] > 0
