@@ -128,9 +128,9 @@ class PoseNet(nn.Module):
     def _denormalise(self, xyz: torch.Tensor) -> torch.Tensor:
         return self.position_center + self.position_scale * xyz.float()
 
-    def set_anchors(self, positions: np.ndarray, n: int | None = None) -> None:
+    def set_anchors(self, positions: np.ndarray) -> None:
         """Spread the anchors over the training camera centres (scene units)."""
-        chosen = farthest_point_anchors(np.asarray(positions, dtype=np.float64), n or len(self.anchor_head.anchors))
+        chosen = farthest_point_anchors(np.asarray(positions, dtype=np.float64), len(self.anchor_head.anchors))
         normalised = (torch.tensor(chosen, dtype=torch.float32) - self.position_center) / self.position_scale
         self.anchor_head.anchors.copy_(normalised)
 
@@ -144,10 +144,6 @@ class PoseNet(nn.Module):
         anchors = self._denormalise(self.anchor_head.anchors)
         d = torch.cdist(anchors, anchors) + torch.eye(len(anchors)) * 1e9
         return float(d.min(1).values.median())
-
-    def anchor_index(self, positions: torch.Tensor) -> torch.Tensor:
-        """The anchor nearest to each position (scene units): the class an anchor head should predict."""
-        return self.anchor_distances(positions).argmin(1)
 
     def forward(self, images: torch.Tensor) -> dict[str, torch.Tensor]:
         """Returns ``position`` (N,3) in scene units, ``quaternion`` (N,4; unit length outside training,

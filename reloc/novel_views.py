@@ -82,14 +82,14 @@ def triangulate_pair(kp_a, des_a, kp_b, des_b, P_a, P_b, cfg: NovelViewConfig) -
     X = cv2.triangulatePoints(P_a, P_b, ua.T, ub.T)
     X = (X[:3] / X[3]).T
     keep = np.ones(len(X), bool)
-    depth_a = None
+    depths = []
     for P, u in ((P_a, ua), (P_b, ub)):
         x = (P @ np.hstack([X, np.ones((len(X), 1))]).T).T
         z = x[:, 2]
         err = np.linalg.norm(x[:, :2] / np.where(np.abs(z) < 1e-12, 1e-12, z)[:, None] - u, axis=1)
         keep &= (z > 0) & (err < cfg.max_reprojection_px)
-        depth_a = z if depth_a is None else depth_a
-    return ua[keep], depth_a[keep]
+        depths.append(z)
+    return ua[keep], depths[0][keep]  # K's last row is (0, 0, 1), so z is the depth in camera a
 
 
 def sparse_depths(gray_images: list[np.ndarray], poses: list[Pose], k: Intrinsics,

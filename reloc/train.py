@@ -238,18 +238,24 @@ def anchor_targets(dist: torch.Tensor, sigma: float) -> torch.Tensor:
     return torch.softmax(-0.5 * (dist / sigma) ** 2, dim=1)
 
 
+def anchor_position_and_loss(model, out, pos_t, sigma_spacings: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """The position of the true anchor's offset (the regression target) and the classification loss
+    that teaches the head to pick that anchor."""
+    dist = model.anchor_distances(pos_t)
+    nearest = dist.argmin(1)
+    sigma = sigma_spacings * model.anchor_spacing() if sigma_spacings > 0 else 0.0
+    loss = F.cross_entropy(out["anchor_logits"], anchor_targets(dist, sigma))
+    return out["anchor_positions"][torch.arange(len(nearest)), nearest], loss
+
+
 def training_loss(model, loss_fn, batch, pos_t, quat_t, cfg: TrainConfig):
     with autocast(cfg.bf16):
         out = model(batch)
-    position = out["position"]
-    if "anchor_logits" in out:  # position from the true anchor; the classifier learns to pick it
-        dist = model.anchor_distances(pos_t)
-        target = dist.argmin(1)
-        position = out["anchor_positions"][torch.arange(len(target)), target]
-        targets = anchor_targets(dist, cfg.anchor_sigma * model.anchor_spacing())
-        anchor_loss = F.cross_entropy(out["anchor_logits"], targets)
-    loss, parts = loss_fn(position, out["quaternion"], pos_t, quat_t)
-    if "anchor_logits" in out:
+    if "anchor_logits" not in out:
+        loss, parts = loss_fn(out["position"], out["quaternion"], pos_t, quat_t)
+    else:
+        position, anchor_loss = anchor_position_and_loss(model, out, pos_t, cfg.anchor_sigma)
+        loss, parts = loss_fn(position, out["quaternion"], pos_t, quat_t)
         loss = loss + anchor_loss
         parts["l_anchor"] = anchor_loss.item()
     for ax, aq in out.get("aux", []):  # GoogLeNet's auxiliary regressors, training only

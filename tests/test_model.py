@@ -119,7 +119,7 @@ def test_anchor_head_picks_the_best_anchor_and_refines_it():
     torch.manual_seed(0)
     model = PoseNet(pretrained=False, dropout=0.0, position_center=(5, 0, 0), position_scale=(3, 1, 1), anchors=6)
     model.set_anchors(path)
-    np.testing.assert_allclose(model.anchor_index(torch.tensor(anchors, dtype=torch.float32)).numpy(), np.arange(6))
+    np.testing.assert_allclose(model.anchor_distances(torch.tensor(anchors, dtype=torch.float32)).argmin(1).numpy(), np.arange(6))
     model.eval()
     out = model(torch.randn(2, 3, 64, 64))
     best = out["anchor_logits"].argmax(1)
