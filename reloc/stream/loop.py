@@ -7,9 +7,12 @@ tests/test_run.py checks that the poses equal reloc.evaluate's).
 
 from __future__ import annotations
 
+import signal
 import sys
+import threading
 import time
 from dataclasses import dataclass, field
+from typing import Self
 
 import torch
 from tqdm import tqdm
@@ -21,6 +24,27 @@ from reloc.recording import Recorder
 from reloc.stream.prefetch import Prefetcher
 from reloc.stream.sources import Source, SourceFrame
 from reloc.stream.timing import StageTimer
+
+
+class DeferredInterrupt:
+    """Ctrl-C takes effect between frames, so that every frame is either fully recorded and counted or
+    not at all (an interrupt between logging a frame's image and counting it left them out of step).
+    A second Ctrl-C interrupts at once."""
+
+    def __enter__(self) -> Self:
+        self.requested = False
+        self._previous = None
+        if threading.current_thread() is threading.main_thread():
+            self._previous = signal.signal(signal.SIGINT, self._request)
+        return self
+
+    def _request(self, signum, frame) -> None:
+        self.requested = True
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+
+    def __exit__(self, *exc) -> None:
+        if self._previous is not None:
+            signal.signal(signal.SIGINT, self._previous)
 
 
 @dataclass
@@ -80,19 +104,21 @@ class StreamLoop:
         start = time.perf_counter()
         try:
             iterator = iter(frames)
-            while True:
-                t0 = time.perf_counter()
-                frame = next(iterator, None)
-                if frame is None:
-                    break
-                bar.update(1)
-                if frame.rgb is None:
-                    self._skip(frame, result)
-                    continue
-                new_segment = previous_time is None or not (0 < frame.time_s - previous_time <= gap_s)
-                previous_time = frame.time_s
-                self._process(frame, new_segment, source, result, t0)
-        except KeyboardInterrupt:
+            with DeferredInterrupt() as interrupt:
+                while not interrupt.requested:
+                    t0 = time.perf_counter()
+                    frame = next(iterator, None)
+                    if frame is None:
+                        break
+                    bar.update(1)
+                    if frame.rgb is None:
+                        self._skip(frame, result)
+                        continue
+                    new_segment = previous_time is None or not (0 < frame.time_s - previous_time <= gap_s)
+                    previous_time = frame.time_s
+                    self._process(frame, new_segment, source, result, t0)
+            result.interrupted = interrupt.requested
+        except KeyboardInterrupt:  # a second Ctrl-C, or one outside the main thread
             result.interrupted = True
         finally:
             result.wall_s = time.perf_counter() - start
