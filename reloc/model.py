@@ -21,6 +21,10 @@ FEATURE_DIM = 2048
 AUX_WEIGHT = 0.3  # GoogLeNet's auxiliary losses, as in the paper
 
 
+def channels_last(x: torch.Tensor) -> torch.Tensor:
+    return x.contiguous(memory_format=torch.channels_last) if x.dim() == 4 else x
+
+
 class PoseRegressor(nn.Module):
     """FC 2048 (the localization feature) followed by affine position and orientation outputs."""
 
@@ -124,6 +128,8 @@ class PoseNet(nn.Module):
         self.anchor_head = AnchorPositionHead(anchors) if anchors else None
         self.register_buffer("position_center", torch.tensor(position_center, dtype=torch.float32))
         self.register_buffer("position_scale", torch.tensor(position_scale, dtype=torch.float32))
+        # NHWC convolutions are 1.6x faster than NCHW on a 2-core AVX-512 CPU, training and inference
+        self.to(memory_format=torch.channels_last)
 
     def _denormalise(self, xyz: torch.Tensor) -> torch.Tensor:
         return self.position_center + self.position_scale * xyz.float()
@@ -149,10 +155,21 @@ class PoseNet(nn.Module):
         """Returns ``position`` (N,3) in scene units, ``quaternion`` (N,4; unit length outside training,
         raw during it, as in the paper), ``feature`` (N,2048), for GoogLeNet in training ``aux``, and
         with an anchor head ``anchor_logits`` (N,A) and ``anchor_positions`` (N,A,3, scene units)."""
+        return self.forward_from_frozen(self.frozen_features(images))
+
+    def frozen_features(self, images: torch.Tensor) -> torch.Tensor:
+        """What the frozen first backbone blocks make of the images (the images themselves when nothing
+        is frozen); ``forward`` = ``forward_from_frozen(frozen_features(images))``."""
+        return self.backbone.frozen_part(channels_last(images)) if self.has_frozen_blocks() else images
+
+    def forward_from_frozen(self, h: torch.Tensor) -> dict[str, torch.Tensor]:
+        h = channels_last(h)
         if self.spatial_grid:
-            out = self.pool(self.backbone.feature_map(images))
+            out = self.pool(self.backbone.top_feature_map(h))
+        elif hasattr(self.backbone, "features_from_frozen"):
+            out = self.backbone.features_from_frozen(h)
         else:
-            out = self.backbone(images)
+            out = self.backbone(h)
         feat, aux_feats = out if isinstance(out, tuple) else (out, [])
         xyz, q, f = self.head(feat)
         q = q.float()
@@ -168,6 +185,9 @@ class PoseNet(nn.Module):
             result["aux"] = [(self._denormalise(ax), aq.float()) for ax, aq, _ in
                              (head(a) for head, a in zip(self.aux, aux_feats, strict=True))]
         return result
+
+    def has_frozen_blocks(self) -> bool:
+        return bool(getattr(self.backbone, "_n_frozen", 0))
 
     def freeze_backbone_blocks(self, n: int) -> None:
         if n <= 0:

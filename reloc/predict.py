@@ -21,6 +21,12 @@ class Prediction:
     feature: np.ndarray  # the 2048-d localization feature (mean over crops)
 
 
+def native_bf16() -> bool:
+    """Whether this CPU computes bfloat16 natively (AMX tiles or AVX512-BF16); elsewhere torch emulates
+    it and bf16 autocast is slower than float32."""
+    return bool(torch.cpu._is_amx_tile_supported() or torch.cpu._is_avx512_bf16_supported())
+
+
 def autocast(enabled: bool):
     """bf16 autocast on the CPU (AMX makes it faster on recent Xeons), or nothing."""
     return torch.autocast("cpu", dtype=torch.bfloat16) if enabled else contextlib.nullcontext()

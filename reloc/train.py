@@ -12,7 +12,8 @@ import argparse
 import json
 import sys
 import time
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, field, fields
+from functools import partial
 from pathlib import Path
 
 import cv2
@@ -34,7 +35,7 @@ from reloc.geometry import (
 from reloc.losses import make_loss
 from reloc.model import AUX_WEIGHT, BACKBONES, PoseNet
 from reloc.novel_views import NovelViewConfig, NovelViews
-from reloc.predict import Predictor, autocast
+from reloc.predict import Predictor, autocast, native_bf16
 from reloc.preprocess import (
     ImageReadError,
     PreprocessConfig,
@@ -46,6 +47,7 @@ from reloc.preprocess import (
     random_offset,
     rotate_view,
 )
+from reloc.view_bank import ViewBank
 
 
 @dataclass
@@ -63,7 +65,8 @@ class TrainConfig:
     beta: float = 0.0  # 0 = derived from the scene: beta_per_unit_extent * spatial extent
     beta_per_unit_extent: float = 0.6  # rooftop: extent 13.6 units -> beta 8
     freeze: int = 8  # freeze the stem and the first N of 16 MBConv blocks (efficientnet_lite0)
-    bf16: bool = True  # bfloat16 autocast: 1.5x faster steps on this CPU (AMX)
+    # bfloat16 autocast: 1.5x faster steps on a CPU with AMX, 1.2x slower on one without: on where it helps
+    bf16: bool = field(default_factory=native_bf16)
     dropout: float = 0.2
     bn_momentum: float = 0.1
     spatial_grid: int = 0  # 0 = global average pooling (paper); k = keep a k x k grid of the feature map
@@ -78,6 +81,7 @@ class TrainConfig:
     crop_rotation: bool = False  # label off-centre crops with the rotated virtual camera (needs intrinsics)
     novel_views: int = 0  # synthetic views per training frame from other positions (reloc.novel_views)
     view_rotation: float = 20.0  # synthetic camera turns up to this many degrees of yaw (see ViewRotation)
+    view_bank: int = 0  # augmented views per frame run once through the frozen blocks (reloc.view_bank); 0 = off
     val_every: int = 5
     seed: int = 0
     max_steps: int = 0  # stop after this many steps (tests, smoke runs); 0 = no limit
@@ -182,6 +186,20 @@ def pick_views(images, positions: np.ndarray, quaternions: np.ndarray, idx, view
     return picked, np.stack(pos).astype(np.float32), np.stack(quat).astype(np.float32)
 
 
+def augmented_batch(images, positions, quaternions, idx, rng, *, preprocessor: Preprocessor, jitter: float,
+                    view_rotation: ViewRotation | None, novel_views: NovelViews | None,
+                    crop_focal: tuple[float, float] | None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """One training batch for the frames ``idx``: (images, positions, quaternions), every augmentation
+    applied and every label made to match it (turned views, crop rotation)."""
+    picked, pos_t, quat_t = pick_views(images, positions, quaternions, idx, novel_views, rng)
+    batch, shifts, turns = make_batch(picked, range(len(idx)), preprocessor, jitter, rng, view_rotation)
+    if view_rotation is not None:
+        quat_t = np.stack([quat_multiply(q, t) for q, t in zip(quat_t, turns)])
+    if crop_focal is not None:
+        quat_t = crop_rotation_targets(quat_t, shifts, crop_focal)
+    return batch, torch.from_numpy(pos_t), torch.tensor(np.asarray(quat_t), dtype=torch.float32)
+
+
 def crop_rotation_targets(quats: np.ndarray, shifts: list, focal: tuple[float, float]) -> np.ndarray:
     """Orientation labels of the virtual cameras that look through off-centre crops: a crop shifted
     by dx pixels is (nearly) the view of the camera turned by atan(dx / f), so labelling it with the
@@ -248,9 +266,10 @@ def anchor_position_and_loss(model, out, pos_t, sigma_spacings: float) -> tuple[
     return out["anchor_positions"][torch.arange(len(nearest)), nearest], loss
 
 
-def training_loss(model, loss_fn, batch, pos_t, quat_t, cfg: TrainConfig):
+def training_loss(model, loss_fn, batch, pos_t, quat_t, cfg: TrainConfig, from_frozen: bool = False):
+    """``from_frozen``: ``batch`` holds the frozen blocks' output (a ViewBank batch), not images."""
     with autocast(cfg.bf16):
-        out = model(batch)
+        out = model.forward_from_frozen(batch) if from_frozen else model(batch)
     if "anchor_logits" not in out:
         loss, parts = loss_fn(out["position"], out["quaternion"], pos_t, quat_t)
     else:
@@ -346,8 +365,12 @@ def train(dataset_path: str | Path, out_dir: str | Path, cfg: TrainConfig = Trai
             raise DatasetError(f"{dataset_path}: --crop-rotation needs camera intrinsics, which this dataset lacks")
         crop_focal = focal_in_resized(k.fx, k.fy, k.width, k.height, images[0].shape)
     view_rotation = view_rotation_for(train_set, images[0].shape, cfg.view_rotation)
-    positions, quaternions = train_set.positions, train_set.quaternions
     novel_views = render_novel_views(train_set, images, cfg.novel_views, rng, quiet)
+    draw = partial(augmented_batch, images, train_set.positions, train_set.quaternions, preprocessor=preprocessor,
+                   jitter=cfg.jitter, view_rotation=view_rotation, novel_views=novel_views, crop_focal=crop_focal)
+    bank = None
+    if cfg.view_bank > 0 and model.has_frozen_blocks():
+        bank = ViewBank.build(model, draw, len(images), cfg.view_bank, cfg.batch_size, rng, cfg.bf16, quiet)
     steps_per_epoch = int(np.ceil(len(images) / cfg.batch_size))
     meta = {
         "backbone": cfg.backbone, "config": asdict(cfg), "beta": beta, "units": train_set.units,
@@ -367,15 +390,8 @@ def train(dataset_path: str | Path, out_dir: str | Path, cfg: TrainConfig = Trai
             idx = order[b * cfg.batch_size:(b + 1) * cfg.batch_size]
             if len(idx) < 2:  # a batch of one breaks BatchNorm statistics
                 continue
-            picked, pos_t, quat_t = pick_views(images, positions, quaternions, idx, novel_views, rng)
-            batch, shifts, turns = make_batch(picked, range(len(idx)), preprocessor, cfg.jitter, rng, view_rotation)
-            pos_t, quat_t = torch.from_numpy(pos_t), torch.from_numpy(quat_t)
-            if view_rotation is not None:
-                quat_t = torch.tensor(np.stack([quat_multiply(q, t) for q, t in zip(quat_t.numpy(), turns)]),
-                                      dtype=torch.float32)
-            if crop_focal is not None:
-                quat_t = torch.tensor(crop_rotation_targets(quat_t.numpy(), shifts, crop_focal), dtype=torch.float32)
-            loss, parts = training_loss(model, loss_fn, batch, pos_t, quat_t, cfg)
+            batch, pos_t, quat_t = bank.batch(idx, rng) if bank is not None else draw(idx, rng)
+            loss, parts = training_loss(model, loss_fn, batch, pos_t, quat_t, cfg, from_frozen=bank is not None)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
@@ -472,6 +488,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--view-rotation", type=float, default=d.view_rotation, metavar="DEG",
                    help="train also on synthetic views of each camera turned by up to DEG degrees "
                         "(exact homography; uses the dataset's intrinsics, or a 60 degree field of view)")
+    p.add_argument("--view-bank", type=int, default=d.view_bank, metavar="K",
+                   help="render K augmented views of every training frame once and run the frozen backbone "
+                        "blocks on them once (reloc/view_bank.py): steps then cost only the trainable part "
+                        "(0 = fresh augmentation through the whole network every step)")
     p.add_argument("--crop-rotation", action="store_true",
                    help="label each random crop with the orientation of the virtual camera looking through it")
     p.add_argument("--squash", action=argparse.BooleanOptionalAction, default=d.squash,

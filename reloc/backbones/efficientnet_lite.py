@@ -90,16 +90,35 @@ class EfficientNetLite0(nn.Module):
         self._conv_head = SameConv2d(320, FEATURE_DIM, 1, bias=False)
         self._bn1 = _bn(FEATURE_DIM)
         self._fc = nn.Linear(FEATURE_DIM, num_classes)
+        self._n_frozen = 0
 
     def feature_map(self, x: torch.Tensor) -> torch.Tensor:
         """(N, 1280, H/32, W/32) map before global pooling."""
+        return self.top_feature_map(self.frozen_part(x))
+
+    def frozen_part(self, x: torch.Tensor) -> torch.Tensor:
+        """The stem and the blocks frozen by ``freeze_first`` (the input itself when nothing is frozen):
+        its output never changes during training, so training can compute it once per view."""
+        if not self._n_frozen:
+            return x
         x = F.relu6(self._bn0(self._conv_stem(x)))
-        for block in self._blocks:
+        for block in self._blocks[:self._n_frozen]:
+            x = block(x)
+        return x
+
+    def top_feature_map(self, x: torch.Tensor) -> torch.Tensor:
+        """The rest of ``feature_map`` after ``frozen_part``."""
+        if not self._n_frozen:
+            x = F.relu6(self._bn0(self._conv_stem(x)))
+        for block in self._blocks[self._n_frozen:]:
             x = block(x)
         return F.relu6(self._bn1(self._conv_head(x)))
 
+    def features_from_frozen(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.flatten(F.adaptive_avg_pool2d(self.top_feature_map(x), 1), 1)
+
     def features(self, x: torch.Tensor) -> torch.Tensor:
-        return torch.flatten(F.adaptive_avg_pool2d(self.feature_map(x), 1), 1)
+        return self.features_from_frozen(self.frozen_part(x))
 
     def classify(self, x: torch.Tensor) -> torch.Tensor:
         """ImageNet logits (used to check that the pretrained weights really loaded)."""
@@ -110,10 +129,13 @@ class EfficientNetLite0(nn.Module):
 
     def freeze_first(self, n_blocks: int) -> None:
         """Freeze the stem and the first ``n_blocks`` MBConv blocks (weights and BN statistics)."""
+        if n_blocks <= 0:
+            return
         frozen = [self._conv_stem, self._bn0, *self._blocks[:n_blocks]]
         for m in frozen:
             m.requires_grad_(False)
         self._frozen = frozen
+        self._n_frozen = min(n_blocks, NUM_BLOCKS)
 
     def train(self, mode: bool = True):
         super().train(mode)
