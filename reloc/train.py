@@ -54,7 +54,7 @@ from reloc.view_bank import ViewBank
 class TrainConfig:
     backbone: str = "efficientnet_lite0"
     pretrained: bool = True
-    epochs: int = 100
+    epochs: int = 90
     batch_size: int = 16
     optimizer: str = "adam"  # or "sgd" (paper: momentum 0.9)
     lr: float = 1e-3  # head; the backbone gets lr * backbone_lr_factor
@@ -75,8 +75,10 @@ class TrainConfig:
     feature_norm: bool = False  # regress from the unit-length localization feature (see PoseRegressor)
     jitter: float = 0.2  # brightness/contrast/saturation jitter strength (0 = off)
     mean_image: bool = False  # subtract the per-scene mean image (paper) instead of the ImageNet mean
-    short_side: int = 256
-    crop_size: int = 224
+    # 184/160 instead of the paper's 256/224: a step costs half as much, which is what lets 90 epochs fit
+    # in 20 minutes on a 2-core CPU without AMX (see docs/experiments.md)
+    short_side: int = 184
+    crop_size: int = 160
     squash: bool = True  # keep the whole field of view (see PreprocessConfig.squash)
     crop_rotation: bool = False  # label off-centre crops with the rotated virtual camera (needs intrinsics)
     novel_views: int = 0  # synthetic views per training frame from other positions (reloc.novel_views)
