@@ -187,7 +187,7 @@ class PoseNet(nn.Module):
         return result
 
     def has_frozen_blocks(self) -> bool:
-        return bool(getattr(self.backbone, "_n_frozen", 0))
+        return bool(getattr(self.backbone, "n_frozen", 0))
 
     def freeze_backbone_blocks(self, n: int) -> None:
         if n <= 0:

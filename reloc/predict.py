@@ -24,7 +24,8 @@ class Prediction:
 def native_bf16() -> bool:
     """Whether this CPU computes bfloat16 natively (AMX tiles or AVX512-BF16); elsewhere torch emulates
     it and bf16 autocast is slower than float32."""
-    return bool(torch.cpu._is_amx_tile_supported() or torch.cpu._is_avx512_bf16_supported())
+    probes = ("_is_amx_tile_supported", "_is_avx512_bf16_supported")  # private: absent in some torch releases
+    return any(bool(getattr(torch.cpu, name, lambda: False)()) for name in probes)
 
 
 def autocast(enabled: bool):

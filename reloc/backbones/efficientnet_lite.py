@@ -90,7 +90,14 @@ class EfficientNetLite0(nn.Module):
         self._conv_head = SameConv2d(320, FEATURE_DIM, 1, bias=False)
         self._bn1 = _bn(FEATURE_DIM)
         self._fc = nn.Linear(FEATURE_DIM, num_classes)
-        self._n_frozen = 0
+        self.n_frozen = 0  # MBConv blocks frozen by freeze_first (the stem too when > 0)
+
+    def _stem(self, x: torch.Tensor) -> torch.Tensor:
+        return F.relu6(self._bn0(self._conv_stem(x)))
+
+    def _frozen_layers(self) -> int:
+        """How many of [stem, block 0, ..., block 15] are frozen."""
+        return self.n_frozen + 1 if self.n_frozen else 0
 
     def feature_map(self, x: torch.Tensor) -> torch.Tensor:
         """(N, 1280, H/32, W/32) map before global pooling."""
@@ -99,19 +106,14 @@ class EfficientNetLite0(nn.Module):
     def frozen_part(self, x: torch.Tensor) -> torch.Tensor:
         """The stem and the blocks frozen by ``freeze_first`` (the input itself when nothing is frozen):
         its output never changes during training, so training can compute it once per view."""
-        if not self._n_frozen:
-            return x
-        x = F.relu6(self._bn0(self._conv_stem(x)))
-        for block in self._blocks[:self._n_frozen]:
-            x = block(x)
+        for layer in [self._stem, *self._blocks][:self._frozen_layers()]:
+            x = layer(x)
         return x
 
     def top_feature_map(self, x: torch.Tensor) -> torch.Tensor:
         """The rest of ``feature_map`` after ``frozen_part``."""
-        if not self._n_frozen:
-            x = F.relu6(self._bn0(self._conv_stem(x)))
-        for block in self._blocks[self._n_frozen:]:
-            x = block(x)
+        for layer in [self._stem, *self._blocks][self._frozen_layers():]:
+            x = layer(x)
         return F.relu6(self._bn1(self._conv_head(x)))
 
     def features_from_frozen(self, x: torch.Tensor) -> torch.Tensor:
@@ -129,17 +131,16 @@ class EfficientNetLite0(nn.Module):
 
     def freeze_first(self, n_blocks: int) -> None:
         """Freeze the stem and the first ``n_blocks`` MBConv blocks (weights and BN statistics)."""
-        if n_blocks <= 0:
-            return
-        frozen = [self._conv_stem, self._bn0, *self._blocks[:n_blocks]]
-        for m in frozen:
+        self.n_frozen = max(0, min(n_blocks, NUM_BLOCKS))
+        for m in self._frozen_modules():
             m.requires_grad_(False)
-        self._frozen = frozen
-        self._n_frozen = min(n_blocks, NUM_BLOCKS)
+
+    def _frozen_modules(self) -> list[nn.Module]:
+        return [self._conv_stem, self._bn0, *self._blocks[:self.n_frozen]] if self.n_frozen else []
 
     def train(self, mode: bool = True):
         super().train(mode)
-        for m in getattr(self, "_frozen", []):
+        for m in self._frozen_modules():
             m.eval()  # frozen BN layers keep their ImageNet statistics
         return self
 
