@@ -99,7 +99,8 @@ def load_checkpoint(path: str | Path) -> Checkpoint:
     model = PoseNet(payload["backbone"], pretrained=False, dropout=payload["meta"].get("dropout", 0.0),
                     spatial_grid=payload["meta"].get("spatial_grid", 0),
                     feature_norm=payload["meta"].get("feature_norm", False),
-                    anchors=payload["meta"].get("anchors", 0))
+                    anchors=payload["meta"].get("anchors", 0),
+                    anchor_offsets=payload["meta"].get("anchor_offsets", True))
     try:
         model.load_state_dict(payload["state_dict"], strict=True)
     except RuntimeError as e:

@@ -56,20 +56,24 @@ class PoseRegressor(nn.Module):
 
 class AnchorPositionHead(nn.Module):
     """Position as "which anchor, and how far from it" (Saha et al., BMVC 2018): logits over anchor
-    positions spread along the training cameras, plus a 3-d offset per anchor. A plain affine
+    positions spread along the training cameras, plus (optionally) a 3-d offset per anchor. A plain affine
     regressor averages the places a view resembles and lands between them; picking one anchor and
     refining locally does not."""
 
-    def __init__(self, n_anchors: int):
+    def __init__(self, n_anchors: int, offsets: bool = True):
+        """``offsets=False``: the position is the chosen anchor itself (no per-anchor refinement)."""
         super().__init__()
         self.logits = nn.Linear(FEATURE_DIM, n_anchors)
-        self.offsets = nn.Linear(FEATURE_DIM, 3 * n_anchors)
-        nn.init.normal_(self.offsets.weight, std=0.01)
-        nn.init.zeros_(self.offsets.bias)
+        self.offsets = nn.Linear(FEATURE_DIM, 3 * n_anchors) if offsets else None
+        if offsets:
+            nn.init.normal_(self.offsets.weight, std=0.01)
+            nn.init.zeros_(self.offsets.bias)
         self.register_buffer("anchors", torch.zeros(n_anchors, 3))  # normalised scene coordinates
 
     def forward(self, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(logits (N, A), anchors + offsets (N, A, 3)), normalised coordinates."""
+        if self.offsets is None:
+            return self.logits(h).float(), self.anchors.expand(len(h), -1, -1)
         return self.logits(h).float(), self.anchors + self.offsets(h).float().view(len(h), -1, 3)
 
 
@@ -102,7 +106,7 @@ class SpatialPool(nn.Module):
 class PoseNet(nn.Module):
     def __init__(self, backbone: str = "efficientnet_lite0", pretrained: bool = True, dropout: float = 0.2,
                  position_center=(0.0, 0.0, 0.0), position_scale=(1.0, 1.0, 1.0), spatial_grid: int = 0,
-                 feature_norm: bool = False, anchors: int = 0):
+                 feature_norm: bool = False, anchors: int = 0, anchor_offsets: bool = True):
         super().__init__()
         if backbone not in BACKBONES:
             raise ValueError(f"unknown backbone {backbone!r}; expected one of {', '.join(BACKBONES)}")
@@ -125,7 +129,7 @@ class PoseNet(nn.Module):
             self.head = PoseRegressor(self.pool.out_dim, dropout, feature_norm)
         else:
             self.head = PoseRegressor(self.backbone.feature_dim, dropout, feature_norm)
-        self.anchor_head = AnchorPositionHead(anchors) if anchors else None
+        self.anchor_head = AnchorPositionHead(anchors, anchor_offsets) if anchors else None
         self.register_buffer("position_center", torch.tensor(position_center, dtype=torch.float32))
         self.register_buffer("position_scale", torch.tensor(position_scale, dtype=torch.float32))
         # NHWC convolutions are 1.6x faster than NCHW on a 2-core AVX-512 CPU, training and inference

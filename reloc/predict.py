@@ -35,7 +35,7 @@ def autocast(enabled: bool):
 
 def dense_position(out: dict[str, np.ndarray]) -> np.ndarray:
     """The position from many crops: their mean, or with an anchor head the anchor the crops vote for
-    (mean softmax) refined by the mean of its offsets; averaging crops that picked different anchors
+    (mean softmax), refined by the mean of its offsets if it has them; averaging crops that picked different anchors
     would land between places."""
     if "anchor_logits" not in out:
         return out["position"].mean(0)

@@ -1,7 +1,7 @@
 """Train PoseNet on a dataset folder: ``python -m reloc.train DATASET --out runs/NAME``.
 
-Data flow: dataset frames -> images resized once (short side 256) and kept in memory -> per step a
-synthetic camera turn (ViewRotation) + random 224 crop + photometric jitter -> PoseNet -> beta (or
+Data flow: dataset frames -> images resized once (squashed to 184x184) and kept in memory -> per step a
+synthetic camera turn (ViewRotation) + random 160 crop + photometric jitter -> PoseNet -> beta (or
 learned) loss, plus the anchor classification loss of the default anchor head -> optimiser.
 The checkpoint ``OUT/model.pt`` is rewritten atomically after every epoch; ``--resume`` continues it.
 """
@@ -70,10 +70,16 @@ class TrainConfig:
     dropout: float = 0.2
     bn_momentum: float = 0.1
     spatial_grid: int = 0  # 0 = global average pooling (paper); k = keep a k x k grid of the feature map
-    anchors: int = 64  # position = best of this many anchors + offset (AnchorPositionHead); 0 = affine (paper)
+    # position = the most likely of this many anchors spread over the training cameras (AnchorPositionHead;
+    # at most one per camera: rooftop's 232 training cameras are all anchors); 0 = affine regressor (paper)
+    anchors: int = 256
     anchor_sigma: float = 0.0  # soft anchor targets: Gaussian this many anchor spacings wide; 0 = nearest only
+    anchor_offsets: bool = False  # refine the chosen anchor by a regressed offset (Saha et al.): it overfits
+    anchor_smoothing: float = 0.2  # label smoothing of the anchor classification (caps over-confident logits)
+    ema: float = 0.0  # publish an exponential moving average of the weights with this decay per step; 0 = off
     feature_norm: bool = False  # regress from the unit-length localization feature (see PoseRegressor)
     jitter: float = 0.2  # brightness/contrast/saturation jitter strength (0 = off)
+    zoom: float = 1.0  # random focal-length change of the training crops, up to this factor either way; 1 = off
     mean_image: bool = False  # subtract the per-scene mean image (paper) instead of the ImageNet mean
     # 184/160 instead of the paper's 256/224: a step costs half as much, which is what lets 90 epochs fit
     # in 20 minutes on a 2-core CPU without AMX (see docs/experiments.md)
@@ -146,9 +152,11 @@ def view_rotation_for(dataset: Dataset, resized_shape: tuple[int, ...], max_deg:
 
 
 def make_batch(images, idx, preprocessor: Preprocessor, jitter: float, rng,
-               view_rotation: ViewRotation | None = None) -> tuple[torch.Tensor, list, np.ndarray]:
+               view_rotation: ViewRotation | None = None, zoom: float = 1.0) -> tuple[torch.Tensor, list, np.ndarray]:
     """Random crops with photometric jitter; each crop's (dx, dy) shift from the image centre; and the
-    rotation (w, x, y, z; identity without ``view_rotation``) by which its camera was turned."""
+    rotation (w, x, y, z; identity without ``view_rotation``) by which its camera was turned.
+    ``zoom`` > 1: each crop is cut up to that factor smaller or larger than the input size and resized to
+    it, i.e. seen with another focal length; the pose label is unchanged, which is exact."""
     c = preprocessor.config.crop_size
     tensors, shifts, turns = [], [], []
     for i in idx:
@@ -157,11 +165,26 @@ def make_batch(images, idx, preprocessor: Preprocessor, jitter: float, rng,
         if view_rotation is not None:
             img, turn = view_rotation.apply(img, rng)
         turns.append(turn)
-        y, x = random_offset(img.shape, c, rng)
-        crop = photometric_jitter(img[y:y + c, x:x + c], jitter, rng)
-        tensors.append(preprocessor.normalize(crop[None], img.shape, [(y, x)]))
-        shifts.append(crop_centre_shift((y, x), img.shape, c))
+        side = zoomed_crop_side(c, zoom, img.shape, rng)
+        y, x = random_offset(img.shape, side, rng)
+        crop = img[y:y + side, x:x + side]
+        if side != c:
+            crop = cv2.resize(crop, (c, c), interpolation=cv2.INTER_AREA if side > c else cv2.INTER_LINEAR)
+        crop = photometric_jitter(crop, jitter, rng)
+        # the mean image (if any) is cut at the input size around the same centre
+        centred = [tuple(min(max(o + (side - c) // 2, 0), n - c) for o, n in zip((y, x), img.shape[:2]))]
+        tensors.append(preprocessor.normalize(crop[None], img.shape, centred))
+        shifts.append(crop_centre_shift((y, x), img.shape, side))
     return torch.cat(tensors), shifts, np.stack(turns)
+
+
+def zoomed_crop_side(crop: int, zoom: float, shape: tuple[int, ...], rng: np.random.Generator) -> int:
+    """Side of a crop that, resized to ``crop``, magnifies by a log-uniform factor in [1/zoom, zoom]
+    (as far as the image allows)."""
+    if zoom <= 1.0:
+        return crop
+    side = round(crop / np.exp(rng.uniform(-np.log(zoom), np.log(zoom))))
+    return int(min(max(side, 8), shape[0], shape[1]))
 
 
 def render_novel_views(dataset: Dataset, images: list[np.ndarray], n: int, rng, quiet: bool) -> NovelViews | None:
@@ -190,11 +213,12 @@ def pick_views(images, positions: np.ndarray, quaternions: np.ndarray, idx, view
 
 def augmented_batch(images, positions, quaternions, idx, rng, *, preprocessor: Preprocessor, jitter: float,
                     view_rotation: ViewRotation | None, novel_views: NovelViews | None,
-                    crop_focal: tuple[float, float] | None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+                    crop_focal: tuple[float, float] | None,
+                    zoom: float = 1.0) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """One training batch for the frames ``idx``: (images, positions, quaternions), every augmentation
     applied and every label made to match it (turned views, crop rotation)."""
     picked, pos_t, quat_t = pick_views(images, positions, quaternions, idx, novel_views, rng)
-    batch, shifts, turns = make_batch(picked, range(len(idx)), preprocessor, jitter, rng, view_rotation)
+    batch, shifts, turns = make_batch(picked, range(len(idx)), preprocessor, jitter, rng, view_rotation, zoom)
     if view_rotation is not None:
         quat_t = np.stack([quat_multiply(q, t) for q, t in zip(quat_t, turns)])
     if crop_focal is not None:
@@ -258,13 +282,14 @@ def anchor_targets(dist: torch.Tensor, sigma: float) -> torch.Tensor:
     return torch.softmax(-0.5 * (dist / sigma) ** 2, dim=1)
 
 
-def anchor_position_and_loss(model, out, pos_t, sigma_spacings: float) -> tuple[torch.Tensor, torch.Tensor]:
+def anchor_position_and_loss(model, out, pos_t, sigma_spacings: float,
+                             smoothing: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
     """The position of the true anchor's offset (the regression target) and the classification loss
     that teaches the head to pick that anchor."""
     dist = model.anchor_distances(pos_t)
     nearest = dist.argmin(1)
     sigma = sigma_spacings * model.anchor_spacing() if sigma_spacings > 0 else 0.0
-    loss = F.cross_entropy(out["anchor_logits"], anchor_targets(dist, sigma))
+    loss = F.cross_entropy(out["anchor_logits"], anchor_targets(dist, sigma), label_smoothing=smoothing)
     return out["anchor_positions"][torch.arange(len(nearest)), nearest], loss
 
 
@@ -275,7 +300,7 @@ def training_loss(model, loss_fn, batch, pos_t, quat_t, cfg: TrainConfig, from_f
     if "anchor_logits" not in out:
         loss, parts = loss_fn(out["position"], out["quaternion"], pos_t, quat_t)
     else:
-        position, anchor_loss = anchor_position_and_loss(model, out, pos_t, cfg.anchor_sigma)
+        position, anchor_loss = anchor_position_and_loss(model, out, pos_t, cfg.anchor_sigma, cfg.anchor_smoothing)
         loss, parts = loss_fn(position, out["quaternion"], pos_t, quat_t)
         loss = loss + anchor_loss
         parts["l_anchor"] = anchor_loss.item()
@@ -283,6 +308,20 @@ def training_loss(model, loss_fn, batch, pos_t, quat_t, cfg: TrainConfig, from_f
         aux_loss, _ = loss_fn(ax, aq, pos_t, quat_t)
         loss = loss + AUX_WEIGHT * aux_loss
     return loss, parts
+
+
+def weight_average(model: PoseNet, decay: float, resume_from: Path | None):
+    """An exponential moving average of the weights (BatchNorm statistics included), or None. Averaged
+    weights sit in a flatter part of the loss than the last step's, which matters for views between the
+    training frames. On --resume the average restarts from the published checkpoint."""
+    if decay <= 0:
+        return None
+    averaged = torch.optim.swa_utils.AveragedModel(
+        model, multi_avg_fn=torch.optim.swa_utils.get_ema_multi_avg_fn(decay), use_buffers=True)
+    if resume_from is not None:
+        averaged.module.load_state_dict(load_checkpoint(resume_from).model.state_dict())
+        averaged.n_averaged.fill_(1)
+    return averaged
 
 
 # ----------------------------------------------------------------------------- validation
@@ -339,7 +378,7 @@ def train(dataset_path: str | Path, out_dir: str | Path, cfg: TrainConfig = Trai
     beta = default_beta(cfg, stats["extent"])
     n_anchors = min(cfg.anchors, len(train_set))  # a handful of training frames: one anchor each
     model = PoseNet(cfg.backbone, cfg.pretrained, cfg.dropout, stats["center"], stats["scale"], cfg.spatial_grid,
-                    cfg.feature_norm, n_anchors)
+                    cfg.feature_norm, n_anchors, cfg.anchor_offsets)
     if n_anchors:
         model.set_anchors(train_set.positions)
     model.freeze_backbone_blocks(cfg.freeze if cfg.pretrained else 0)  # frozen random weights teach nothing
@@ -354,7 +393,7 @@ def train(dataset_path: str | Path, out_dir: str | Path, cfg: TrainConfig = Trai
         if not (ckpt_path.is_file() and state_path.is_file()):
             raise CheckpointError(f"--resume: no {ckpt_path} with {state_path.name} beside it to continue")
         state = read_payload(state_path)["extra"]
-        model.load_state_dict(load_checkpoint(ckpt_path).model.state_dict())
+        model.load_state_dict(state.get("model") or load_checkpoint(ckpt_path).model.state_dict())
         optimizer.load_state_dict(state["optimizer"])
         scheduler.load_state_dict(state["scheduler"])
         loss_fn.load_state_dict(state["loss"])
@@ -369,7 +408,8 @@ def train(dataset_path: str | Path, out_dir: str | Path, cfg: TrainConfig = Trai
     view_rotation = view_rotation_for(train_set, images[0].shape, cfg.view_rotation)
     novel_views = render_novel_views(train_set, images, cfg.novel_views, rng, quiet)
     draw = partial(augmented_batch, images, train_set.positions, train_set.quaternions, preprocessor=preprocessor,
-                   jitter=cfg.jitter, view_rotation=view_rotation, novel_views=novel_views, crop_focal=crop_focal)
+                   jitter=cfg.jitter, zoom=cfg.zoom, view_rotation=view_rotation, novel_views=novel_views,
+                   crop_focal=crop_focal)
     bank = None
     if cfg.view_bank > 0 and model.has_frozen_blocks():
         bank = ViewBank.build(model, draw, len(images), cfg.view_bank, cfg.batch_size, rng, cfg.bf16, quiet)
@@ -378,9 +418,12 @@ def train(dataset_path: str | Path, out_dir: str | Path, cfg: TrainConfig = Trai
         "backbone": cfg.backbone, "config": asdict(cfg), "beta": beta, "units": train_set.units,
         "dataset": str(dataset_path), "dataset_format": train_set.format, "n_train": len(train_set),
         "scene": stats, "dropout": cfg.dropout, "spatial_grid": cfg.spatial_grid,
-        "feature_norm": cfg.feature_norm, "anchors": n_anchors, "reloc_version": reloc.__version__,
+        "feature_norm": cfg.feature_norm, "anchors": n_anchors,
+        "anchor_offsets": cfg.anchor_offsets, "reloc_version": reloc.__version__,
     }
-    ckpt = Checkpoint(model, pcfg, meta, train_set.positions, train_set.quaternions, train_set.intrinsics, mean_img)
+    averaged = weight_average(model, cfg.ema, ckpt_path if resume else None)
+    published = averaged.module if averaged is not None else model  # what validation and model.pt see
+    ckpt = Checkpoint(published, pcfg, meta, train_set.positions, train_set.quaternions, train_set.intrinsics, mean_img)
     model.train()
     step = start_epoch * steps_per_epoch
     bar = tqdm(range(start_epoch, cfg.epochs), desc="epochs", disable=quiet, dynamic_ncols=True)
@@ -397,6 +440,8 @@ def train(dataset_path: str | Path, out_dir: str | Path, cfg: TrainConfig = Trai
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
+            if averaged is not None:
+                averaged.update_parameters(model)
             losses.append(float(loss.detach()))
             step += 1
             if cfg.max_steps and step >= cfg.max_steps:
@@ -408,7 +453,7 @@ def train(dataset_path: str | Path, out_dir: str | Path, cfg: TrainConfig = Trai
         last = epoch + 1 == cfg.epochs or (cfg.max_steps and step >= cfg.max_steps)
         if val_images and (last or (cfg.val_every and (epoch + 1) % cfg.val_every == 0)):
             record["val_position_median"], record["val_rotation_median"] = validate(
-                model, preprocessor, val_images, val_set, cfg.bf16)
+                published, preprocessor, val_images, val_set, cfg.bf16)
         history.append(record)
         bar.set_postfix({k: (f"{v:.3g}" if isinstance(v, float) else v) for k, v in record.items()
                          if k in ("loss", "val_position_median", "val_rotation_median")})
@@ -417,13 +462,13 @@ def train(dataset_path: str | Path, out_dir: str | Path, cfg: TrainConfig = Trai
         save_checkpoint(ckpt, state_path, extra={
             "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
             "loss": loss_fn.state_dict(), "epoch": epoch + 1, "history": json.dumps(history),
-            "train_seconds": train_seconds})
+            "train_seconds": train_seconds, **({"model": model.state_dict()} if averaged is not None else {})})
         if last:
             break
 
     # Features of the training images for the nearest-neighbour baseline (computed once, stored).
-    model.eval()
-    ckpt.train_features = compute_features(model, preprocessor, images, cfg.bf16)
+    published.eval()
+    ckpt.train_features = compute_features(published, preprocessor, images, cfg.bf16)
     save_checkpoint(ckpt, ckpt_path)
     (out_dir / "history.json").write_text(json.dumps(history, indent=1))
     return ckpt_path
@@ -469,17 +514,26 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--dropout", type=float, default=d.dropout)
     p.add_argument("--bn-momentum", type=float, default=d.bn_momentum)
     p.add_argument("--anchors", type=int, default=d.anchors, metavar="A",
-                   help="predict the position as one of A anchors spread over the training cameras plus an "
-                        "offset (Saha et al. 2018) instead of the affine regressor (0 = paper)")
+                   help="predict the position as the most likely of A anchors spread over the training cameras "
+                        "(at most one per camera; Saha et al. 2018) instead of the affine regressor (0 = paper)")
     p.add_argument("--anchor-sigma", type=float, default=d.anchor_sigma,
                    help="soft anchor targets: a Gaussian over the anchors this many anchor spacings wide "
                         "(0 = the nearest anchor only)")
+    p.add_argument("--anchor-offsets", action=argparse.BooleanOptionalAction, default=d.anchor_offsets,
+                   help="refine the chosen anchor by a regressed offset (--no-anchor-offsets: the anchor itself)")
+    p.add_argument("--anchor-smoothing", type=float, default=d.anchor_smoothing, metavar="EPS",
+                   help="label smoothing of the anchor classification loss (0 = off)")
+    p.add_argument("--ema", type=float, default=d.ema, metavar="DECAY",
+                   help="save an exponential moving average of the weights (decay per step, e.g. 0.995; 0 = off)")
     p.add_argument("--feature-norm", action=argparse.BooleanOptionalAction, default=d.feature_norm,
                    help="regress the pose from the L2-normalised 2048-d feature, so that weaker activations "
                         "on unfamiliar views do not pull the pose towards the scene mean")
     p.add_argument("--spatial-grid", type=int, default=d.spatial_grid,
                    help="0: global average pooling before the 2048-d layer (paper); k: keep a k x k grid")
     p.add_argument("--jitter", type=float, default=d.jitter, help="photometric augmentation strength")
+    p.add_argument("--zoom", type=float, default=d.zoom, metavar="Z",
+                   help="magnify each training crop by a random factor in [1/Z, Z] (a focal-length change; "
+                        "the pose label stays exact); 1 = off")
     p.add_argument("--mean-image", action="store_true",
                    help="subtract the per-scene mean image (paper) instead of the ImageNet mean")
     p.add_argument("--short-side", type=int, default=d.short_side)

@@ -130,6 +130,17 @@ def test_anchor_head_picks_the_best_anchor_and_refines_it():
     torch.testing.assert_close(again.anchor_head.anchors, model.anchor_head.anchors)
 
 
+def test_anchor_head_without_offsets_predicts_a_training_camera():
+    cameras = np.random.default_rng(0).normal(size=(7, 3))
+    torch.manual_seed(0)
+    model = PoseNet(pretrained=False, dropout=0.0, anchors=7, anchor_offsets=False)
+    model.set_anchors(cameras)  # as many anchors as cameras: every camera is one
+    assert model.anchor_head.offsets is None
+    out = model.eval()(torch.randn(3, 3, 64, 64))
+    picked = cameras[np.linalg.norm(out["position"].detach().numpy()[:, None] - cameras[None], axis=2).argmin(1)]
+    np.testing.assert_allclose(out["position"].detach().numpy(), picked, atol=1e-5)
+
+
 def test_dense_position_votes_for_one_anchor_instead_of_averaging_places():
     from reloc.predict import dense_position
 

@@ -61,6 +61,7 @@ def test_train_writes_a_self_contained_checkpoint(tiny_checkpoint, rooftop):
     assert ckpt.preprocess.crop_size == 56
     assert ckpt.train_positions.shape == (232, 3) and ckpt.train_features.shape == (232, 2048)
     assert ckpt.intrinsics.width == 480
+    assert ckpt.meta["anchors"] == 232 and ckpt.model.anchor_head.offsets is None  # the default head
     history = json.loads((tiny_checkpoint.parent / "history.json").read_text())
     assert "val_position_median" in history[-1]
     assert (tiny_checkpoint.parent / "train_state.pt").is_file()
@@ -193,3 +194,40 @@ def test_googlenet_from_scratch_trains_with_the_other_defaults(sevenscenes, tmp_
     assert cfg.freeze > 0  # ignored from scratch instead of failing: frozen random weights teach nothing
     ckpt = load_checkpoint(train_mod.train(sevenscenes, tmp_path, cfg, val_split=None, quiet=True))
     assert ckpt.meta["backbone"] == "googlenet" and ckpt.meta["anchors"] > 0
+
+
+def test_weight_average_is_an_exponential_moving_average():
+    model = PoseNet(pretrained=False, anchors=4)
+    averaged = train_mod.weight_average(model, 0.75, None)
+    first = model.head.fc.weight.detach().clone()
+    averaged.update_parameters(model)  # the first update copies the weights
+    with torch.no_grad():
+        model.head.fc.weight.add_(1.0)
+    averaged.update_parameters(model)
+    torch.testing.assert_close(averaged.module.head.fc.weight, first + 0.25)  # 0.75 * w + 0.25 * (w + 1)
+    assert train_mod.weight_average(model, 0.0, None) is None
+
+
+def test_ema_checkpoint_holds_the_average_and_resumes_from_the_raw_weights(sevenscenes, tmp_path):
+    cfg = TrainConfig(**TINY, epochs=3, val_every=0, ema=0.5, anchor_smoothing=0.1)  # one step an epoch
+    path = train_mod.train(sevenscenes, tmp_path, cfg, val_split=None, quiet=True)
+    published = load_checkpoint(path).model.state_dict()
+    raw = train_mod.read_payload(tmp_path / "train_state.pt")["extra"]["model"]
+    name = "anchor_head.logits.weight"
+    assert not torch.allclose(published[name], raw[name])  # an average of three steps, not the last one
+    cfg = TrainConfig(**TINY, epochs=4, val_every=0, ema=0.5)
+    train_mod.train(sevenscenes, tmp_path, cfg, val_split=None, resume=True, quiet=True)
+    assert load_checkpoint(path).meta["epoch"] == 4
+
+
+def test_zoom_crops_are_resized_views_of_another_focal_length():
+    rng = np.random.default_rng(0)
+    sides = [train_mod.zoomed_crop_side(100, 1.25, (120, 200, 3), rng) for _ in range(200)]
+    assert min(sides) >= 80 and max(sides) == 120 and len(set(sides)) > 10  # [100/1.25, 100*1.25] within the image
+    assert train_mod.zoomed_crop_side(100, 1.0, (120, 200, 3), rng) == 100
+    # a flat-coloured image stays flat: the crop is resized, not padded
+    pre = Preprocessor(PreprocessConfig(64, 56))
+    flat = [np.full((64, 64, 3), 200, np.uint8)]
+    batch, shifts, _ = make_batch(flat * 8, np.arange(8), pre, 0.0, np.random.default_rng(1), zoom=1.3)
+    assert batch.shape == (8, 3, 56, 56) and torch.allclose(batch, batch[:1, :, :1, :1].expand_as(batch))
+    assert all(abs(dx) <= 11 and abs(dy) <= 11 for dx, dy in shifts)  # smallest crop 43 px of 64
