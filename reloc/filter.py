@@ -114,11 +114,10 @@ def typical_motion(train_positions: np.ndarray | None, train_quaternions: np.nda
     )
 
 
-def _constant_velocity_filter(dt: float, acceleration_std: float, measurement_std: float) -> KalmanFilter:
-    """State [x (3), dx/dt (3)]; the first three are measured."""
+def _constant_velocity_filter(dt: float, acceleration_std: float) -> KalmanFilter:
+    """State [x (3), dx/dt (3)]; the first three are measured (each update brings its own covariance)."""
     kf = KalmanFilter(dim_x=6, dim_z=3)
     kf.H = np.hstack([np.eye(3), np.zeros((3, 3))])
-    kf.R = np.eye(3) * measurement_std**2
     _set_step(kf, dt, acceleration_std)
     return kf
 
@@ -128,9 +127,9 @@ def _set_step(kf: KalmanFilter, dt: float, acceleration_std: float) -> None:
     kf.Q = Q_discrete_white_noise(dim=2, dt=dt, var=acceleration_std**2, block_size=3, order_by_dim=False)
 
 
-def _restart(kf: KalmanFilter, value: np.ndarray, value_std: float, rate_std: float) -> None:
+def _restart(kf: KalmanFilter, value: np.ndarray, value_cov: np.ndarray, rate_std: float) -> None:
     kf.x = np.concatenate([value, np.zeros(3)])[:, None]
-    kf.P = np.diag([value_std**2] * 3 + [rate_std**2] * 3)
+    kf.P = np.block([[value_cov, np.zeros((3, 3))], [np.zeros((3, 3)), np.eye(3) * rate_std**2]])
 
 
 def _mahalanobis_sq(kf: KalmanFilter, z: np.ndarray, R: np.ndarray) -> float:
@@ -139,16 +138,26 @@ def _mahalanobis_sq(kf: KalmanFilter, z: np.ndarray, R: np.ndarray) -> float:
     return float(y @ np.linalg.solve(S, y))
 
 
-def _gated_update(kf: KalmanFilter, z: np.ndarray, gate: float, noise_scale: float) -> tuple[float, bool]:
-    """Kalman update with the measurement std scaled by ``noise_scale``; beyond the gate the noise is further
-    inflated by d²/gate for this update only (a Huber-like robust update). Returns d², passed the gate."""
-    R = kf.R * noise_scale**2
+def _gated_update(kf: KalmanFilter, z: np.ndarray, gate: float, R: np.ndarray) -> tuple[float, bool]:
+    """Kalman update with measurement covariance ``R``; beyond the gate the noise is further inflated by
+    d²/gate for this update only (a Huber-like robust update). Returns d², passed the gate."""
     d2 = _mahalanobis_sq(kf, z, R)
     if d2 <= gate:
         kf.update(z, R=R)
         return d2, True
     kf.update(z, R=R * (d2 / gate))
     return d2, False
+
+
+@dataclass(frozen=True)
+class MeasurementNoise:
+    """The uncertainty of one measured pose: its position covariance (3x3, scene units²) and the std of its
+    orientation (degrees, isotropic). ``trusted``: a geometric pose (map localisation) that restarts the
+    filter instead of being damped when the filter's own state disagrees with it."""
+
+    position_cov: np.ndarray
+    rotation_std_deg: float
+    trusted: bool = False
 
 
 @dataclass
@@ -166,9 +175,8 @@ class PoseFilter:
         self.config = config
         c = config
         dt = c.frame_interval_s
-        self._pos = _constant_velocity_filter(dt, c.position_acceleration_std, c.position_measurement_std)
-        self._rot = _constant_velocity_filter(dt, np.radians(c.angular_acceleration_std_deg),
-                                              np.radians(c.rotation_measurement_std_deg))
+        self._pos = _constant_velocity_filter(dt, c.position_acceleration_std)
+        self._rot = _constant_velocity_filter(dt, np.radians(c.angular_acceleration_std_deg))
         self._q_nominal: np.ndarray | None = None
         self._last_time: float | None = None
         self._pos_rejections = 0
@@ -182,21 +190,30 @@ class PoseFilter:
         self._q_nominal = None
         self._last_time = None
 
-    def step(self, measured: Pose, time_s: float, noise_scale: float = 1.0) -> FilterStep:
-        """``noise_scale`` multiplies this measurement's noise std (see :class:`FeatureConfidence`)."""
+    def step(self, measured: Pose, time_s: float, noise_scale: float = 1.0,
+             noise: MeasurementNoise | None = None) -> FilterStep:
+        """The measurement's uncertainty is ``noise`` when given (e.g. from a PnP solution), else the
+        configured levels with their std multiplied by ``noise_scale`` (see :class:`FeatureConfidence`)."""
+        noise = noise or self.default_noise(noise_scale)
         if self._needs_restart(time_s):
-            return self._start(measured, time_s)
+            return self._start(measured, time_s, noise)
         self._predict(time_s - self._last_time)
         self._last_time = time_s
-        pos_d2, pos_ok = self._update_position(measured.position, noise_scale)
-        rot_d2, rot_ok = self._update_rotation(measured.quaternion, noise_scale)
-        if self._pos_rejections > self.config.max_rejections or self._rot_rejections > self.config.max_rejections:
-            return self._start(measured, time_s)
+        pos_d2, pos_ok = self._update_position(measured.position, noise.position_cov)
+        rot_d2, rot_ok = self._update_rotation(measured.quaternion, np.radians(noise.rotation_std_deg))
+        lost = self._pos_rejections > self.config.max_rejections or self._rot_rejections > self.config.max_rejections
+        if lost or (noise.trusted and not (pos_ok and rot_ok)):
+            return self._start(measured, time_s, noise)
         status = "update" if pos_ok and rot_ok else "damped" if not (pos_ok or rot_ok) else "partial"
         return FilterStep(self.pose(), status, pos_d2, rot_d2)
 
     def pose(self) -> Pose:
         return Pose(self._pos.x[:3, 0], self._q_nominal)
+
+    def default_noise(self, scale: float = 1.0) -> MeasurementNoise:
+        c = self.config
+        return MeasurementNoise(np.eye(3) * (scale * c.position_measurement_std) ** 2,
+                                scale * c.rotation_measurement_std_deg)
 
     # ------------------------------------------------------------------ internals
     def _needs_restart(self, time_s: float) -> bool:
@@ -205,10 +222,10 @@ class PoseFilter:
         dt = time_s - self._last_time
         return not (0 < dt <= self.config.max_gap_frames * self.config.frame_interval_s)
 
-    def _start(self, measured: Pose, time_s: float) -> FilterStep:
+    def _start(self, measured: Pose, time_s: float, noise: MeasurementNoise) -> FilterStep:
         c = self.config
-        _restart(self._pos, measured.position, c.position_measurement_std, c.initial_speed_std)
-        _restart(self._rot, np.zeros(3), np.radians(c.rotation_measurement_std_deg),
+        _restart(self._pos, measured.position, noise.position_cov, c.initial_speed_std)
+        _restart(self._rot, np.zeros(3), np.eye(3) * np.radians(noise.rotation_std_deg) ** 2,
                  np.radians(c.initial_angular_speed_std_deg))
         self._q_nominal = measured.quaternion.copy()
         self._last_time = time_s
@@ -223,15 +240,15 @@ class PoseFilter:
         self._rot.predict()
         self._fold_rotation_error()
 
-    def _update_position(self, z: np.ndarray, noise_scale: float) -> tuple[float, bool]:
-        d2, ok = _gated_update(self._pos, z, self.config.gate, noise_scale)
+    def _update_position(self, z: np.ndarray, cov: np.ndarray) -> tuple[float, bool]:
+        d2, ok = _gated_update(self._pos, z, self.config.gate, cov)
         self._pos_rejections = 0 if ok else self._pos_rejections + 1
         return d2, ok
 
-    def _update_rotation(self, q_measured: np.ndarray, noise_scale: float) -> tuple[float, bool]:
+    def _update_rotation(self, q_measured: np.ndarray, std_rad: float) -> tuple[float, bool]:
         # The measurement in the error state: rotation from the nominal orientation to the measured one.
         z = quat_to_rotvec(quat_multiply(quat_conjugate(self._q_nominal), q_measured))
-        d2, ok = _gated_update(self._rot, z, self.config.gate, noise_scale)
+        d2, ok = _gated_update(self._rot, z, self.config.gate, np.eye(3) * std_rad**2)
         self._fold_rotation_error()
         self._rot_rejections = 0 if ok else self._rot_rejections + 1
         return d2, ok
@@ -269,3 +286,15 @@ class FeatureConfidence:
 
     def noise_scale(self, feature: np.ndarray) -> float:
         return float(np.clip(self.distance(feature) / self.reference, *self.bounds))
+
+
+def anchor_noise_scale(anchor_logits: np.ndarray, reference: float = 0.5, bounds: tuple[float, float] = (0.1, 20.0)
+                       ) -> float:
+    """How much to trust a prediction of the anchor head: the measurement noise std is scaled by
+    (reference / p)², p the probability of the chosen anchor, so a head torn between two places
+    (p = 0.5) gets the nominal noise and one spread over many places far more. It predicts the head's
+    own error better than the feature distance (docs/experiments.md)."""
+    logits = np.asarray(anchor_logits, dtype=np.float64)
+    p = np.exp(logits - logits.max())
+    top = float(p.max() / p.sum())
+    return float(np.clip((reference / max(top, 1e-6)) ** 2, *bounds))

@@ -5,12 +5,15 @@ Entity paths (3D data under ``world``, in the dataset's own coordinates and unit
   world/camera                   Transform3D (the filtered pose; the raw one with --filter none) + Pinhole
   world/camera/image             the frame, JPEG-encoded (EncodedImage)
   world/ground_truth_camera      Transform3D + Pinhole of the true pose (sources with ground truth)
+  world/camera/image/keypoints   Points2D: the frame's PnP inliers, coloured by source (map / tracked)
   world/trajectory/raw           one line segment per frame (previous -> current position) ...
+  world/trajectory/refined       ... PoseNet refined by the map (where refinement ran) ...
   world/trajectory/filtered      ... the 3D view shows all segments up to the time cursor,
   world/trajectory/ground_truth  so the file grows by a constant amount per frame
   world/train_cameras            Points3D: the training camera centres stored in the checkpoint (static)
-  errors/position/raw|filtered   Scalars, scene units (sources with ground truth)
-  errors/rotation/raw|filtered   Scalars, degrees
+  errors/position/raw|refined|filtered   Scalars, scene units (sources with ground truth)
+  errors/rotation/raw|refined|filtered   Scalars, degrees
+  refine/inliers/map|tracked|posenet     Scalars: PnP inliers of the frame, one series per pose source
   latency/<stage>                Scalars, milliseconds (stages of reloc.stream.timing.STAGES)
   log                            TextLog: warnings (skipped frames, filter restarts) and the summary
 Timelines: ``frame`` (the frame's number in its source) and ``video_time`` (the source's own clock).
@@ -42,10 +45,14 @@ TRAJECTORY = "world/trajectory"  # + /raw, /filtered, /ground_truth
 TRAIN_CAMERAS = "world/train_cameras"
 ERRORS = "errors"  # + /position/<kind>, /rotation/<kind>
 LATENCY = "latency"  # + /<stage>
+KEYPOINTS = "world/camera/image/keypoints"
+INLIERS = "refine/inliers"  # + /<source>
 LOG = "log"
 
-KINDS = ("raw", "filtered", "ground_truth")
-COLORS = {"raw": (230, 80, 60), "filtered": (40, 140, 240), "ground_truth": (40, 180, 90)}
+KINDS = ("raw", "refined", "filtered", "ground_truth")
+COLORS = {"raw": (230, 80, 60), "refined": (240, 170, 30), "filtered": (40, 140, 240),
+          "ground_truth": (40, 180, 90)}
+SOURCE_COLORS = {"map": (240, 170, 30), "tracked": (200, 60, 220), "posenet": (230, 80, 60)}
 DEFAULT_HFOV_DEG = 60.0  # assumed horizontal field of view when neither source nor checkpoint has intrinsics
 MAX_IMAGE_WIDTH = 640  # larger frames are downscaled before JPEG encoding: the recording stays small
 
@@ -110,16 +117,18 @@ def overview_eye(scene: Scene) -> rrb.EyeControls3D | None:
     return rrb.EyeControls3D(position=eye, look_target=centre, eye_up=up)
 
 
-def blueprint(scene: Scene, has_truth: bool, fps: float = 30.0) -> rrb.Blueprint:
+def blueprint(scene: Scene, has_truth: bool, fps: float = 30.0, refine: bool = False) -> rrb.Blueprint:
     """3D view (trajectories, frusta, training cameras) beside the image, error and latency plots."""
     # All trajectory segments up to the time cursor, on either timeline (the camera itself stays latest-at).
     history = [rrb.VisibleTimeRange(t, start=rrb.TimeRangeBoundary.infinite(),
                                     end=rrb.TimeRangeBoundary.cursor_relative())
                for t in (TIMELINE_FRAME, TIMELINE_TIME)]
-    view3d = rrb.Spatial3DView(name="3D: trajectories (raw red, filtered blue, truth green), camera",
+    view3d = rrb.Spatial3DView(name="3D: trajectories (PoseNet red, refined orange, filtered blue, truth green)",
                                origin=WORLD, contents=[f"+ {WORLD}/**", f"- {IMAGE}"], time_ranges=history,
                                eye_controls=overview_eye(scene))
     plots = [rrb.TimeSeriesView(name="latency per stage (ms)", origin=LATENCY)]
+    if refine:
+        plots = [rrb.TimeSeriesView(name="PnP inliers by pose source", origin="refine/inliers")] + plots
     if has_truth:
         plots = [rrb.TimeSeriesView(name=f"position error ({scene.units})", origin=f"{ERRORS}/position"),
                  rrb.TimeSeriesView(name="rotation error (°)", origin=f"{ERRORS}/rotation")] + plots
@@ -175,7 +184,7 @@ class Recorder:
 
     def __init__(self, path: str | Path | None, scene: Scene, has_truth: bool, spawn: bool = False,
                  jpeg_quality: int = 75, max_image_width: int = MAX_IMAGE_WIDTH, name: str = "reloc",
-                 fps: float = 30.0):
+                 fps: float = 30.0, refine: bool = False):
         if path is None and not spawn:
             raise ValueError("a recording needs a file, a live viewer, or both")
         self.path = None if path is None else Path(path)
@@ -197,7 +206,7 @@ class Recorder:
         if spawn:
             rr.spawn(connect=False)
             sinks.append(rr.GrpcSink())
-        self.rec.set_sinks(*sinks, default_blueprint=blueprint(scene, has_truth, fps))
+        self.rec.set_sinks(*sinks, default_blueprint=blueprint(scene, has_truth, fps, refine))
         self.rec.send_recording_name(name)
         self._log_static(has_truth)
 
@@ -212,8 +221,10 @@ class Recorder:
             log(trajectory_path(kind), rr.LineStrips3D.from_fields(colors=COLORS[kind], radii=0.0015 * s.extent),
                 static=True)
         for quantity in ("position", "rotation") if has_truth else ():
-            for kind in ("raw", "filtered"):
+            for kind in ("raw", "refined", "filtered"):
                 log(error_path(quantity, kind), rr.SeriesLines(colors=COLORS[kind], names=kind), static=True)
+        for source, color in SOURCE_COLORS.items():
+            log(f"{INLIERS}/{source}", rr.SeriesPoints(colors=color, names=source, marker_sizes=2.0), static=True)
 
     # ------------------------------------------------------------------ per frame
     def _set_time(self, frame_index: int, time_s: float) -> None:
@@ -244,6 +255,17 @@ class Recorder:
         for key, value in errors.items():  # e.g. "position/raw"
             log(f"{ERRORS}/{key}", rr.Scalars(value))
         self.frames_logged += 1
+
+    def log_refinement(self, frame_index: int, time_s: float, refined, frame_shape: tuple[int, ...]) -> None:
+        """The refined pose's trajectory segment, its inlier count (one series per source) and its inlier
+        keypoints on the camera image (scaled to the logged image's size)."""
+        self._set_time(frame_index, time_s)
+        self._segment("refined", refined.pose.position)
+        self.rec.log(f"{INLIERS}/{refined.source}", rr.Scalars(refined.inliers))
+        keypoints = np.zeros((0, 2)) if refined.keypoints is None else refined.keypoints
+        if self._pinhole_size is not None:
+            keypoints = keypoints * (self._pinhole_size[0] / frame_shape[1])
+        self.rec.log(KEYPOINTS, rr.Points2D(keypoints, colors=SOURCE_COLORS[refined.source], radii=2.0))
 
     def _segment(self, kind: str, position: np.ndarray) -> None:
         previous = self._last.get(kind)

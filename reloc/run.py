@@ -21,8 +21,10 @@ import torch
 
 from reloc.checkpoint import Checkpoint, CheckpointError, load_checkpoint
 from reloc.filter import FeatureConfidence, FilterConfig, PoseFilter, typical_motion
+from reloc.map import Map, MapError, map_folder_for
 from reloc.predict import Predictor
 from reloc.recording import Recorder, Scene
+from reloc.refine import Refiner
 from reloc.stream.loop import StreamLoop, StreamResult
 from reloc.stream.sources import Source, SourceError, open_source
 from reloc.stream.summary import build_summary, format_summary, write_summary
@@ -43,6 +45,7 @@ class RunOptions:
     quiet: bool = False
     filter_overrides: dict | None = None
     threads: int = 0  # torch threads for the model; 0 = streaming_threads() (all cores but one)
+    map: Map | None = None  # refine PoseNet against this map (map localisation + tracking); None: PoseNet only
 
 
 def scene_of(ckpt: Checkpoint) -> Scene:
@@ -77,13 +80,18 @@ def run(ckpt: Checkpoint, source: Source, opts: RunOptions, model_name: str = ""
     The recording is closed (complete and verifiable) whatever happens during the stream."""
     torch.set_num_threads(opts.threads or streaming_threads())  # also for the demo and the benchmarks
     predictor = Predictor.from_checkpoint(ckpt, bf16=opts.bf16)  # as reloc.evaluate builds it
-    pose_filter = make_filter(ckpt, source, opts.every, opts.filter_overrides) if opts.filter == "kalman" else None
+    kalman = opts.filter == "kalman"
+    pose_filter = make_filter(ckpt, source, opts.every, opts.filter_overrides) if kalman else None
+    refiner = None if opts.map is None else Refiner(opts.map, scene_of(ckpt).extent)
+    posenet_filter = make_filter(ckpt, source, opts.every, opts.filter_overrides) if kalman and refiner else None
     recorder = None
     if opts.out is not None or opts.spawn:
         recorder = Recorder(opts.out, scene_of(ckpt), source.has_truth, spawn=opts.spawn,
-                            jpeg_quality=opts.jpeg_quality, name=source.description, fps=source.fps / opts.every)
+                            jpeg_quality=opts.jpeg_quality, name=source.description, fps=source.fps / opts.every,
+                            refine=refiner is not None)
     confidence = make_confidence(ckpt) if pose_filter is not None else None
-    loop = StreamLoop(predictor, pose_filter, recorder, progress=not opts.quiet, confidence=confidence)
+    loop = StreamLoop(predictor, pose_filter, recorder, progress=not opts.quiet, confidence=confidence,
+                      refiner=refiner, posenet_filter=posenet_filter)
     result = StreamResult()
     try:
         result = loop.run(source, opts.every)
@@ -94,10 +102,10 @@ def run(ckpt: Checkpoint, source: Source, opts: RunOptions, model_name: str = ""
             recorder.close()
     trajectory = None
     if opts.trajectory is not None:
-        poses = [r.filtered or r.raw for r in result.records]
+        poses = [r.filtered or r.refined or r.raw for r in result.records]
         trajectory = write_tum(opts.trajectory, [r.time_s for r in result.records], poses)
     summary = build_summary(result, source.description, model_name, scene_of(ckpt).units, opts.filter,
-                            opts.out, trajectory)
+                            opts.out, trajectory, refine="none" if refiner is None else "map")
     if opts.summary is not None:
         write_summary(opts.summary, summary)
     return summary, 130 if result.interrupted else 0
@@ -112,6 +120,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--model", help="checkpoint written by reloc.train (model.pt)")
     p.add_argument("--filter", choices=("kalman", "none"), default="kalman",
                    help="smooth the poses with the Kalman filter (default) or record the raw predictions")
+    p.add_argument("--refine", choices=("map", "none"), default=None,
+                   help="map: refine PoseNet by map localisation and tracking (default when the model has a "
+                        "map/ beside it); none: PoseNet only")
+    p.add_argument("--map", help="map folder (default: map/ beside the model; built by reloc.train or reloc.map)")
     p.add_argument("--out", help="recording to write (default recordings/<source name>.rrd)")
     p.add_argument("--no-recording", action="store_true", help="write no .rrd (e.g. with --spawn)")
     p.add_argument("--spawn", action="store_true", help="also stream to a live Rerun viewer")
@@ -154,17 +166,28 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         ckpt = load_checkpoint(args.model)
+        the_map = load_map(args.model, args.map, args.refine)
         source = open_source(args.source, args.camera, args.every, args.max_frames, args.fps)
         if args.ground_truth:
             source = WithGroundTruth(source, *read_tum(args.ground_truth))
-    except (CheckpointError, SourceError) as e:
+    except (CheckpointError, SourceError, MapError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     out = None if args.no_recording else Path(args.out) if args.out else default_output(args.source, args.camera)
     opts = RunOptions(args.filter, out, args.spawn, Path(args.trajectory) if args.trajectory else None,
                       Path(args.summary) if args.summary else None, args.every, args.bf16, args.jpeg_quality,
-                      args.quiet, filter_overrides(args), args.threads)
+                      args.quiet, filter_overrides(args), args.threads, the_map)
     return report(ckpt, source, opts, args.model)
+
+
+def load_map(model: str, folder: str | None, refine: str | None) -> Map | None:
+    """The model's map when refinement is on: asked for (--refine map or --map), or found beside the model."""
+    if refine == "none":
+        return None
+    path = Path(folder) if folder else map_folder_for(model)
+    if refine is None and folder is None and not path.exists():
+        return None  # a model without a map: PoseNet only
+    return Map.load(path, model)
 
 
 def report(ckpt: Checkpoint, source: Source, opts: RunOptions, model_name: str) -> int:

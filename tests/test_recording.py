@@ -66,10 +66,31 @@ def test_recording_has_the_documented_entities_and_one_row_per_frame(tmp_path):
     for entity in ("/errors/position/raw", "/errors/position/filtered", "/errors/rotation/raw",
                    "/errors/rotation/filtered", "/latency/model", "/latency/total", "/world/ground_truth_camera"):
         assert set(expected_frames) <= set(frames[entity]), entity
-    for kind in recording.KINDS:  # one segment per frame after the first
+    for kind in ("raw", "filtered", "ground_truth"):  # one segment per frame after the first
         assert len([f for f in frames[f"/world/trajectory/{kind}"] if f >= 0]) == len(expected_frames) - 1
     assert frames["/world/train_cameras"] == [-1]  # static
     assert 5 in frames["/log"]
+
+
+def test_refinement_is_logged_with_its_source_inliers_and_keypoints(tmp_path):
+    from reloc.refine import Refined
+
+    path = tmp_path / "r.rrd"
+    rec = Recorder(path, scene(), has_truth=False, refine=True)
+    sources = ["map", "tracked", "posenet", "map"]
+    for i, source in enumerate(sources):
+        pose = Pose([0.1 * i, 0.0, 1.0], [1.0, 0, 0, 0])
+        rec.log_frame(i, i / 30, np.zeros((48, 64, 3), np.uint8), pose, None, None, {}, None)
+        keypoints = None if source == "posenet" else np.array([[10.0, 20.0], [30.0, 40.0]])
+        rec.log_refinement(i, i / 30, Refined(pose, source, 0 if keypoints is None else 50, keypoints=keypoints),
+                           (48, 64, 3))
+    rec.close()
+    verify(path)
+    frames = read_back(path)
+    assert len([f for f in frames["/world/trajectory/refined"] if f >= 0]) == len(sources) - 1
+    assert sorted(f for f in frames["/refine/inliers/map"] if f >= 0) == [0, 3]
+    assert [f for f in frames["/refine/inliers/tracked"] if f >= 0] == [1]
+    assert sorted(f for f in frames["/world/camera/image/keypoints"] if f >= 0) == [0, 1, 2, 3]
 
 
 def test_frames_larger_than_the_limit_are_downscaled_and_jpeg_encoded(tmp_path):

@@ -1,4 +1,4 @@
-"""The per-frame loop: source -> preprocess -> model -> filter -> sinks, each stage timed.
+"""The per-frame loop: source -> preprocess -> model -> refine -> filter -> sinks, each stage timed.
 
 Preprocessing and inference are the evaluation's own: ``Predictor.preprocessor.center`` and
 ``Predictor.forward``, the two halves of ``Predictor.predict_center`` (split only to time them apart;
@@ -17,10 +17,11 @@ from typing import Self
 import torch
 from tqdm import tqdm
 
-from reloc.filter import FeatureConfidence, FilterConfig, PoseFilter
+from reloc.filter import FeatureConfidence, FilterConfig, MeasurementNoise, PoseFilter, anchor_noise_scale
 from reloc.geometry import Pose, position_error, rotation_error_deg
 from reloc.predict import Predictor
 from reloc.recording import Recorder
+from reloc.refine import Refiner
 from reloc.stream.prefetch import Prefetcher
 from reloc.stream.sources import Source, SourceFrame
 from reloc.stream.timing import StageTimer
@@ -59,6 +60,10 @@ class FrameRecord:
     truth: Pose | None
     filter_status: str | None
     new_segment: bool  # first frame after a gap (or the first frame): trajectories break here
+    refined: Pose | None = None  # the refiner's pose (PoseNet's own where refinement failed); None: off
+    source: str = "posenet"  # where the refined pose came from: "map", "tracked" or "posenet"
+    inliers: int = 0
+    posenet_filtered: Pose | None = None  # PoseNet alone through its own filter (with refinement on)
 
 
 @dataclass
@@ -70,22 +75,29 @@ class StreamResult:
     timer: StageTimer = field(default_factory=StageTimer)
 
 
-def frame_errors(raw: Pose, filtered: Pose | None, truth: Pose | None) -> dict[str, float]:
+def frame_errors(truth: Pose | None, **poses: Pose | None) -> dict[str, float]:
+    """{"position/<kind>": error, "rotation/<kind>": degrees} for each pose given (e.g. raw=..., filtered=...)."""
     if truth is None:
         return {}
-    errors = {"position/raw": position_error(raw, truth), "rotation/raw": rotation_error_deg(raw, truth)}
-    if filtered is not None:
-        errors["position/filtered"] = position_error(filtered, truth)
-        errors["rotation/filtered"] = rotation_error_deg(filtered, truth)
+    errors = {}
+    for kind, pose in poses.items():
+        if pose is not None:
+            errors[f"position/{kind}"] = position_error(pose, truth)
+            errors[f"rotation/{kind}"] = rotation_error_deg(pose, truth)
     return errors
 
 
 class StreamLoop:
     def __init__(self, predictor: Predictor, pose_filter: PoseFilter | None = None, recorder: Recorder | None = None,
                  progress: bool = True, prefetch: bool = True, max_gap_frames: float = FilterConfig.max_gap_frames,
-                 confidence: FeatureConfidence | None = None):
+                 confidence: FeatureConfidence | None = None, refiner: Refiner | None = None,
+                 posenet_filter: PoseFilter | None = None):
+        """``refiner``: map localisation and tracking after the model; ``posenet_filter``: with it, a second
+        filter that sees PoseNet alone, so one run reports the fused and the PoseNet-only output."""
         self.predictor = predictor
         self.pose_filter = pose_filter
+        self.refiner = refiner
+        self.posenet_filter = posenet_filter
         self.confidence = confidence  # scales the filter's measurement noise per frame
         self.recorder = recorder
         self.progress = progress
@@ -153,24 +165,46 @@ class StreamLoop:
         with timer.stage("model"):
             out = self.predictor.forward(batch)
         raw = Pose(out["position"][0], out["quaternion"][0])
-        filtered, status = None, None
+        feature = out["feature"][0]
+        refined = None
+        if self.refiner is not None:
+            with timer.stage("refine"):
+                refined = self.refiner.step(frame.rgb, raw, feature, new_segment, source.intrinsics)
+        filtered, status, posenet_filtered = None, None, None
         if self.pose_filter is not None:
             with timer.stage("filter"):
-                scale = 1.0 if self.confidence is None else self.confidence.noise_scale(out["feature"][0])
-                step = self.pose_filter.step(raw, frame.time_s, scale)
+                posenet_noise = self.posenet_noise(self.pose_filter, out)
+                noise = posenet_noise if refined is None or refined.source == "posenet" else refined.noise
+                step = self.pose_filter.step(raw if refined is None else refined.pose, frame.time_s, noise=noise)
+                if self.posenet_filter is not None:
+                    posenet_filtered = self.posenet_filter.step(raw, frame.time_s, noise=posenet_noise).pose
             filtered, status = step.pose, step.status
-            if status == "start" and not new_segment:
+            if status == "start" and not new_segment and (refined is None or refined.source == "posenet"):
                 self._warn(f"frame {frame.index}: filter restarted after {self.pose_filter.config.max_rejections} "
                            "improbable measurements in a row", frame)
         with timer.stage("record"):
             if self.recorder is not None:
                 if new_segment:
                     self.recorder.break_trajectories()
-                self.recorder.log_frame(frame.index, frame.time_s, frame.rgb, raw, filtered, frame.truth,
-                                        frame_errors(raw, filtered, frame.truth), source.intrinsics)
+                errors = frame_errors(frame.truth, raw=raw, refined=None if refined is None else refined.pose,
+                                      filtered=filtered)
+                self.recorder.log_frame(frame.index, frame.time_s, frame.rgb, raw, filtered, frame.truth, errors,
+                                        source.intrinsics)
+                if refined is not None:
+                    self.recorder.log_refinement(frame.index, frame.time_s, refined, frame.rgb.shape)
         timer.add("total", 1000 * (time.perf_counter() - t0))
         latency = timer.next_frame()
         if self.recorder is not None:
             self.recorder.log_latency(frame.index, frame.time_s, latency)
         result.records.append(FrameRecord(frame.index, frame.time_s, frame.name, raw, filtered, frame.truth,
-                                          status, new_segment))
+                                          status, new_segment, None if refined is None else refined.pose,
+                                          "posenet" if refined is None else refined.source,
+                                          0 if refined is None else refined.inliers, posenet_filtered))
+
+    def posenet_noise(self, pose_filter: PoseFilter, out: dict) -> MeasurementNoise:
+        """PoseNet's uncertainty: the filter's nominal level scaled by the anchor head's confidence, or
+        without one by the frame's feature distance to the training images."""
+        if "anchor_logits" in out:
+            return pose_filter.default_noise(anchor_noise_scale(out["anchor_logits"][0]))
+        feature = out["feature"][0]
+        return pose_filter.default_noise(1.0 if self.confidence is None else self.confidence.noise_scale(feature))

@@ -43,16 +43,20 @@ def _median(a: np.ndarray) -> float | None:
     return float(np.median(a)) if len(a) else None
 
 
+# The poses a frame record holds: PoseNet's (raw), PoseNet's through its own filter (posenet_filtered, with
+# refinement on), the refiner's (refined), and the output (filtered: the fused one when refinement is on).
+POSE_KINDS = ("raw", "posenet_filtered", "refined", "filtered")
+
+
 def accuracy(records: list[FrameRecord]) -> dict[str, float | None]:
-    """Median position / rotation errors and jitter, raw and filtered (None where they do not apply)."""
+    """Median position / rotation errors and jitter of each pose kind (None where they do not apply)."""
     out: dict[str, float | None] = {}
     with_truth = [r for r in records if r.truth is not None]
-    for kind in ("raw", "filtered"):
-        rows = [r for r in with_truth if (r.raw if kind == "raw" else r.filtered) is not None]
-        pick = (lambda r: r.raw) if kind == "raw" else (lambda r: r.filtered)
-        pos, rot = pose_errors([pick(r) for r in rows], [r.truth for r in rows]) if rows else ([], [])
-        segs = [s for s in segments(rows)]
-        jitter = step_deviation([[pick(r) for r in s] for s in segs], [[r.truth for r in s] for s in segs])
+    for kind in POSE_KINDS:
+        rows = [r for r in with_truth if getattr(r, kind) is not None]
+        pos, rot = pose_errors([getattr(r, kind) for r in rows], [r.truth for r in rows]) if rows else ([], [])
+        segs = segments(rows)
+        jitter = step_deviation([[getattr(r, kind) for r in s] for s in segs], [[r.truth for r in s] for s in segs])
         out[f"position_median_{kind}"] = _median(np.asarray(pos))
         out[f"rotation_median_{kind}"] = _median(np.asarray(rot))
         out[f"position_jitter_{kind}"] = _median(jitter)
@@ -60,9 +64,10 @@ def accuracy(records: list[FrameRecord]) -> dict[str, float | None]:
 
 
 def build_summary(result: StreamResult, source: str, model: str, units: str, filter_name: str,
-                  recording: Path | None = None, trajectory: Path | None = None) -> dict:
+                  recording: Path | None = None, trajectory: Path | None = None, refine: str = "none") -> dict:
     n = len(result.records)
     statuses = [r.filter_status for r in result.records]
+    sources = [r.source for r in result.records]
     return {
         "frames": n,
         "dropped": len(result.dropped),
@@ -72,6 +77,8 @@ def build_summary(result: StreamResult, source: str, model: str, units: str, fil
         "units": units,
         "filter": filter_name,
         "filter_damped": sum(s in ("damped", "partial") for s in statuses),  # frames with a damped measurement
+        "refine": refine,
+        "source_share": {k: sources.count(k) / n for k in ("map", "tracked", "posenet")} if n else {},
         "wall_s": result.wall_s,
         "interrupted": result.interrupted,
         "source": source,
@@ -91,11 +98,16 @@ def format_summary(s: dict) -> str:
             f"{k} {v['p50']:.1f} / {v['p95']:.1f}" for k, v in stages.items()))
     if s["position_median_raw"] is not None:
         u = s["units"]
-        lines.append(f"median error raw:      {s['position_median_raw']:.3f} {u}, {s['rotation_median_raw']:.2f}°, "
+        lines.append(f"median error {'PoseNet raw:':17s} {s['position_median_raw']:.3f} {u}, {s['rotation_median_raw']:.2f}°, "
                      f"jitter {s['position_jitter_raw'] or 0:.3f} {u}")
-        if s["position_median_filtered"] is not None:
-            lines.append(f"median error filtered: {s['position_median_filtered']:.3f} {u}, "
-                         f"{s['rotation_median_filtered']:.2f}°, jitter {s['position_jitter_filtered'] or 0:.3f} {u}")
+        labels = {"posenet_filtered": "PoseNet filtered", "refined": "refined", "filtered":
+                  "fused (output)" if s.get("refine", "none") != "none" else "filtered"}
+        for kind, label in labels.items():
+            if s.get(f"position_median_{kind}") is not None:
+                lines.append(f"median error {label + ':':17s} {s[f'position_median_{kind}']:.3f} {u}, "
+                             f"{s[f'rotation_median_{kind}']:.2f}°, jitter {s[f'position_jitter_{kind}'] or 0:.3f} {u}")
+    if s.get("refine", "none") != "none":
+        lines.append("pose sources: " + ", ".join(f"{k} {v:.0%}" for k, v in s["source_share"].items()))
     return "\n".join(lines)
 
 
