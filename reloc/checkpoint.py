@@ -1,5 +1,6 @@
 """Checkpoints: the model's state dict plus everything needed to use it alone, written atomically
-and read back with ``weights_only=True`` (no pickled code runs on load)."""
+and read back with ``weights_only=True`` (no pickled code runs on load). The network's shape is the
+``ModelConfig`` in ``meta["model"]``; other format versions are rejected (retrain)."""
 
 from __future__ import annotations
 
@@ -13,11 +14,11 @@ import torch
 
 import reloc
 from reloc.datasets import Intrinsics
-from reloc.model import PoseNet
+from reloc.model import ModelConfig, PoseNet
 from reloc.preprocess import PreprocessConfig, Preprocessor
 
 FORMAT = "reloc-posenet"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: meta["model"] = ModelConfig (one position head, anchors in scene units)
 
 
 class CheckpointError(ValueError):
@@ -28,7 +29,7 @@ class CheckpointError(ValueError):
 class Checkpoint:
     model: PoseNet
     preprocess: PreprocessConfig
-    meta: dict = field(default_factory=dict)  # backbone, beta, units, dataset, epoch, train timing, ...
+    meta: dict = field(default_factory=dict)  # beta, units, dataset, epoch, train timing; "model" is written on save
     train_positions: np.ndarray | None = None  # training camera centres, for context in recordings
     train_quaternions: np.ndarray | None = None
     intrinsics: Intrinsics | None = None
@@ -55,10 +56,9 @@ def save_checkpoint(ckpt: Checkpoint, path: str | Path, extra: dict | None = Non
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
         "code_version": reloc.__version__,
-        "backbone": ckpt.model.backbone_name,
         "state_dict": ckpt.model.state_dict(),
         "preprocess": ckpt.preprocess.to_dict(),
-        "meta": ckpt.meta,
+        "meta": {**ckpt.meta, "model": ckpt.model.config.to_dict()},
         "train_positions": _tensor(ckpt.train_positions),
         "train_quaternions": _tensor(ckpt.train_quaternions),
         "intrinsics": None if ckpt.intrinsics is None else ckpt.intrinsics.to_dict(),
@@ -89,23 +89,21 @@ def read_payload(path: str | Path) -> dict:
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
         raise CheckpointError(f"{path} is not a reloc checkpoint (no '{FORMAT}' format tag); "
                               "train one with python -m reloc.train")
-    if payload.get("format_version", 0) > FORMAT_VERSION:
-        raise CheckpointError(f"{path} was written by a newer reloc (format {payload['format_version']})")
+    version = payload.get("format_version", 0)
+    if version != FORMAT_VERSION:
+        raise CheckpointError(f"{path} is a format-{version} reloc checkpoint; this reloc reads format "
+                              f"{FORMAT_VERSION} only: retrain it with python -m reloc.train")
     return payload
 
 
 def load_checkpoint(path: str | Path) -> Checkpoint:
     payload = read_payload(path)
-    model = PoseNet(payload["backbone"], pretrained=False, dropout=payload["meta"].get("dropout", 0.0),
-                    spatial_grid=payload["meta"].get("spatial_grid", 0),
-                    feature_norm=payload["meta"].get("feature_norm", False),
-                    anchors=payload["meta"].get("anchors", 0),
-                    anchor_offsets=payload["meta"].get("anchor_offsets", True))
+    config = ModelConfig(**payload["meta"]["model"])
+    model = PoseNet(config, pretrained=False)
     try:
         model.load_state_dict(payload["state_dict"], strict=True)
     except RuntimeError as e:
-        raise CheckpointError(f"{path}: weights do not match the {payload['backbone']} model: "
-                              f"{str(e).splitlines()[0]}") from None
+        raise CheckpointError(f"{path}: weights do not match the model {config}: {str(e).splitlines()[0]}") from None
     model.eval()
     intr = payload.get("intrinsics")
     mean = payload.get("mean_image")

@@ -1,12 +1,18 @@
-"""PoseNet: backbone -> 2048-d "localization feature" -> affine 7-d regressor (xyz + quaternion).
+"""PoseNet: backbone -> 2048-d "localization feature" -> orientation (a quaternion) and a position head.
 
-Positions are regressed in normalised scene coordinates: x = centre + scale * raw, with the per-axis
-``scale`` the training set's spread along that axis. This is the paper's initialisation of the
-position layer "with weight norms proportional to each axis's spatial extent", made exact and kept
-fixed, so the regressor starts in the right range whatever the scene's units.
+The position head is one of two (``ModelConfig.head``):
+
+- ``anchor`` (default): logits over anchors placed at the training cameras; the position is the most
+  likely anchor. A regressor averages the places a view resembles and lands between them; picking one
+  does not (Saha et al., BMVC 2018, without their per-anchor offsets, which overfit here).
+- ``affine``: the paper's regressor, in normalised scene coordinates x = centre + scale * raw with the
+  per-axis ``scale`` the training set's spread; this is the paper's initialisation "with weight norms
+  proportional to each axis's spatial extent", made exact and kept fixed.
 """
 
 from __future__ import annotations
+
+from dataclasses import asdict, dataclass
 
 import numpy as np
 import torch
@@ -17,8 +23,28 @@ from reloc.backbones.efficientnet_lite import efficientnet_lite0
 from reloc.backbones.googlenet import GoogLeNet
 
 BACKBONES = ("efficientnet_lite0", "googlenet")
+HEADS = ("anchor", "affine")
 FEATURE_DIM = 2048
 AUX_WEIGHT = 0.3  # GoogLeNet's auxiliary losses, as in the paper
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Everything that shapes the network; stored in the checkpoint as ``meta["model"]``."""
+
+    backbone: str = "efficientnet_lite0"
+    head: str = "anchor"
+    anchors: int = 256  # anchor head: logits over this many anchors (training caps it at one per camera)
+    dropout: float = 0.2
+
+    def __post_init__(self):
+        if self.backbone not in BACKBONES:
+            raise ValueError(f"unknown backbone {self.backbone!r}; expected one of {', '.join(BACKBONES)}")
+        if self.head not in HEADS:
+            raise ValueError(f"unknown head {self.head!r}; expected one of {', '.join(HEADS)}")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
 
 
 def channels_last(x: torch.Tensor) -> torch.Tensor:
@@ -26,55 +52,26 @@ def channels_last(x: torch.Tensor) -> torch.Tensor:
 
 
 class PoseRegressor(nn.Module):
-    """FC 2048 (the localization feature) followed by affine position and orientation outputs."""
+    """FC 2048 (the localization feature), one dropout draw, then two linear outputs read from it: the
+    quaternion and the position (3 affine coordinates, or one logit per anchor)."""
 
-    def __init__(self, in_dim: int, dropout: float, normalize: bool = False):
+    def __init__(self, in_dim: int, dropout: float, position_outputs: int = 3):
         super().__init__()
-        self.normalize = normalize
         self.fc = nn.Linear(in_dim, FEATURE_DIM)
         self.dropout = nn.Dropout(dropout)
-        self.xyz = nn.Linear(FEATURE_DIM, 3)
+        self.position = nn.Linear(FEATURE_DIM, position_outputs)
         self.wxyz = nn.Linear(FEATURE_DIM, 4)
-        nn.init.normal_(self.xyz.weight, std=0.01)
-        nn.init.zeros_(self.xyz.bias)
-        nn.init.normal_(self.wxyz.weight, std=0.01)
+        for layer in (self.position, self.wxyz):
+            nn.init.normal_(layer.weight, std=0.01)
+            nn.init.zeros_(layer.bias)
         with torch.no_grad():
-            self.wxyz.bias.copy_(torch.tensor([1.0, 0.0, 0.0, 0.0]))
-
-    def feature(self, x: torch.Tensor) -> torch.Tensor:
-        return F.relu(self.fc(x))
+            self.wxyz.bias[0] = 1.0  # start at the identity rotation
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        f = self.feature(x)
+        """(feature, position outputs, raw quaternion)."""
+        f = F.relu(self.fc(x))
         h = self.dropout(f)
-        if self.normalize:
-            # Unfamiliar views give weaker activations (test/train feature norm ~0.8 on rooftop), which an
-            # affine regressor turns into poses pulled towards the scene mean; regress from the direction.
-            h = F.normalize(h, dim=-1) * FEATURE_DIM ** 0.5
-        return self.xyz(h), self.wxyz(h), f
-
-
-class AnchorPositionHead(nn.Module):
-    """Position as "which anchor, and how far from it" (Saha et al., BMVC 2018): logits over anchor
-    positions spread along the training cameras, plus (optionally) a 3-d offset per anchor. A plain affine
-    regressor averages the places a view resembles and lands between them; picking one anchor and
-    refining locally does not."""
-
-    def __init__(self, n_anchors: int, offsets: bool = True):
-        """``offsets=False``: the position is the chosen anchor itself (no per-anchor refinement)."""
-        super().__init__()
-        self.logits = nn.Linear(FEATURE_DIM, n_anchors)
-        self.offsets = nn.Linear(FEATURE_DIM, 3 * n_anchors) if offsets else None
-        if offsets:
-            nn.init.normal_(self.offsets.weight, std=0.01)
-            nn.init.zeros_(self.offsets.bias)
-        self.register_buffer("anchors", torch.zeros(n_anchors, 3))  # normalised scene coordinates
-
-    def forward(self, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(logits (N, A), anchors + offsets (N, A, 3)), normalised coordinates."""
-        if self.offsets is None:
-            return self.logits(h).float(), self.anchors.expand(len(h), -1, -1)
-        return self.logits(h).float(), self.anchors + self.offsets(h).float().view(len(h), -1, 3)
+        return f, self.position(h), self.wxyz(h)
 
 
 def farthest_point_anchors(points: np.ndarray, n: int) -> np.ndarray:
@@ -88,30 +85,12 @@ def farthest_point_anchors(points: np.ndarray, n: int) -> np.ndarray:
     return points[chosen]
 
 
-class SpatialPool(nn.Module):
-    """1x1 conv to few channels, then average pooling to a small grid, flattened: unlike global pooling
-    it keeps *where* things are in the image, which carries the parallax that position depends on."""
-
-    def __init__(self, c_in: int, channels: int, grid: int):
-        super().__init__()
-        self.reduce = nn.Sequential(nn.Conv2d(c_in, channels, 1, bias=False), nn.BatchNorm2d(channels),
-                                    nn.ReLU(inplace=True))
-        self.grid = grid
-        self.out_dim = channels * grid * grid
-
-    def forward(self, fmap: torch.Tensor) -> torch.Tensor:
-        return torch.flatten(F.adaptive_avg_pool2d(self.reduce(fmap), self.grid), 1)
-
-
 class PoseNet(nn.Module):
-    def __init__(self, backbone: str = "efficientnet_lite0", pretrained: bool = True, dropout: float = 0.2,
-                 position_center=(0.0, 0.0, 0.0), position_scale=(1.0, 1.0, 1.0), spatial_grid: int = 0,
-                 feature_norm: bool = False, anchors: int = 0, anchor_offsets: bool = True):
+    def __init__(self, config: ModelConfig = ModelConfig(), pretrained: bool = True,
+                 position_center=(0.0, 0.0, 0.0), position_scale=(1.0, 1.0, 1.0)):
         super().__init__()
-        if backbone not in BACKBONES:
-            raise ValueError(f"unknown backbone {backbone!r}; expected one of {', '.join(BACKBONES)}")
-        self.backbone_name = backbone
-        if backbone == "efficientnet_lite0":
+        self.config = config
+        if config.backbone == "efficientnet_lite0":
             self.backbone = efficientnet_lite0(pretrained)
             self.aux = nn.ModuleList()
         else:
@@ -120,82 +99,49 @@ class PoseNet(nn.Module):
                                  "(pass pretrained=False / --no-pretrained)")
             self.backbone = GoogLeNet()
             self.aux = nn.ModuleList([PoseRegressor(GoogLeNet.aux_dim, 0.5) for _ in range(2)])
-        self.spatial_grid = spatial_grid
-        self.feature_norm = feature_norm
-        if spatial_grid:
-            if backbone != "efficientnet_lite0":
-                raise ValueError("spatial_grid is only supported for efficientnet_lite0")
-            self.pool = SpatialPool(self.backbone.feature_dim, 64, spatial_grid)
-            self.head = PoseRegressor(self.pool.out_dim, dropout, feature_norm)
-        else:
-            self.head = PoseRegressor(self.backbone.feature_dim, dropout, feature_norm)
-        self.anchor_head = AnchorPositionHead(anchors, anchor_offsets) if anchors else None
+        anchor_head = config.head == "anchor"
+        self.head = PoseRegressor(self.backbone.feature_dim, config.dropout, config.anchors if anchor_head else 3)
+        # anchor positions in scene units (set_anchors), None with the affine head
+        self.register_buffer("anchors", torch.zeros(config.anchors, 3) if anchor_head else None)
         self.register_buffer("position_center", torch.tensor(position_center, dtype=torch.float32))
         self.register_buffer("position_scale", torch.tensor(position_scale, dtype=torch.float32))
-        # NHWC convolutions are 1.6x faster than NCHW on a 2-core AVX-512 CPU, training and inference
-        self.to(memory_format=torch.channels_last)
+        self.to(memory_format=torch.channels_last)  # NHWC convolutions are faster on CPUs
 
     def _denormalise(self, xyz: torch.Tensor) -> torch.Tensor:
         return self.position_center + self.position_scale * xyz.float()
 
     def set_anchors(self, positions: np.ndarray) -> None:
         """Spread the anchors over the training camera centres (scene units)."""
-        chosen = farthest_point_anchors(np.asarray(positions, dtype=np.float64), len(self.anchor_head.anchors))
-        normalised = (torch.tensor(chosen, dtype=torch.float32) - self.position_center) / self.position_scale
-        self.anchor_head.anchors.copy_(normalised)
+        chosen = farthest_point_anchors(np.asarray(positions, dtype=np.float64), len(self.anchors))
+        self.anchors.copy_(torch.tensor(chosen, dtype=torch.float32))
 
-    def anchor_distances(self, positions: torch.Tensor) -> torch.Tensor:
-        """(N, A) distances in scene units from each position to each anchor."""
-        anchors = self._denormalise(self.anchor_head.anchors)
-        return torch.cdist(positions.float(), anchors)
-
-    def anchor_spacing(self) -> float:
-        """Median distance (scene units) from an anchor to its nearest other anchor."""
-        anchors = self._denormalise(self.anchor_head.anchors)
-        d = torch.cdist(anchors, anchors) + torch.eye(len(anchors)) * 1e9
-        return float(d.min(1).values.median())
+    def nearest_anchor(self, positions: torch.Tensor) -> torch.Tensor:
+        """(N,) index of the anchor nearest each position (scene units): the anchor head's target."""
+        return torch.cdist(positions.float(), self.anchors).argmin(1)
 
     def forward(self, images: torch.Tensor) -> dict[str, torch.Tensor]:
         """Returns ``position`` (N,3) in scene units, ``quaternion`` (N,4; unit length outside training,
-        raw during it, as in the paper), ``feature`` (N,2048), for GoogLeNet in training ``aux``, and
-        with an anchor head ``anchor_logits`` (N,A) and ``anchor_positions`` (N,A,3, scene units)."""
-        return self.forward_from_frozen(self.frozen_features(images))
-
-    def frozen_features(self, images: torch.Tensor) -> torch.Tensor:
-        """What the frozen first backbone blocks make of the images (the images themselves when nothing
-        is frozen); ``forward`` = ``forward_from_frozen(frozen_features(images))``."""
-        return self.backbone.frozen_part(channels_last(images)) if self.has_frozen_blocks() else images
-
-    def forward_from_frozen(self, h: torch.Tensor) -> dict[str, torch.Tensor]:
-        h = channels_last(h)
-        if self.spatial_grid:
-            out = self.pool(self.backbone.top_feature_map(h))
-        elif hasattr(self.backbone, "features_from_frozen"):
-            out = self.backbone.features_from_frozen(h)
-        else:
-            out = self.backbone(h)
+        raw during it, as in the paper), ``feature`` (N,2048), with the anchor head ``anchor_logits``
+        (N,A) (the position is the argmax's row of ``self.anchors``), and for GoogLeNet in training
+        ``aux``: its auxiliary regressors' (position, quaternion) pairs."""
+        out = self.backbone(channels_last(images))
         feat, aux_feats = out if isinstance(out, tuple) else (out, [])
-        xyz, q, f = self.head(feat)
+        f, position, q = self.head(feat)
         q = q.float()
-        result = {"position": self._denormalise(xyz), "quaternion": q if self.training else F.normalize(q, dim=-1),
-                  "feature": f.float()}
-        if self.anchor_head is not None:
-            logits, candidates = self.anchor_head(self.head.dropout(f))
-            candidates = self._denormalise(candidates)
-            best = logits.argmax(1)
-            result.update(anchor_logits=logits, anchor_positions=candidates,
-                          position=candidates[torch.arange(len(best)), best])
+        result = {"quaternion": q if self.training else F.normalize(q, dim=-1), "feature": f.float()}
+        if self.anchors is None:
+            result["position"] = self._denormalise(position)
+        else:
+            logits = position.float()
+            result.update(anchor_logits=logits, position=self.anchors[logits.argmax(1)])
         if aux_feats:
-            result["aux"] = [(self._denormalise(ax), aq.float()) for ax, aq, _ in
+            result["aux"] = [(self._denormalise(ax), aq.float()) for _, ax, aq in
                              (head(a) for head, a in zip(self.aux, aux_feats, strict=True))]
         return result
-
-    def has_frozen_blocks(self) -> bool:
-        return bool(getattr(self.backbone, "n_frozen", 0))
 
     def freeze_backbone_blocks(self, n: int) -> None:
         if n <= 0:
             return
         if not hasattr(self.backbone, "freeze_first"):
-            raise ValueError(f"--freeze is only supported for efficientnet_lite0, not {self.backbone_name}")
+            raise ValueError(f"--freeze is only supported for efficientnet_lite0, not {self.config.backbone}")
         self.backbone.freeze_first(n)

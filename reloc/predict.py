@@ -42,7 +42,7 @@ def dense_position(out: dict[str, np.ndarray]) -> np.ndarray:
     logits = out["anchor_logits"] - out["anchor_logits"].max(1, keepdims=True)
     probs = np.exp(logits) / np.exp(logits).sum(1, keepdims=True)
     best = int(probs.mean(0).argmax())
-    return out["anchor_positions"][:, best].mean(0)
+    return out["anchor_positions"][best]
 
 
 class Predictor:
@@ -64,8 +64,9 @@ class Predictor:
     def forward(self, batch: torch.Tensor) -> dict[str, np.ndarray]:
         with autocast(self.bf16):
             out = self.model(batch)
-        keys = ("position", "quaternion", "feature", "anchor_logits", "anchor_positions")
-        return {k: out[k].float().numpy() for k in keys if k in out}
+        keys = ("position", "quaternion", "feature", "anchor_logits")
+        return {k: out[k].float().numpy() for k in keys if k in out} | (
+            {} if self.model.anchors is None else {"anchor_positions": self.model.anchors.numpy()})
 
     def predict_center(self, images: list[np.ndarray]) -> list[Prediction]:
         """One centre crop per image, all images in one batch."""

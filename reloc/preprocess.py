@@ -1,7 +1,9 @@
 """The single place that turns an image into a network input; shared by train, evaluate and run.
 
-Paper recipe: rescale the short side to 256, take 224x224 crops (random in training, the centre or a
-dense grid at test), subtract a mean (per channel, or optionally a per-scene mean image), divide by std.
+Resize (by default squashed to 184x184), take crops of 160 (random in training, the centre or a dense
+grid at test), subtract a mean (per channel, or a per-scene mean image), divide by the std. The paper
+rescales the short side to 256 and crops 224 (``PreprocessConfig(256, 224, squash=False)``); the smaller
+input halves the cost of a training step (see docs/experiments.md).
 """
 
 from __future__ import annotations
@@ -20,21 +22,20 @@ class ImageReadError(ValueError):
 
 @dataclass(frozen=True)
 class PreprocessConfig:
-    short_side: int = 256
-    crop_size: int = 224
+    short_side: int = 184
+    crop_size: int = 160
     mean: tuple[float, float, float] = (0.5, 0.5, 0.5)  # EfficientNet-Lite0 ImageNet normalisation
     std: tuple[float, float, float] = (0.5, 0.5, 0.5)
-    # squash: resize to short_side x short_side ignoring the aspect ratio, so a 224 crop keeps the whole
+    # squash: resize to short_side x short_side ignoring the aspect ratio, so a crop keeps the whole
     # field of view (a centre crop of a 16:9 frame throws half of it away); paper: False.
-    squash: bool = False
+    squash: bool = True
 
     def to_dict(self) -> dict:
         return asdict(self)
 
     @classmethod
     def from_dict(cls, d: dict) -> PreprocessConfig:
-        return cls(int(d["short_side"]), int(d["crop_size"]), tuple(d["mean"]), tuple(d["std"]),
-                   bool(d.get("squash", False)))
+        return cls(int(d["short_side"]), int(d["crop_size"]), tuple(d["mean"]), tuple(d["std"]), bool(d["squash"]))
 
 
 def load_rgb(path: str | Path) -> np.ndarray:
@@ -75,20 +76,6 @@ def focal_in_resized(fx: float, fy: float, width: int, height: int, resized_shap
     return fx * resized_shape[1] / width, fy * resized_shape[0] / height
 
 
-def rotate_view(rgb: np.ndarray, R_orig_virtual: np.ndarray, fx: float, fy: float, cx: float, cy: float,
-                fill: int = 127) -> np.ndarray:
-    """The image the same camera would have taken after turning by ``R_orig_virtual`` (about its centre).
-
-    A pure rotation needs no depth: virtual pixel u' sees the ray R K^-1 u' of the original camera, so
-    the view is exact wherever the original image covers it; the rest is filled with mid grey (zero
-    after normalisation)."""
-    K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
-    H = K @ np.asarray(R_orig_virtual, dtype=np.float64) @ np.linalg.inv(K)  # virtual pixel -> original pixel
-    h, w = rgb.shape[:2]
-    return cv2.warpPerspective(rgb, H, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                               borderMode=cv2.BORDER_CONSTANT, borderValue=(fill, fill, fill))
-
-
 def center_offset(shape: tuple[int, ...], crop: int) -> tuple[int, int]:
     return (shape[0] - crop) // 2, (shape[1] - crop) // 2
 
@@ -101,10 +88,6 @@ def dense_offsets(shape: tuple[int, ...], crop: int, n: int) -> list[tuple[int, 
     ys = np.linspace(0, h, rows).round().astype(int)
     xs = np.linspace(0, w, cols).round().astype(int)
     return [(int(y), int(x)) for y in ys for x in xs]
-
-
-def random_offset(shape: tuple[int, ...], crop: int, rng: np.random.Generator) -> tuple[int, int]:
-    return int(rng.integers(0, shape[0] - crop + 1)), int(rng.integers(0, shape[1] - crop + 1))
 
 
 class Preprocessor:
@@ -148,17 +131,6 @@ class Preprocessor:
     def center(self, rgb: np.ndarray) -> torch.Tensor:
         resized = self.resize(rgb)
         return self.crops_to_tensor(resized, [center_offset(resized.shape, self.config.crop_size)])
-
-    def dense(self, rgb: np.ndarray, n_crops: int = 128) -> torch.Tensor:
-        resized = self.resize(rgb)
-        return self.crops_to_tensor(resized, dense_offsets(resized.shape, self.config.crop_size, n_crops))
-
-    def __call__(self, rgb: np.ndarray, crops: str = "center", n_crops: int = 128) -> torch.Tensor:
-        if crops == "center":
-            return self.center(rgb)
-        if crops == "dense":
-            return self.dense(rgb, n_crops)
-        raise ValueError(f"unknown crop mode {crops!r}; expected 'center' or 'dense'")
 
 
 def mean_image(resized_images: list[np.ndarray]) -> np.ndarray:

@@ -25,3 +25,15 @@ def rooftop() -> Path:
 @pytest.fixture(scope="session")
 def sevenscenes() -> Path:
     return require(SEVENSCENES)
+
+
+@pytest.fixture(scope="session")
+def rooftop_frames(rooftop):
+    """The rooftop train split and its first eight frames resized for a 64/56 model: (dataset, images,
+    preprocessor)."""
+    from reloc.datasets import open_dataset
+    from reloc.preprocess import PreprocessConfig, Preprocessor, load_rgb
+
+    data = open_dataset(rooftop, "train")
+    pre = Preprocessor(PreprocessConfig(64, 56))
+    return data, [pre.resize(load_rgb(f.image_path)) for f in data.frames[:8]], pre

@@ -1,6 +1,7 @@
 """A few training steps lower the loss; checkpoints round-trip; evaluate and its CLI work; bad input."""
 
 import json
+import shutil
 
 import numpy as np
 import pytest
@@ -8,42 +9,28 @@ import torch
 
 from reloc import evaluate as evaluate_mod
 from reloc import train as train_mod
-from reloc.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from reloc.augment import ViewRotation, augmented_batch, rotate_view
+from reloc.checkpoint import CheckpointError, load_checkpoint, read_payload, save_checkpoint
 from reloc.datasets import open_dataset
+from reloc.geometry import Pose, quat_to_rotmat, random_view_rotation, rotation_error_deg
 from reloc.losses import make_loss
-from reloc.model import PoseNet
 from reloc.predict import Predictor
-from reloc.preprocess import PreprocessConfig, Preprocessor
-from reloc.train import TrainConfig, make_batch, make_optimizer, scene_statistics, training_loss
+from reloc.trainer import TrainConfig, build_model, make_optimizer, scene_statistics, step
 
-TINY = dict(short_side=64, crop_size=56, batch_size=8, freeze=10, jitter=0.0, dropout=0.0)
+TINY = {"short_side": 64, "crop_size": 56, "batch_size": 8, "freeze": 10, "jitter": 0.0, "dropout": 0.0}
 
 
-def test_a_few_steps_lower_the_loss(rooftop):
-    data = open_dataset(rooftop, "train")
-    frames = data.frames[:8]
-    pre = Preprocessor(PreprocessConfig(64, 56))
-    images = [pre.resize(np.asarray(train_mod.load_rgb(f.image_path))) for f in frames]
-    stats = scene_statistics(data.positions)
-    cfg = TrainConfig(**TINY, lr=3e-3)
+@pytest.mark.parametrize("head, optimizer, lr", [("affine", "adam", 3e-3), ("anchor", "adam", 3e-3),
+                                                 ("affine", "sgd", 3e-3)])
+def test_a_few_steps_lower_the_loss(rooftop_frames, head, optimizer, lr):
+    data, images, pre = rooftop_frames
+    cfg = TrainConfig(**TINY, head=head, optimizer=optimizer, lr=lr)
     torch.manual_seed(0)
-    model = PoseNet(pretrained=True, dropout=0.0, position_center=stats["center"], position_scale=stats["scale"])
-    model.freeze_backbone_blocks(cfg.freeze)
-    model.train()
+    model = build_model(cfg, data, scene_statistics(data.positions)).train()
     loss_fn = make_loss("beta", 5.0, 1.0)
     opt = make_optimizer(model, loss_fn, cfg)
-    rng = np.random.default_rng(0)
-    idx = np.arange(8)
-    batch, _, _ = make_batch(images, idx, pre, 0.0, rng)
-    pos = torch.tensor(np.array([f.pose.position for f in frames]), dtype=torch.float32)
-    quat = torch.tensor(np.array([f.pose.quaternion for f in frames]), dtype=torch.float32)
-    losses = []
-    for _ in range(12):
-        loss, _ = training_loss(model, loss_fn, batch, pos, quat, cfg)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        losses.append(float(loss))
+    batch = augmented_batch(images, data.positions, data.quaternions, np.arange(8), np.random.default_rng(0), pre)
+    losses = [step(model, loss_fn, opt, *batch, cfg)[0] for _ in range(12)]
     assert losses[-1] < 0.6 * losses[0], losses
 
 
@@ -57,13 +44,15 @@ def tiny_checkpoint(rooftop, tmp_path_factory):
 
 def test_train_writes_a_self_contained_checkpoint(tiny_checkpoint, rooftop):
     ckpt = load_checkpoint(tiny_checkpoint)
-    assert ckpt.meta["backbone"] == "efficientnet_lite0" and ckpt.meta["n_train"] == 232
-    assert ckpt.preprocess.crop_size == 56
+    assert ckpt.meta["model"] == {"backbone": "efficientnet_lite0", "head": "anchor", "anchors": 232, "dropout": 0.0}
+    assert ckpt.meta["n_train"] == 232 and ckpt.preprocess.crop_size == 56
     assert ckpt.train_positions.shape == (232, 3) and ckpt.train_features.shape == (232, 2048)
     assert ckpt.intrinsics.width == 480
-    assert ckpt.meta["anchors"] == 232 and ckpt.model.anchor_head.offsets is None  # the default head
+    # one anchor per training camera: every anchor is a training camera centre
+    d = np.linalg.norm(ckpt.model.anchors.numpy()[:, None] - ckpt.train_positions[None], axis=2)
+    assert d.min(1).max() < 1e-5 and len(np.unique(d.argmin(1))) == 232
     history = json.loads((tiny_checkpoint.parent / "history.json").read_text())
-    assert "val_position_median" in history[-1]
+    assert "val_position_median" in history[-1] and "l_anchor" in history[-1] and "l_pos" not in history[-1]
     assert (tiny_checkpoint.parent / "train_state.pt").is_file()
 
 
@@ -80,17 +69,16 @@ def test_checkpoint_round_trip_gives_identical_predictions(tiny_checkpoint, tmp_
 
 
 def test_resume_continues_from_the_saved_epoch(tiny_checkpoint, rooftop, tmp_path):
-    import shutil
-
     run = tmp_path / "resumed"
     shutil.copytree(tiny_checkpoint.parent, run)
     before = load_checkpoint(run / "model.pt").meta["epoch"]
     cfg = TrainConfig(**TINY, epochs=before + 1, max_steps=0, val_every=0)
     train_mod.train(rooftop, run, cfg, val_split=None, resume=True, quiet=True)
-    assert load_checkpoint(run / "model.pt").meta["epoch"] == before + 1
+    resumed = load_checkpoint(run / "model.pt").meta
+    assert resumed["epoch"] == before + 1 and len(resumed["history"]) == before + 1
 
 
-def test_not_a_checkpoint_is_rejected_clearly(tmp_path):
+def test_not_a_checkpoint_or_an_old_one_is_rejected_clearly(tiny_checkpoint, tmp_path):
     bad = tmp_path / "model.pt"
     bad.write_bytes(b"not a torch file")
     with pytest.raises(CheckpointError, match="not a reloc checkpoint"):
@@ -100,9 +88,13 @@ def test_not_a_checkpoint_is_rejected_clearly(tmp_path):
         load_checkpoint(bad)
     with pytest.raises(CheckpointError, match="not found"):
         load_checkpoint(tmp_path / "missing.pt")
+    old = read_payload(tiny_checkpoint) | {"format_version": 1}
+    torch.save(old, bad)
+    with pytest.raises(CheckpointError, match="format-1 reloc checkpoint; this reloc reads format 2 only: retrain"):
+        load_checkpoint(bad)
 
 
-def test_evaluate_cli_json_baseline_and_plot(tiny_checkpoint, sevenscenes, rooftop, tmp_path, capsys):
+def test_evaluate_cli_json_baseline_and_plot(tiny_checkpoint, rooftop, tmp_path, capsys):
     out = tmp_path / "eval.json"
     plot = tmp_path / "cdf.png"
     code = evaluate_mod.main([str(tiny_checkpoint), str(rooftop), "--split", "test", "--baseline", "nn",
@@ -113,7 +105,8 @@ def test_evaluate_cli_json_baseline_and_plot(tiny_checkpoint, sevenscenes, rooft
                 "rotation_p90", "fps", "n_frames", "frames"):
         assert key in result
     assert result["n_frames"] == 70 and len(result["frames"]) == 70
-    assert result["baseline_nn"]["position_median"] >= 0
+    assert len(result["baseline_nn"]["position_errors"]) == 70
+    assert result["baseline_nn"]["position_median"] == pytest.approx(np.median(result["baseline_nn"]["position_errors"]))
     assert plot.stat().st_size > 10_000
     assert "nearest neighbour" in capsys.readouterr().out
 
@@ -132,27 +125,25 @@ def test_cli_errors_are_one_line(tmp_path, capsys):
     assert "not a reloc checkpoint" in capsys.readouterr().err
 
 
-def test_crop_rotation_targets_turn_towards_the_crop():
-    from reloc.geometry import Pose, quat_to_rotmat
-    from reloc.train import crop_rotation_targets
-
-    q = np.array([[1.0, 0, 0, 0]])
-    turned = crop_rotation_targets(q, [(50.0, 0.0)], (100.0, 100.0))[0]
-    forward = quat_to_rotmat(turned) @ [0, 0, 1]
-    assert forward[0] > 0.4 and abs(forward[1]) < 1e-9  # turned right (towards +x), no pitch
-    assert Pose([0, 0, 0], turned).quaternion[0] == pytest.approx(np.cos(np.arctan(0.5) / 2))
+def test_cli_options_are_the_config_fields(capsys):
+    with pytest.raises(SystemExit):
+        train_mod.main(["--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    for flag in ("--head {anchor,affine}", "--anchors A", "--no-pretrained", "--no-squash", "--mean-image",
+                 "--optimizer {adam,sgd}", "--max-steps"):
+        assert flag in text
+    assert "(default: 256)" in text and "(default: anchor)" in text
+    args = vars(train_mod.build_parser().parse_args(["d", "--out", "o", "--head", "affine", "--no-squash"]))
+    assert args["head"] == "affine" and args["squash"] is False and args["anchors"] == TrainConfig().anchors
 
 
 def test_rotate_view_moves_what_the_turned_camera_sees_to_the_centre():
-    from reloc.geometry import quat_to_rotmat, random_view_rotation
-    from reloc.preprocess import rotate_view
-
     fx, fy, cx, cy = 100.0, 120.0, 64.0, 48.0
     yaw = np.radians(15)
     img = np.zeros((96, 128, 3), np.uint8)
     u = cx + fx * np.tan(yaw)  # where a camera turned right by 15 degrees looks
     img[44:53, round(u) - 4:round(u) + 5] = 255
-    q = np.array([np.cos(yaw / 2), 0.0, np.sin(yaw / 2), 0.0])  # same convention as crop_camera_rotation
+    q = np.array([np.cos(yaw / 2), 0.0, np.sin(yaw / 2), 0.0])  # a turn about the camera's y axis
     warped = rotate_view(img, quat_to_rotmat(q), fx, fy, cx, cy, fill=0)
     ys, xs = np.nonzero(warped[..., 0] > 128)
     assert abs(xs.mean() - cx) < 1.0 and abs(ys.mean() - cy) < 1.0
@@ -162,19 +153,28 @@ def test_rotate_view_moves_what_the_turned_camera_sees_to_the_centre():
     assert max(angles) <= 20.0 * np.sqrt(1 + 1 / 9 + 1 / 36) + 1e-6 and max(angles) > 5
 
 
-def test_view_rotation_labels_the_batch_with_the_turned_cameras(rooftop):
-    from reloc.train import view_rotation_for
+def test_view_rotation_labels_the_batch_with_the_turned_cameras(rooftop_frames):
+    data, images, pre = rooftop_frames
+    turn = ViewRotation.for_dataset(data, images[0].shape, 20.0)
+    assert turn.fx == pytest.approx(data.intrinsics.fx * images[0].shape[1] / data.intrinsics.width)
+    assert ViewRotation.for_dataset(data, images[0].shape, 0.0) is None
+    idx = np.arange(4)
+    batch, pos, quat = augmented_batch(images, data.positions, data.quaternions, idx, np.random.default_rng(0), pre,
+                                       view_rotation=turn)
+    assert batch.shape == (4, 3, 56, 56)
+    np.testing.assert_allclose(pos.numpy(), data.positions[idx], rtol=1e-6)  # a turn does not move the camera
+    angles = [rotation_error_deg(Pose(p, q), f.pose) for p, q, f in zip(pos.numpy(), quat.numpy(), data.frames)]
+    assert 0 < max(angles) <= 20.0 * np.sqrt(1 + 1 / 9 + 1 / 36) + 1e-3
+    _, _, plain = augmented_batch(images, data.positions, data.quaternions, idx, np.random.default_rng(0), pre)
+    np.testing.assert_allclose(plain.numpy(), data.quaternions[idx], rtol=1e-6)
 
-    data = open_dataset(rooftop, "train")
-    pre = Preprocessor(PreprocessConfig(64, 56))
-    images = [pre.resize(train_mod.load_rgb(f.image_path)) for f in data.frames[:4]]
-    turn = view_rotation_for(data, images[0].shape, 20.0)
-    assert turn is not None and turn.fx == pytest.approx(data.intrinsics.fx * images[0].shape[1] / data.intrinsics.width)
-    assert view_rotation_for(data, images[0].shape, 0.0) is None
-    _, _, turns = make_batch(images, np.arange(4), pre, 0.0, np.random.default_rng(0), turn)
-    assert turns.shape == (4, 4) and not np.allclose(turns, [1, 0, 0, 0])
-    _, _, none = make_batch(images, np.arange(4), pre, 0.0, np.random.default_rng(0))
-    np.testing.assert_allclose(none, np.tile([1.0, 0, 0, 0], (4, 1)))
+
+def test_affine_head_trains_and_predicts_without_anchors(sevenscenes, tmp_path):
+    cfg = TrainConfig(**TINY, head="affine", epochs=1, max_steps=1, val_every=0)
+    ckpt = load_checkpoint(train_mod.train(sevenscenes, tmp_path, cfg, val_split=None, quiet=True))
+    assert ckpt.meta["model"]["head"] == "affine" and ckpt.model.anchors is None
+    pred = Predictor(ckpt.model, ckpt.preprocessor()).predict_dense(np.zeros((60, 80, 3), np.uint8), 4)
+    assert np.isfinite(pred.pose.position).all()
 
 
 def test_default_anchor_head_with_fewer_frames_than_anchors(sevenscenes, tmp_path):
@@ -183,9 +183,9 @@ def test_default_anchor_head_with_fewer_frames_than_anchors(sevenscenes, tmp_pat
     path = train_mod.train(sevenscenes, tmp_path, TrainConfig(**TINY, epochs=1, max_steps=1, val_every=0),
                            val_split=None, quiet=True)
     ckpt = load_checkpoint(path)
-    assert ckpt.meta["anchors"] == n_train == len(ckpt.model.anchor_head.anchors)
-    img = np.zeros((60, 80, 3), np.uint8)
-    assert np.isfinite(Predictor(ckpt.model, ckpt.preprocessor()).predict_dense(img, 4).pose.position).all()
+    assert ckpt.meta["model"]["anchors"] == n_train == len(ckpt.model.anchors)
+    pred = Predictor(ckpt.model, ckpt.preprocessor()).predict_dense(np.zeros((60, 80, 3), np.uint8), 4)
+    assert np.min(np.linalg.norm(ckpt.train_positions - pred.pose.position, axis=1)) < 1e-5  # a training camera
 
 
 def test_googlenet_from_scratch_trains_with_the_other_defaults(sevenscenes, tmp_path):
@@ -193,41 +193,4 @@ def test_googlenet_from_scratch_trains_with_the_other_defaults(sevenscenes, tmp_
                       epochs=1, max_steps=1, val_every=0)
     assert cfg.freeze > 0  # ignored from scratch instead of failing: frozen random weights teach nothing
     ckpt = load_checkpoint(train_mod.train(sevenscenes, tmp_path, cfg, val_split=None, quiet=True))
-    assert ckpt.meta["backbone"] == "googlenet" and ckpt.meta["anchors"] > 0
-
-
-def test_weight_average_is_an_exponential_moving_average():
-    model = PoseNet(pretrained=False, anchors=4)
-    averaged = train_mod.weight_average(model, 0.75, None)
-    first = model.head.fc.weight.detach().clone()
-    averaged.update_parameters(model)  # the first update copies the weights
-    with torch.no_grad():
-        model.head.fc.weight.add_(1.0)
-    averaged.update_parameters(model)
-    torch.testing.assert_close(averaged.module.head.fc.weight, first + 0.25)  # 0.75 * w + 0.25 * (w + 1)
-    assert train_mod.weight_average(model, 0.0, None) is None
-
-
-def test_ema_checkpoint_holds_the_average_and_resumes_from_the_raw_weights(sevenscenes, tmp_path):
-    cfg = TrainConfig(**TINY, epochs=3, val_every=0, ema=0.5, anchor_smoothing=0.1)  # one step an epoch
-    path = train_mod.train(sevenscenes, tmp_path, cfg, val_split=None, quiet=True)
-    published = load_checkpoint(path).model.state_dict()
-    raw = train_mod.read_payload(tmp_path / "train_state.pt")["extra"]["model"]
-    name = "anchor_head.logits.weight"
-    assert not torch.allclose(published[name], raw[name])  # an average of three steps, not the last one
-    cfg = TrainConfig(**TINY, epochs=4, val_every=0, ema=0.5)
-    train_mod.train(sevenscenes, tmp_path, cfg, val_split=None, resume=True, quiet=True)
-    assert load_checkpoint(path).meta["epoch"] == 4
-
-
-def test_zoom_crops_are_resized_views_of_another_focal_length():
-    rng = np.random.default_rng(0)
-    sides = [train_mod.zoomed_crop_side(100, 1.25, (120, 200, 3), rng) for _ in range(200)]
-    assert min(sides) >= 80 and max(sides) == 120 and len(set(sides)) > 10  # [100/1.25, 100*1.25] within the image
-    assert train_mod.zoomed_crop_side(100, 1.0, (120, 200, 3), rng) == 100
-    # a flat-coloured image stays flat: the crop is resized, not padded
-    pre = Preprocessor(PreprocessConfig(64, 56))
-    flat = [np.full((64, 64, 3), 200, np.uint8)]
-    batch, shifts, _ = make_batch(flat * 8, np.arange(8), pre, 0.0, np.random.default_rng(1), zoom=1.3)
-    assert batch.shape == (8, 3, 56, 56) and torch.allclose(batch, batch[:1, :, :1, :1].expand_as(batch))
-    assert all(abs(dx) <= 11 and abs(dy) <= 11 for dx, dy in shifts)  # smallest crop 43 px of 64
+    assert ckpt.meta["model"]["backbone"] == "googlenet" and ckpt.meta["model"]["anchors"] > 0

@@ -1,0 +1,273 @@
+"""Training PoseNet on a dataset folder; ``TrainConfig`` lists every option (``reloc.train`` is its CLI).
+
+Data flow: dataset frames -> images resized once and kept in memory -> per step a synthetic camera turn
+(reloc.augment.ViewRotation) + random crop + photometric jitter -> PoseNet -> the orientation loss plus
+the position loss of the chosen head (reloc.losses.pose_loss) -> optimiser. The checkpoint
+``OUT/model.pt`` is rewritten atomically after every epoch; ``resume`` continues it.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import MISSING, asdict, dataclass, field
+from functools import partial
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+import reloc
+from reloc.augment import ViewRotation, augmented_batch
+from reloc.checkpoint import Checkpoint, CheckpointError, load_checkpoint, read_payload, save_checkpoint
+from reloc.datasets import Dataset, DatasetError, open_dataset
+from reloc.geometry import pose_errors
+from reloc.losses import make_loss, pose_loss
+from reloc.model import BACKBONES, HEADS, ModelConfig, PoseNet
+from reloc.predict import Predictor, autocast, native_bf16
+from reloc.preprocess import PreprocessConfig, Preprocessor, load_rgb, mean_image
+
+
+def option(default=MISSING, help: str = "", factory=MISSING, **cli):
+    """A TrainConfig field: its default, its ``--help`` text and argparse keywords (choices, metavar)."""
+    return field(default=default, default_factory=factory, metadata={"help": help, **cli})
+
+
+@dataclass
+class TrainConfig:
+    backbone: str = option(ModelConfig.backbone, choices=BACKBONES, help=(
+        "efficientnet_lite0 (ImageNet-pretrained) or googlenet, the paper's network, which has no pretrained "
+        "weights here and trains from scratch (needs --no-pretrained)"))
+    pretrained: bool = option(True, "start from ImageNet weights (--no-pretrained: from random weights)")
+    head: str = option(ModelConfig.head, choices=HEADS, help=(
+        "position head. anchor: the most likely of --anchors anchors placed at the training cameras "
+        "(a classifier over places); affine: the paper's regressor"))
+    anchors: int = option(ModelConfig.anchors, metavar="A", help=(
+        "anchor head: at most A anchors, at most one per training camera, spread by farthest-point sampling"))
+    anchor_smoothing: float = option(0.2, metavar="EPS", help=(
+        "label smoothing of the anchor classification (caps over-confident logits; 0 = off)"))
+    dropout: float = option(ModelConfig.dropout, "dropout on the 2048-d localization feature")
+    epochs: int = option(90, "passes over the training set")
+    batch_size: int = option(16, "training images per step")
+    optimizer: str = option("adam", choices=("adam", "sgd"), help=(
+        "adam: AdamW. sgd: the paper's SGD with momentum 0.9 (with --lr-step 80, its step decay); it trains, "
+        "but its accuracy was not measured on rooftop"))
+    lr: float = option(1e-3, "learning rate of the heads (a pretrained backbone gets lr * --backbone-lr-factor)")
+    backbone_lr_factor: float = option(0.3, "backbone learning rate = lr * this (pretrained backbones only)")
+    lr_step: int = option(0, "divide the lr by 10 every N epochs (paper: 80); 0 = at 2/3 and 9/10 of training")
+    weight_decay: float = option(1e-5, "weight decay of the optimiser")
+    loss: str = option("beta", choices=("beta", "learned"), help=(
+        "beta: ||x-x'|| + beta*||q-q'|| (paper); learned: homoscedastic weighting (Kendall & Cipolla 2017)"))
+    beta: float = option(0.0, "orientation weight in scene units; 0 = --beta-per-unit-extent * scene extent")
+    beta_per_unit_extent: float = option(0.6, "beta per unit of the scene's extent (rooftop: 13.6 u -> beta 8)")
+    freeze: int = option(8, "freeze the stem and the first N of 16 blocks (efficientnet_lite0 with ImageNet "
+                            "weights; nothing is frozen when training from scratch)")
+    bf16: bool = option(factory=native_bf16, help=(
+        "bfloat16 autocast on the CPU; on by default where the CPU computes bfloat16 natively (faster there)"))
+    bn_momentum: float = option(0.1, "BatchNorm momentum (EfficientNet's 0.01 is tuned for long ImageNet runs)")
+    jitter: float = option(0.2, "brightness/contrast/saturation jitter strength (0 = off)")
+    view_rotation: float = option(20.0, metavar="DEG", help=(
+        "train also on synthetic views of each camera turned by up to DEG degrees (exact homography; uses "
+        "the dataset's intrinsics, or a 60 degree field of view); 0 = off"))
+    mean_image: bool = option(False, "subtract the per-scene mean image (the paper's recipe; not measured "
+                                     "here) instead of the ImageNet mean")
+    short_side: int = option(PreprocessConfig.short_side, "resize the images to this short side")
+    crop_size: int = option(PreprocessConfig.crop_size, "side of the square crops the network sees")
+    squash: bool = option(PreprocessConfig.squash, "resize to a square (ignoring the aspect ratio) so crops keep "
+                                                   "the whole field of view; --no-squash: the paper's resize")
+    val_every: int = option(5, "validate every N epochs (and after the last)")
+    seed: int = option(0, "random seed of the initial weights, the batch order and the augmentation")
+    max_steps: int = option(0, "stop after this many steps (tests, smoke runs); 0 = no limit")
+    threads: int = option(0, "torch threads; 0 = torch's default")
+
+    def model_config(self, n_train: int) -> ModelConfig:
+        """The network for a training set of ``n_train`` cameras (a handful of frames: one anchor each)."""
+        return ModelConfig(self.backbone, self.head, min(self.anchors, n_train), self.dropout)
+
+    def preprocess_config(self) -> PreprocessConfig:
+        return PreprocessConfig(self.short_side, self.crop_size, squash=self.squash)
+
+
+# ----------------------------------------------------------------------------- data and scene
+def open_splits(dataset_path: str | Path, val_split: str | None) -> tuple[Dataset, Dataset | None]:
+    train_set = open_dataset(dataset_path, "train")
+    if len(train_set) < 2:
+        raise DatasetError(f"{dataset_path}: the train split has {len(train_set)} frame(s); need at least 2")
+    try:
+        return train_set, open_dataset(dataset_path, val_split) if val_split else None
+    except DatasetError:
+        return train_set, None  # no such split: train without validation
+
+
+def load_images(dataset: Dataset, preprocessor: Preprocessor, desc: str) -> list[np.ndarray]:
+    """Resize once and keep the uint8 images in memory."""
+    return [preprocessor.resize(load_rgb(f.image_path)) for f in tqdm(dataset.frames, desc=desc, leave=False)]
+
+
+def scene_statistics(positions: np.ndarray) -> dict:
+    center = positions.mean(0)
+    scale = np.maximum(positions.std(0), 1e-6 + 1e-3 * positions.std(0).max())
+    extent = float(np.linalg.norm(np.ptp(positions, axis=0)))
+    return {"center": center.tolist(), "scale": scale.tolist(), "extent": extent}
+
+
+def default_beta(cfg: TrainConfig, extent: float) -> float:
+    return cfg.beta if cfg.beta > 0 else cfg.beta_per_unit_extent * extent
+
+
+def build_model(cfg: TrainConfig, train_set: Dataset, stats: dict) -> PoseNet:
+    model = PoseNet(cfg.model_config(len(train_set)), cfg.pretrained, stats["center"], stats["scale"])
+    if model.anchors is not None:
+        model.set_anchors(train_set.positions)
+    model.freeze_backbone_blocks(cfg.freeze if cfg.pretrained else 0)  # frozen random weights teach nothing
+    for m in model.modules():
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.momentum = cfg.bn_momentum  # fine-tuning: the statistics follow the changing weights faster
+    return model
+
+
+# ----------------------------------------------------------------------------- optimisation
+def make_optimizer(model: PoseNet, loss_fn: torch.nn.Module, cfg: TrainConfig) -> torch.optim.Optimizer:
+    backbone = [p for p in model.backbone.parameters() if p.requires_grad]
+    heads = [p for name, p in model.named_parameters() if not name.startswith("backbone.")]
+    heads += list(loss_fn.parameters())
+    factor = cfg.backbone_lr_factor if cfg.pretrained else 1.0  # from scratch: one learning rate
+    groups = [{"params": heads, "lr": cfg.lr}, {"params": backbone, "lr": cfg.lr * factor}]
+    if cfg.optimizer == "adam":
+        return torch.optim.AdamW(groups, lr=cfg.lr, weight_decay=cfg.weight_decay, fused=True)  # fused: faster
+    if cfg.optimizer == "sgd":
+        return torch.optim.SGD(groups, lr=cfg.lr, momentum=0.9, weight_decay=cfg.weight_decay)
+    raise ValueError(f"unknown optimizer {cfg.optimizer!r}; expected 'adam' or 'sgd'")
+
+
+def lr_milestones(cfg: TrainConfig) -> list[int]:
+    if cfg.lr_step > 0:
+        return list(range(cfg.lr_step, cfg.epochs, cfg.lr_step))
+    return sorted({max(1, round(cfg.epochs * 2 / 3)), max(1, round(cfg.epochs * 0.9))})
+
+
+def training_loss(model: PoseNet, loss_fn, batch, pos_t, quat_t, cfg: TrainConfig):
+    with autocast(cfg.bf16):
+        out = model(batch)
+    target = model.nearest_anchor(pos_t) if model.anchors is not None else None
+    return pose_loss(out, pos_t, quat_t, loss_fn, target, cfg.anchor_smoothing)
+
+
+def step(model, loss_fn, optimizer, batch, pos_t, quat_t, cfg: TrainConfig) -> tuple[float, dict]:
+    loss, parts = training_loss(model, loss_fn, batch, pos_t, quat_t, cfg)
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    optimizer.step()
+    return float(loss.detach()), parts
+
+
+# ----------------------------------------------------------------------------- validation and features
+def predict_in_chunks(model, preprocessor, images, bf16: bool):
+    predictor = Predictor(model, preprocessor, bf16)
+    return [p for i in range(0, len(images), 32) for p in predictor.predict_center(images[i:i + 32])]
+
+
+def validate(model, preprocessor, images, dataset: Dataset, bf16: bool) -> tuple[float, float]:
+    model.eval()
+    preds = predict_in_chunks(model, preprocessor, images, bf16)
+    model.train()
+    pos, rot = pose_errors([p.pose for p in preds], [f.pose for f in dataset.frames])
+    return float(np.median(pos)), float(np.median(rot))
+
+
+def compute_features(model, preprocessor, images, bf16: bool) -> np.ndarray:
+    """The training images' 2048-d features, for the nearest-neighbour baseline."""
+    return np.stack([p.feature for p in predict_in_chunks(model, preprocessor, images, bf16)]).astype(np.float32)
+
+
+# ----------------------------------------------------------------------------- resume
+def restore(ckpt_path: Path, state_path: Path, model, optimizer, scheduler, loss_fn) -> dict:
+    """Load the weights and optimiser state of an interrupted run; returns its progress."""
+    if not (ckpt_path.is_file() and state_path.is_file()):
+        raise CheckpointError(f"--resume: no {ckpt_path} with {state_path.name} beside it to continue")
+    state = read_payload(state_path)["extra"]
+    model.load_state_dict(load_checkpoint(ckpt_path).model.state_dict())
+    optimizer.load_state_dict(state["optimizer"])
+    scheduler.load_state_dict(state["scheduler"])
+    loss_fn.load_state_dict(state["loss"])
+    return {"epoch": state["epoch"], "history": json.loads(state["history"]), "train_seconds": state["train_seconds"]}
+
+
+# ----------------------------------------------------------------------------- main loop
+def train(dataset_path: str | Path, out_dir: str | Path, cfg: TrainConfig | None = None,
+          val_split: str | None = "test", resume: bool = False, quiet: bool = False) -> Path:
+    """Train and return the path of the checkpoint. Raises DatasetError/CheckpointError on bad input."""
+    cfg = cfg or TrainConfig()
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    out_dir = Path(out_dir)
+    ckpt_path, state_path = out_dir / "model.pt", out_dir / "train_state.pt"  # optimiser state kept apart
+    train_set, val_set = open_splits(dataset_path, val_split)
+    rng = np.random.default_rng(cfg.seed)
+    torch.manual_seed(cfg.seed)
+    stats = scene_statistics(train_set.positions)
+    model = build_model(cfg, train_set, stats)
+
+    images = load_images(train_set, Preprocessor(cfg.preprocess_config()), "loading train images")
+    mean_img = mean_image(images) if cfg.mean_image else None
+    preprocessor = Preprocessor(cfg.preprocess_config(), mean_img)
+    val_images = load_images(val_set, preprocessor, "loading val images") if val_set else None
+
+    beta = default_beta(cfg, stats["extent"])
+    loss_fn = make_loss(cfg.loss, beta, float(np.mean(stats["scale"])))
+    optimizer = make_optimizer(model, loss_fn, cfg)
+    scheduler = torch.optim.lr_scheduler.MultiStepLR(optimizer, lr_milestones(cfg), gamma=0.1)
+    progress = {"epoch": 0, "history": [], "train_seconds": 0.0}
+    if resume:
+        progress = restore(ckpt_path, state_path, model, optimizer, scheduler, loss_fn)
+    meta = {"config": asdict(cfg), "beta": beta, "units": train_set.units, "dataset": str(dataset_path),
+            "dataset_format": train_set.format, "n_train": len(train_set), "scene": stats,
+            "reloc_version": reloc.__version__, **progress}
+    ckpt = Checkpoint(model, preprocessor.config, meta, train_set.positions, train_set.quaternions,
+                      train_set.intrinsics, mean_img)
+
+    draw = partial(augmented_batch, images, train_set.positions, train_set.quaternions, preprocessor=preprocessor,
+                   jitter=cfg.jitter, view_rotation=ViewRotation.for_dataset(train_set, images[0].shape,
+                                                                             cfg.view_rotation))
+    steps_per_epoch = int(np.ceil(len(images) / cfg.batch_size))
+    n_steps = progress["epoch"] * steps_per_epoch
+    model.train()
+    bar = tqdm(range(progress["epoch"], cfg.epochs), desc="epochs", disable=quiet, dynamic_ncols=True)
+    for epoch in bar:
+        t0 = time.perf_counter()
+        order = rng.permutation(len(images))
+        losses, parts = [], {}
+        for b in range(steps_per_epoch):
+            idx = order[b * cfg.batch_size:(b + 1) * cfg.batch_size]
+            if len(idx) < 2:  # a batch of one breaks BatchNorm statistics
+                continue
+            loss, parts = step(model, loss_fn, optimizer, *draw(idx, rng), cfg)
+            losses.append(loss)
+            n_steps += 1
+            if cfg.max_steps and n_steps >= cfg.max_steps:
+                break
+        scheduler.step()
+        meta["train_seconds"] += time.perf_counter() - t0
+        record = {"epoch": epoch + 1, "loss": float(np.mean(losses)) if losses else float("nan"), **parts,
+                  "seconds": meta["train_seconds"]}
+        last = epoch + 1 == cfg.epochs or bool(cfg.max_steps and n_steps >= cfg.max_steps)
+        if val_images and (last or (cfg.val_every and (epoch + 1) % cfg.val_every == 0)):
+            record["val_position_median"], record["val_rotation_median"] = validate(
+                model, preprocessor, val_images, val_set, cfg.bf16)
+        meta["history"].append(record)
+        meta["epoch"] = epoch + 1
+        bar.set_postfix({k: (f"{v:.3g}" if isinstance(v, float) else v) for k, v in record.items()
+                         if k in ("loss", "val_position_median", "val_rotation_median")})
+        save_checkpoint(ckpt, ckpt_path)
+        save_checkpoint(ckpt, state_path, extra={
+            "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(), "loss": loss_fn.state_dict(),
+            "epoch": epoch + 1, "history": json.dumps(meta["history"]), "train_seconds": meta["train_seconds"]})
+        if last:
+            break
+
+    model.eval()
+    ckpt.train_features = compute_features(model, preprocessor, images, cfg.bf16)  # computed once, stored
+    save_checkpoint(ckpt, ckpt_path)
+    (out_dir / "history.json").write_text(json.dumps(meta["history"], indent=1))
+    return ckpt_path
