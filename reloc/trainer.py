@@ -195,79 +195,104 @@ def restore(ckpt_path: Path, state_path: Path, model, optimizer, scheduler, loss
 
 
 # ----------------------------------------------------------------------------- main loop
+class Trainer:
+    """One training run: the data, model, loss and optimiser built from a TrainConfig; ``run`` trains
+    epoch by epoch and rewrites OUT/model.pt (and the optimiser state, for ``resume``) after each."""
+
+    def __init__(self, dataset_path: str | Path, out_dir: str | Path, cfg: TrainConfig,
+                 val_split: str | None = "test", resume: bool = False, quiet: bool = False):
+        if cfg.threads:
+            torch.set_num_threads(cfg.threads)
+        self.cfg, self.quiet = cfg, quiet
+        self.out_dir = Path(out_dir)
+        self.ckpt_path, self.state_path = self.out_dir / "model.pt", self.out_dir / "train_state.pt"
+        train_set, self.val_set = open_splits(dataset_path, val_split)
+        self.rng = np.random.default_rng(cfg.seed)
+        torch.manual_seed(cfg.seed)
+        stats = scene_statistics(train_set.positions)
+        self.model = build_model(cfg, train_set, stats)
+
+        self.images = load_images(train_set, Preprocessor(cfg.preprocess_config()), "loading train images")
+        mean_img = mean_image(self.images) if cfg.mean_image else None
+        self.preprocessor = Preprocessor(cfg.preprocess_config(), mean_img)
+        self.val_images = load_images(self.val_set, self.preprocessor, "loading val images") if self.val_set else None
+        self.draw = partial(augmented_batch, self.images, train_set.positions, train_set.quaternions,
+                            preprocessor=self.preprocessor, jitter=cfg.jitter,
+                            view_rotation=ViewRotation.for_dataset(train_set, self.images[0].shape, cfg.view_rotation))
+
+        beta = default_beta(cfg, stats["extent"])
+        self.loss_fn = make_loss(cfg.loss, beta, float(np.mean(stats["scale"])))
+        self.optimizer = make_optimizer(self.model, self.loss_fn, cfg)
+        self.scheduler = torch.optim.lr_scheduler.MultiStepLR(self.optimizer, lr_milestones(cfg), gamma=0.1)
+        progress = {"epoch": 0, "history": [], "train_seconds": 0.0}
+        if resume:
+            progress = restore(self.ckpt_path, self.state_path, self.model, self.optimizer, self.scheduler,
+                               self.loss_fn)
+        self.meta = {"config": asdict(cfg), "beta": beta, "units": train_set.units, "dataset": str(dataset_path),
+                     "dataset_format": train_set.format, "n_train": len(train_set), "scene": stats,
+                     "reloc_version": reloc.__version__, **progress}
+        self.ckpt = Checkpoint(self.model, self.preprocessor.config, self.meta, train_set.positions,
+                               train_set.quaternions, train_set.intrinsics, mean_img)
+        self.steps_per_epoch = int(np.ceil(len(self.images) / cfg.batch_size))
+        self.n_steps = progress["epoch"] * self.steps_per_epoch
+
+    def out_of_steps(self) -> bool:
+        return bool(self.cfg.max_steps and self.n_steps >= self.cfg.max_steps)
+
+    def run_epoch(self) -> dict:
+        """One pass over the training images in random order; the epoch's record for the history."""
+        t0 = time.perf_counter()
+        order = self.rng.permutation(len(self.images))
+        losses, parts = [], {}
+        for b in range(self.steps_per_epoch):
+            idx = order[b * self.cfg.batch_size:(b + 1) * self.cfg.batch_size]
+            if len(idx) < 2:  # a batch of one breaks BatchNorm statistics
+                continue
+            loss, parts = step(self.model, self.loss_fn, self.optimizer, *self.draw(idx, self.rng), self.cfg)
+            losses.append(loss)
+            self.n_steps += 1
+            if self.out_of_steps():
+                break
+        self.scheduler.step()
+        self.meta["train_seconds"] += time.perf_counter() - t0
+        self.meta["epoch"] += 1
+        return {"epoch": self.meta["epoch"], "loss": float(np.mean(losses)) if losses else float("nan"), **parts,
+                "seconds": self.meta["train_seconds"]}
+
+    def validate_now(self, last: bool) -> bool:
+        every = self.cfg.val_every
+        return bool(self.val_images) and (last or bool(every and self.meta["epoch"] % every == 0))
+
+    def save(self) -> None:
+        save_checkpoint(self.ckpt, self.ckpt_path)
+        save_checkpoint(self.ckpt, self.state_path, extra={
+            "optimizer": self.optimizer.state_dict(), "scheduler": self.scheduler.state_dict(),
+            "loss": self.loss_fn.state_dict(), "epoch": self.meta["epoch"],
+            "history": json.dumps(self.meta["history"]), "train_seconds": self.meta["train_seconds"]})
+
+    def run(self) -> Path:
+        self.model.train()
+        bar = tqdm(range(self.meta["epoch"], self.cfg.epochs), desc="epochs", disable=self.quiet, dynamic_ncols=True)
+        for _ in bar:
+            record = self.run_epoch()
+            last = self.meta["epoch"] == self.cfg.epochs or self.out_of_steps()
+            if self.validate_now(last):
+                record["val_position_median"], record["val_rotation_median"] = validate(
+                    self.model, self.preprocessor, self.val_images, self.val_set, self.cfg.bf16)
+            self.meta["history"].append(record)
+            bar.set_postfix({k: f"{v:.3g}" for k, v in record.items()
+                             if k in ("loss", "val_position_median", "val_rotation_median")})
+            self.save()
+            if last:
+                break
+        self.model.eval()
+        self.ckpt.train_features = compute_features(self.model, self.preprocessor, self.images, self.cfg.bf16)
+        save_checkpoint(self.ckpt, self.ckpt_path)  # complete: with the features of the NN baseline
+        (self.out_dir / "history.json").write_text(json.dumps(self.meta["history"], indent=1))
+        return self.ckpt_path
+
+
 def train(dataset_path: str | Path, out_dir: str | Path, cfg: TrainConfig | None = None,
           val_split: str | None = "test", resume: bool = False, quiet: bool = False) -> Path:
     """Train and return the path of the checkpoint. Raises DatasetError/CheckpointError on bad input."""
-    cfg = cfg or TrainConfig()
-    if cfg.threads:
-        torch.set_num_threads(cfg.threads)
-    out_dir = Path(out_dir)
-    ckpt_path, state_path = out_dir / "model.pt", out_dir / "train_state.pt"  # optimiser state kept apart
-    train_set, val_set = open_splits(dataset_path, val_split)
-    rng = np.random.default_rng(cfg.seed)
-    torch.manual_seed(cfg.seed)
-    stats = scene_statistics(train_set.positions)
-    model = build_model(cfg, train_set, stats)
-
-    images = load_images(train_set, Preprocessor(cfg.preprocess_config()), "loading train images")
-    mean_img = mean_image(images) if cfg.mean_image else None
-    preprocessor = Preprocessor(cfg.preprocess_config(), mean_img)
-    val_images = load_images(val_set, preprocessor, "loading val images") if val_set else None
-
-    beta = default_beta(cfg, stats["extent"])
-    loss_fn = make_loss(cfg.loss, beta, float(np.mean(stats["scale"])))
-    optimizer = make_optimizer(model, loss_fn, cfg)
-    scheduler = torch.optim.lr_scheduler.MultiStepLR(optimizer, lr_milestones(cfg), gamma=0.1)
-    progress = {"epoch": 0, "history": [], "train_seconds": 0.0}
-    if resume:
-        progress = restore(ckpt_path, state_path, model, optimizer, scheduler, loss_fn)
-    meta = {"config": asdict(cfg), "beta": beta, "units": train_set.units, "dataset": str(dataset_path),
-            "dataset_format": train_set.format, "n_train": len(train_set), "scene": stats,
-            "reloc_version": reloc.__version__, **progress}
-    ckpt = Checkpoint(model, preprocessor.config, meta, train_set.positions, train_set.quaternions,
-                      train_set.intrinsics, mean_img)
-
-    draw = partial(augmented_batch, images, train_set.positions, train_set.quaternions, preprocessor=preprocessor,
-                   jitter=cfg.jitter, view_rotation=ViewRotation.for_dataset(train_set, images[0].shape,
-                                                                             cfg.view_rotation))
-    steps_per_epoch = int(np.ceil(len(images) / cfg.batch_size))
-    n_steps = progress["epoch"] * steps_per_epoch
-    model.train()
-    bar = tqdm(range(progress["epoch"], cfg.epochs), desc="epochs", disable=quiet, dynamic_ncols=True)
-    for epoch in bar:
-        t0 = time.perf_counter()
-        order = rng.permutation(len(images))
-        losses, parts = [], {}
-        for b in range(steps_per_epoch):
-            idx = order[b * cfg.batch_size:(b + 1) * cfg.batch_size]
-            if len(idx) < 2:  # a batch of one breaks BatchNorm statistics
-                continue
-            loss, parts = step(model, loss_fn, optimizer, *draw(idx, rng), cfg)
-            losses.append(loss)
-            n_steps += 1
-            if cfg.max_steps and n_steps >= cfg.max_steps:
-                break
-        scheduler.step()
-        meta["train_seconds"] += time.perf_counter() - t0
-        record = {"epoch": epoch + 1, "loss": float(np.mean(losses)) if losses else float("nan"), **parts,
-                  "seconds": meta["train_seconds"]}
-        last = epoch + 1 == cfg.epochs or bool(cfg.max_steps and n_steps >= cfg.max_steps)
-        if val_images and (last or (cfg.val_every and (epoch + 1) % cfg.val_every == 0)):
-            record["val_position_median"], record["val_rotation_median"] = validate(
-                model, preprocessor, val_images, val_set, cfg.bf16)
-        meta["history"].append(record)
-        meta["epoch"] = epoch + 1
-        bar.set_postfix({k: (f"{v:.3g}" if isinstance(v, float) else v) for k, v in record.items()
-                         if k in ("loss", "val_position_median", "val_rotation_median")})
-        save_checkpoint(ckpt, ckpt_path)
-        save_checkpoint(ckpt, state_path, extra={
-            "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(), "loss": loss_fn.state_dict(),
-            "epoch": epoch + 1, "history": json.dumps(meta["history"]), "train_seconds": meta["train_seconds"]})
-        if last:
-            break
-
-    model.eval()
-    ckpt.train_features = compute_features(model, preprocessor, images, cfg.bf16)  # computed once, stored
-    save_checkpoint(ckpt, ckpt_path)
-    (out_dir / "history.json").write_text(json.dumps(meta["history"], indent=1))
-    return ckpt_path
+    return Trainer(dataset_path, out_dir, cfg or TrainConfig(), val_split, resume, quiet).run()
