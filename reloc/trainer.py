@@ -9,6 +9,7 @@ the position loss of the chosen head (reloc.losses.pose_loss) -> optimiser. The 
 from __future__ import annotations
 
 import json
+import sys
 import time
 from dataclasses import MISSING, asdict, dataclass, field
 from functools import partial
@@ -80,6 +81,8 @@ class TrainConfig:
     seed: int = option(0, "random seed of the initial weights, the batch order and the augmentation")
     max_steps: int = option(0, "stop after this many steps (tests, smoke runs); 0 = no limit")
     threads: int = option(0, "torch threads; 0 = torch's default")
+    map: bool = option(True, "also build the map beside the model (OUT/map: local features of the training "
+                             "images triangulated at their poses), which reloc.run uses to refine PoseNet")
 
     def model_config(self, n_train: int) -> ModelConfig:
         """The network for a training set of ``n_train`` cameras (a handful of frames: one anchor each)."""
@@ -294,5 +297,20 @@ class Trainer:
 
 def train(dataset_path: str | Path, out_dir: str | Path, cfg: TrainConfig | None = None,
           val_split: str | None = "test", resume: bool = False, quiet: bool = False) -> Path:
-    """Train and return the path of the checkpoint. Raises DatasetError/CheckpointError on bad input."""
-    return Trainer(dataset_path, out_dir, cfg or TrainConfig(), val_split, resume, quiet).run()
+    """Train and return the path of the checkpoint (and with ``cfg.map`` build its map beside it).
+    Raises DatasetError/CheckpointError on bad input."""
+    cfg = cfg or TrainConfig()
+    ckpt_path = Trainer(dataset_path, out_dir, cfg, val_split, resume, quiet).run()
+    if cfg.map:
+        build_map_beside(dataset_path, ckpt_path, quiet)
+    return ckpt_path
+
+
+def build_map_beside(dataset_path: str | Path, ckpt_path: Path, quiet: bool) -> None:
+    """The model's map; a dataset the map cannot be built for (no intrinsics) leaves the model PoseNet-only."""
+    from reloc.map import MapError, build_map_for_model
+
+    try:
+        build_map_for_model(dataset_path, ckpt_path, quiet=quiet)
+    except MapError as e:
+        print(f"warning: no map built ({e}); reloc.run will use PoseNet alone", file=sys.stderr)
