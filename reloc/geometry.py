@@ -81,11 +81,35 @@ def rotmat_to_quat(R: np.ndarray) -> np.ndarray:
     return q if q[0] >= 0 else -q
 
 
+# Largest |R^T R - I| accepted as "a rotation with rounding noise": 7-Scenes pose files reach 1.5e-4, nerfstudio
+# exports ~1e-15; 1e-2 still rejects any matrix that is not meant as a rotation (zeros, scales, shears).
+ROTATION_TOLERANCE = 1e-2
+
+
+def rotation_problem(R: np.ndarray, tolerance: float = ROTATION_TOLERANCE) -> str | None:
+    """Why ``R`` is not a proper rotation (within ``tolerance``), or None if it is one."""
+    R = np.asarray(R, dtype=np.float64)
+    if R.shape != (3, 3):
+        return f"not a 3x3 matrix (shape {R.shape})"
+    if not np.all(np.isfinite(R)):
+        return "not finite (NaN or infinity)"
+    defect = float(np.abs(R.T @ R - np.eye(3)).max())
+    if defect > tolerance:
+        return f"not orthonormal (max |R^T R - I| = {defect:.3g} > {tolerance:g})"
+    if np.linalg.det(R) < 0:
+        return "a reflection (determinant -1), not a rotation"
+    return None
+
+
 def orthonormalize(R: np.ndarray) -> np.ndarray:
-    """Nearest rotation to a slightly non-orthogonal matrix (dataset files carry ~1e-7 noise)."""
+    """Nearest rotation to a slightly non-orthogonal matrix (dataset files carry ~1e-7 noise). Anything
+    further from a rotation than ROTATION_TOLERANCE (NaN, all zeros, a reflection) raises ValueError
+    instead of being silently mapped to some rotation."""
+    problem = rotation_problem(R)
+    if problem:
+        raise ValueError(f"rotation matrix is {problem}")
     U, _, Vt = np.linalg.svd(np.asarray(R, dtype=np.float64))
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
-    return U @ D @ Vt
+    return U @ Vt
 
 
 def rotvec_to_quat(v: np.ndarray) -> np.ndarray:

@@ -161,7 +161,7 @@ def test_nerfstudio_bad_json_and_missing_image(rooftop, tmp_path):
         open_dataset(tmp_path, "all")
     meta = {"frames": [{"file_path": "images/missing.png", "transform_matrix": np.eye(4).tolist()}]}
     (tmp_path / "transforms.json").write_text(json.dumps(meta))
-    with pytest.raises(DatasetError, match="frames\\[0\\]: image not found"):
+    with pytest.raises(DatasetError, match=r"frames\[0\] \(images/missing.png\): image not found"):
         open_dataset(tmp_path, "all")
     with pytest.raises(DatasetError, match="no 'train_filenames' key and no train.txt"):
         open_dataset(tmp_path, "train")

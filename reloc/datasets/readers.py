@@ -7,6 +7,7 @@ import re
 from pathlib import Path
 
 import cv2
+import numpy as np
 
 from reloc.datasets.base import (
     Dataset,
@@ -16,6 +17,14 @@ from reloc.datasets.base import (
     check_images_exist,
     parse_floats,
     require_file,
+)
+from reloc.datasets.validate import (
+    check_camera_to_world,
+    check_finite,
+    check_frame,
+    check_intrinsics,
+    check_quaternion,
+    check_split_names,
 )
 from reloc.geometry import (
     pose_from_cambridge,
@@ -32,6 +41,11 @@ def _check_split(split: str) -> None:
         raise DatasetError(f"unknown split {split!r}; expected one of {', '.join(SPLITS)}")
 
 
+def checked(frame: Frame, where: str) -> Frame:
+    check_frame(frame, where)
+    return frame
+
+
 # ----------------------------------------------------------------------------- Cambridge Landmarks
 def read_cambridge(root: Path, split: str) -> Dataset:
     """``dataset_train.txt`` / ``dataset_test.txt``: 3 header lines, then ``image X Y Z W P Q R``."""
@@ -44,8 +58,11 @@ def read_cambridge(root: Path, split: str) -> Dataset:
             if not line.strip():
                 continue
             name, _, rest = line.strip().partition(" ")
-            v = parse_floats(rest, 7, f"{listing}:{lineno}")
-            frames.append(Frame(root / name, pose_from_cambridge(v[:3], v[3:]), name))
+            where = f"{listing}:{lineno} ({name})"
+            v = parse_floats(rest, 7, where)
+            check_finite(v[:3], "camera centre", where)
+            check_quaternion(v[3:], where)
+            frames.append(checked(Frame(root / name, pose_from_cambridge(v[:3], v[3:]), name), where))
         check_images_exist(frames, listing)
     return Dataset(root, "cambridge", split, frames, units="m")
 
@@ -87,23 +104,50 @@ def read_sevenscenes(root: Path, split: str) -> Dataset:
                 if image is None:
                     raise DatasetError(f"{pose_file}: no matching {stem}.color.png or .color.jpg")
                 T = parse_floats(pose_file.read_text(), 16, str(pose_file)).reshape(4, 4)
-                frames.append(Frame(image, pose_from_sevenscenes(T), f"{seq}/{stem}", SEVENSCENES_INTRINSICS))
+                check_camera_to_world(T, str(pose_file))
+                frame = Frame(image, pose_from_sevenscenes(T), f"{seq}/{stem}", SEVENSCENES_INTRINSICS)
+                frames.append(checked(frame, str(pose_file)))
     return Dataset(root, "7scenes", split, frames, units="m")
 
 
 # ----------------------------------------------------------------------------- nerfstudio
-def _split_names(root: Path, meta: dict, split: str, source: Path) -> set[str] | None:
-    """Image names of a split from ``train_filenames``/``test_filenames`` or ``train.txt``/``test.txt``."""
+def _split_names(root: Path, meta: dict, split: str, source: Path) -> tuple[set[str] | None, str]:
+    """Image names of a split from ``train_filenames``/``test_filenames`` or ``train.txt``/``test.txt``,
+    and where they were listed (for errors)."""
     if split == "all":
-        return None
+        return None, ""
     key = f"{split}_filenames"
     if key in meta:
-        return {str(Path(n)) for n in meta[key]}
+        return {str(Path(str(n))) for n in meta[key]}, f"{source}: '{key}'"
     listing = root / f"{split}.txt"
     if listing.is_file():
-        return {str(Path(line.strip())) for line in listing.read_text().splitlines() if line.strip()}
+        return {str(Path(line.strip())) for line in listing.read_text().splitlines() if line.strip()}, str(listing)
     raise DatasetError(f"{source}: no '{key}' key and no {listing.name} beside it; "
                        f"cannot make the {split!r} split (use split 'all')")
+
+
+def _nerfstudio_intrinsics(meta: dict, source: Path) -> Intrinsics | None:
+    """The full-size intrinsics of transforms.json, if it gives them all."""
+    keys = ("fl_x", "fl_y", "cx", "cy", "w", "h")
+    if not all(k in meta for k in keys):
+        return None
+    try:
+        fx, fy, cx, cy, w, h = (float(meta[k]) for k in keys)
+        intr = Intrinsics(fx, fy, cx, cy, int(w), int(h))
+    except (TypeError, ValueError, OverflowError):
+        raise DatasetError(f"{source}: intrinsics {', '.join(keys)} must be numbers") from None
+    check_intrinsics(intr, str(source))
+    return intr
+
+
+def _matrix(entry: dict, where: str) -> np.ndarray:
+    try:
+        T = np.asarray(entry["transform_matrix"], dtype=np.float64)
+    except (TypeError, ValueError):
+        raise DatasetError(f"{where}: 'transform_matrix' must be a 4x4 list of numbers") from None
+    if T.size != 16:
+        raise DatasetError(f"{where}: 'transform_matrix' must be 4x4 (16 numbers), got {T.size}")
+    return T.reshape(4, 4)
 
 
 def _image_size(path: Path) -> tuple[int, int]:
@@ -120,31 +164,36 @@ def read_nerfstudio(root: Path, split: str) -> Dataset:
         meta = json.loads(source.read_text())
     except json.JSONDecodeError as e:
         raise DatasetError(f"{source}:{e.lineno}: invalid JSON ({e.msg})") from None
-    if "frames" not in meta:
+    if not isinstance(meta, dict) or not isinstance(meta.get("frames"), list):
         raise DatasetError(f"{source}: no 'frames' list")
-    wanted = _split_names(root, meta, split, source)
+    wanted, listing = _split_names(root, meta, split, source)
+    full = _nerfstudio_intrinsics(meta, source)
     frames: list[Frame] = []
+    names: list[str] = []
     scaled: dict[tuple[int, int], Intrinsics] = {}
     for i, entry in enumerate(meta["frames"]):
         where = f"{source}: frames[{i}]"
-        if "file_path" not in entry or "transform_matrix" not in entry:
+        if not isinstance(entry, dict) or "file_path" not in entry or "transform_matrix" not in entry:
             raise DatasetError(f"{where}: needs 'file_path' and 'transform_matrix'")
-        name = str(Path(entry["file_path"]))
+        name = str(Path(str(entry["file_path"])))
+        names.append(name)
         if wanted is not None and name not in wanted:
             continue
-        T = parse_floats(" ".join(map(str, sum(entry["transform_matrix"], []))), 16, where).reshape(4, 4)
+        where = f"{where} ({name})"
+        T = _matrix(entry, where)
+        check_camera_to_world(T, where)
         image = root / name
         if not image.is_file():
             raise DatasetError(f"{where}: image not found: {image}")
         intr = None
-        if all(k in meta for k in ("fl_x", "fl_y", "cx", "cy", "w", "h")):
+        if full is not None:
             # Intrinsics are given for (w, h); images on disk may be downscaled: rescale to them.
             size = _image_size(image) if not scaled else next(iter(scaled))
             if size not in scaled:
-                full = Intrinsics(meta["fl_x"], meta["fl_y"], meta["cx"], meta["cy"], meta["w"], meta["h"])
                 scaled[size] = full.scaled_to(*size)
             intr = scaled[size]
-        frames.append(Frame(image, pose_from_nerfstudio(T), name, intr))
+        frames.append(checked(Frame(image, pose_from_nerfstudio(T), name, intr), where))
+    check_split_names(wanted, names, listing)
     if wanted is not None and not frames:
         raise DatasetError(f"{source}: the {split!r} split names no frame of transforms.json")
     frames.sort(key=lambda f: f.name)  # transforms.json order is arbitrary; video order is by name
@@ -173,16 +222,20 @@ def read_colmap(root: Path, split: str) -> Dataset:
     except Exception as e:  # pycolmap raises plain RuntimeError/ValueError on malformed files
         raise DatasetError(f"{model_dir}: cannot read COLMAP model: {e}") from None
     image_dir = root / "images" if (root / "images").is_dir() else root
-    wanted = _split_names(root, {}, split, model_dir)
+    wanted, listing = _split_names(root, {}, split, model_dir)
+    check_split_names(wanted, (image.name for image in rec.images.values()), listing)
     frames: list[Frame] = []
     for image in sorted(rec.images.values(), key=lambda im: im.name):
         if not image.has_pose or (wanted is not None and image.name not in wanted):
             continue
+        where = f"{model_dir}: image {image.name}"
         cam = image.camera
         fx, fy = cam.focal_length_x, cam.focal_length_y
         intr = Intrinsics(fx, fy, cam.principal_point_x, cam.principal_point_y, cam.width, cam.height)
         m = image.cam_from_world().matrix()
-        frames.append(Frame(image_dir / image.name, pose_from_world_to_camera(m[:, :3], m[:, 3]), image.name, intr))
+        check_camera_to_world(m, where)
+        pose = pose_from_world_to_camera(m[:, :3], m[:, 3])
+        frames.append(checked(Frame(image_dir / image.name, pose, image.name, intr), where))
     check_images_exist(frames, model_dir)
     if not frames:
         raise DatasetError(f"{model_dir}: no registered image in the {split!r} split")
