@@ -18,6 +18,7 @@ import numpy as np
 from tqdm import tqdm
 
 from reloc.checkpoint import Checkpoint, CheckpointError, load_checkpoint
+from reloc.cli import positive_int, run_main
 from reloc.datasets import Dataset, DatasetError, open_dataset
 from reloc.geometry import Pose, pose_errors
 from reloc.metrics import THRESHOLDS, error_summary, threshold_key
@@ -136,7 +137,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("dataset", help="dataset folder")
     p.add_argument("--split", default="test", choices=("train", "test", "all"))
     p.add_argument("--crops", default="center", choices=("center", "dense"))
-    p.add_argument("--n-crops", type=int, default=128, help="dense crops per image (paper: 128)")
+    p.add_argument("--n-crops", type=positive_int, default=128, help="dense crops per image (paper: 128)")
     p.add_argument("--baseline", choices=("nn",), help="also run the nearest-neighbour baseline")
     p.add_argument("--bf16", action="store_true", help="bfloat16 autocast on the CPU")
     p.add_argument("--json", help="write the numbers (and per-frame errors) to this file")
@@ -163,4 +164,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_main(main, output_options=("--json", "--plot")))

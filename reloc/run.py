@@ -20,6 +20,7 @@ from pathlib import Path
 import torch
 
 from reloc.checkpoint import Checkpoint, CheckpointError, load_checkpoint
+from reloc.cli import int_range, non_negative_int, positive_float, positive_int, run_main
 from reloc.filter import FeatureConfidence, FilterConfig, PoseFilter, typical_motion
 from reloc.predict import Predictor
 from reloc.recording import Recorder, Scene
@@ -107,28 +108,35 @@ def run(ckpt: Checkpoint, source: Source, opts: RunOptions, model_name: str = ""
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m reloc.run", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("source", nargs="?", help="video, image file/folder/glob, or DATASET:split (none: the demo)")
-    p.add_argument("--camera", type=int, metavar="N", help="read camera N instead of SOURCE")
+    p.add_argument("source", nargs="?",
+                   help="video, image file/folder/glob, or DATASET:split (none: the demo)")
+    p.add_argument("--camera", type=non_negative_int, metavar="N", help="read camera N instead of SOURCE")
     p.add_argument("--model", help="checkpoint written by reloc.train (model.pt)")
     p.add_argument("--filter", choices=("kalman", "none"), default="kalman",
                    help="smooth the poses with the Kalman filter (default) or record the raw predictions")
     p.add_argument("--out", help="recording to write (default recordings/<source name>.rrd)")
     p.add_argument("--no-recording", action="store_true", help="write no .rrd (e.g. with --spawn)")
     p.add_argument("--spawn", action="store_true", help="also stream to a live Rerun viewer")
-    p.add_argument("--trajectory", help="write the poses (filtered if on) in TUM format: t tx ty tz qx qy qz qw")
+    p.add_argument("--trajectory",
+                   help="write the poses (filtered if on) in TUM format: t tx ty tz qx qy qz qw")
     p.add_argument("--summary", help="write the summary as JSON (frames, dropped, fps, latency_ms, errors)")
     p.add_argument("--ground-truth", help="TUM trajectory with the true poses of a video (matched by time)")
-    p.add_argument("--every", type=int, default=1, help="use every Nth frame")
-    p.add_argument("--max-frames", type=int, help="stop after this many frames")
-    p.add_argument("--fps", type=float, help="frame rate of an image sequence (default 30)")
+    p.add_argument("--every", type=positive_int, default=1, help="use every Nth frame")
+    p.add_argument("--max-frames", type=positive_int, help="stop after this many frames")
+    p.add_argument("--fps", type=positive_float, help="frame rate of an image sequence (default 30)")
     p.add_argument("--bf16", action="store_true", help="bfloat16 autocast for the model (faster on AMX CPUs)")
-    p.add_argument("--threads", type=int, default=0, help="torch threads (default: all cores but one; the other decodes and records)")
-    p.add_argument("--jpeg-quality", type=int, default=75, help="quality of the images in the recording")
-    p.add_argument("--position-noise", type=float, help="filter: measurement std of positions, scene units "
+    p.add_argument("--threads", type=non_negative_int, default=0,
+                   help="torch threads (default: all cores but one; the other decodes and records)")
+    p.add_argument("--jpeg-quality", type=int_range(1, 100), default=75,
+                   help="quality of the images in the recording")
+    p.add_argument("--position-noise", type=positive_float,
+                   help="filter: measurement std of positions, scene units "
                    "(default 5%% of the scene extent)")
-    p.add_argument("--rotation-noise", type=float, help="filter: measurement std of orientations, degrees "
+    p.add_argument("--rotation-noise", type=positive_float,
+                   help="filter: measurement std of orientations, degrees "
                    f"(default {FilterConfig.rotation_measurement_std_deg:g})")
-    p.add_argument("--acceleration-noise", type=float, help="filter: std of the camera's acceleration, scene "
+    p.add_argument("--acceleration-noise", type=positive_float,
+                   help="filter: std of the camera's acceleration, scene "
                    "units/s² (default: the training walk's median speed per second)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     return p
@@ -186,12 +194,8 @@ def report(ckpt: Checkpoint, source: Source, opts: RunOptions, model_name: str) 
 
 def cli_main() -> int:
     """Ctrl-C during start-up (model loading, opening the source) ends quietly too; during the stream it
-    is handled by the loop, which closes the recording."""
-    try:
-        return main()
-    except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
-        return 130
+    is handled by the loop, which closes the recording. Unexpected errors: one line, traceback in a log."""
+    return run_main(main, output_options=("--out", "--summary", "--trajectory"))
 
 
 if __name__ == "__main__":

@@ -24,6 +24,14 @@ from tqdm import tqdm
 
 import reloc
 from reloc.checkpoint import Checkpoint, CheckpointError, load_checkpoint, read_payload, save_checkpoint
+from reloc.cli import (
+    non_negative_float,
+    non_negative_int,
+    positive_float,
+    positive_int,
+    run_main,
+    unit_interval,
+)
 from reloc.datasets import Dataset, DatasetError, Intrinsics, open_dataset
 from reloc.geometry import (
     crop_camera_rotation,
@@ -491,60 +499,61 @@ def build_parser() -> argparse.ArgumentParser:
                         "has no pretrained weights here and always trains from scratch (needs --no-pretrained)")
     p.add_argument("--no-pretrained", dest="pretrained", action="store_false",
                    help="start from random weights (the transfer-learning comparison)")
-    p.add_argument("--epochs", type=int, default=d.epochs)
-    p.add_argument("--batch-size", type=int, default=d.batch_size)
+    p.add_argument("--epochs", type=positive_int, default=d.epochs)
+    p.add_argument("--batch-size", type=positive_int, default=d.batch_size)
     p.add_argument("--optimizer", choices=("adam", "sgd"), default=d.optimizer,
                    help="adam (AdamW) or the paper's SGD with momentum 0.9")
-    p.add_argument("--lr", type=float, default=d.lr, help="learning rate of the regression head")
-    p.add_argument("--backbone-lr-factor", type=float, default=d.backbone_lr_factor,
+    p.add_argument("--lr", type=positive_float, default=d.lr, help="learning rate of the regression head")
+    p.add_argument("--backbone-lr-factor", type=non_negative_float, default=d.backbone_lr_factor,
                    help="backbone learning rate = lr * this (pretrained backbones only)")
-    p.add_argument("--lr-step", type=int, default=d.lr_step,
+    p.add_argument("--lr-step", type=non_negative_int, default=d.lr_step,
                    help="divide the lr by 10 every N epochs (paper: 80); 0 = at 2/3 and 9/10 of training")
-    p.add_argument("--weight-decay", type=float, default=d.weight_decay)
+    p.add_argument("--weight-decay", type=non_negative_float, default=d.weight_decay)
     p.add_argument("--loss", choices=("beta", "learned"), default=d.loss,
                    help="beta: ||x-x'|| + beta*||q-q'|| (paper); learned: homoscedastic weighting, no beta")
-    p.add_argument("--beta", type=float, default=d.beta,
+    p.add_argument("--beta", type=non_negative_float, default=d.beta,
                    help="orientation weight in scene units; 0 = beta-per-unit-extent * scene extent")
     p.add_argument("--beta-per-unit-extent", type=float, default=d.beta_per_unit_extent)
-    p.add_argument("--freeze", type=int, default=d.freeze,
+    p.add_argument("--freeze", type=non_negative_int, default=d.freeze,
                    help="freeze the first N of 16 backbone blocks (efficientnet_lite0 with ImageNet weights; "
                         "nothing is frozen when training from scratch)")
     p.add_argument("--bf16", action=argparse.BooleanOptionalAction, default=d.bf16,
                    help="bfloat16 autocast on the CPU")
-    p.add_argument("--dropout", type=float, default=d.dropout)
-    p.add_argument("--bn-momentum", type=float, default=d.bn_momentum)
-    p.add_argument("--anchors", type=int, default=d.anchors, metavar="A",
+    p.add_argument("--dropout", type=unit_interval, default=d.dropout)
+    p.add_argument("--bn-momentum", type=unit_interval, default=d.bn_momentum)
+    p.add_argument("--anchors", type=non_negative_int, default=d.anchors, metavar="A",
                    help="predict the position as the most likely of A anchors spread over the training cameras "
                         "(at most one per camera; Saha et al. 2018) instead of the affine regressor (0 = paper)")
-    p.add_argument("--anchor-sigma", type=float, default=d.anchor_sigma,
+    p.add_argument("--anchor-sigma", type=non_negative_float, default=d.anchor_sigma,
                    help="soft anchor targets: a Gaussian over the anchors this many anchor spacings wide "
                         "(0 = the nearest anchor only)")
     p.add_argument("--anchor-offsets", action=argparse.BooleanOptionalAction, default=d.anchor_offsets,
                    help="refine the chosen anchor by a regressed offset (--no-anchor-offsets: the anchor itself)")
-    p.add_argument("--anchor-smoothing", type=float, default=d.anchor_smoothing, metavar="EPS",
+    p.add_argument("--anchor-smoothing", type=unit_interval, default=d.anchor_smoothing, metavar="EPS",
                    help="label smoothing of the anchor classification loss (0 = off)")
-    p.add_argument("--ema", type=float, default=d.ema, metavar="DECAY",
+    p.add_argument("--ema", type=unit_interval, default=d.ema, metavar="DECAY",
                    help="save an exponential moving average of the weights (decay per step, e.g. 0.995; 0 = off)")
     p.add_argument("--feature-norm", action=argparse.BooleanOptionalAction, default=d.feature_norm,
                    help="regress the pose from the L2-normalised 2048-d feature, so that weaker activations "
                         "on unfamiliar views do not pull the pose towards the scene mean")
-    p.add_argument("--spatial-grid", type=int, default=d.spatial_grid,
+    p.add_argument("--spatial-grid", type=non_negative_int, default=d.spatial_grid,
                    help="0: global average pooling before the 2048-d layer (paper); k: keep a k x k grid")
-    p.add_argument("--jitter", type=float, default=d.jitter, help="photometric augmentation strength")
-    p.add_argument("--zoom", type=float, default=d.zoom, metavar="Z",
+    p.add_argument("--jitter", type=non_negative_float, default=d.jitter,
+                   help="photometric augmentation strength")
+    p.add_argument("--zoom", type=positive_float, default=d.zoom, metavar="Z",
                    help="magnify each training crop by a random factor in [1/Z, Z] (a focal-length change; "
                         "the pose label stays exact); 1 = off")
     p.add_argument("--mean-image", action="store_true",
                    help="subtract the per-scene mean image (paper) instead of the ImageNet mean")
-    p.add_argument("--short-side", type=int, default=d.short_side)
-    p.add_argument("--crop-size", type=int, default=d.crop_size)
-    p.add_argument("--novel-views", type=int, default=d.novel_views, metavar="N",
+    p.add_argument("--short-side", type=positive_int, default=d.short_side)
+    p.add_argument("--crop-size", type=positive_int, default=d.crop_size)
+    p.add_argument("--novel-views", type=non_negative_int, default=d.novel_views, metavar="N",
                    help="render N synthetic views per training frame from nearby positions (SIFT depth "
                         "triangulated with the training poses; see reloc/novel_views.py)")
-    p.add_argument("--view-rotation", type=float, default=d.view_rotation, metavar="DEG",
+    p.add_argument("--view-rotation", type=non_negative_float, default=d.view_rotation, metavar="DEG",
                    help="train also on synthetic views of each camera turned by up to DEG degrees "
                         "(exact homography; uses the dataset's intrinsics, or a 60 degree field of view)")
-    p.add_argument("--view-bank", type=int, default=d.view_bank, metavar="K",
+    p.add_argument("--view-bank", type=non_negative_int, default=d.view_bank, metavar="K",
                    help="render K augmented views of every training frame once and run the frozen backbone "
                         "blocks on them once (reloc/view_bank.py): steps then cost only the trainable part "
                         "(0 = fresh augmentation through the whole network every step)")
@@ -555,10 +564,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "--no-squash: the paper's short-side resize")
     p.add_argument("--val-split", default="test", help="split shown as validation ('' = none); "
                    "monitoring only, never used to pick a checkpoint")
-    p.add_argument("--val-every", type=int, default=d.val_every)
+    p.add_argument("--val-every", type=non_negative_int, default=d.val_every)
     p.add_argument("--seed", type=int, default=d.seed)
-    p.add_argument("--max-steps", type=int, default=d.max_steps)
-    p.add_argument("--threads", type=int, default=d.threads)
+    p.add_argument("--max-steps", type=non_negative_int, default=d.max_steps)
+    p.add_argument("--threads", type=non_negative_int, default=d.threads)
     p.add_argument("--resume", action="store_true", help="continue OUT/model.pt")
     return p
 
@@ -582,4 +591,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_main(main))

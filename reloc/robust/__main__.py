@@ -14,6 +14,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from reloc.cli import non_negative_int, positive_float, positive_int, run_main
 from reloc.robust.corruptions import parse_levels, resolve_corruptions
 
 
@@ -46,7 +47,8 @@ def build_parser() -> argparse.ArgumentParser:
     make.add_argument("dataset", help="DATASET or DATASET:split (default split: test)")
     make.add_argument("--out", required=True, help="output folder")
     _add_common(make)
-    make.add_argument("--fps", type=float, default=10.0, help="frame rate of the videos (default 10)")
+    make.add_argument("--fps", type=positive_float, default=10.0,
+                      help="frame rate of the videos (default 10)")
     make.add_argument("--clean", action="store_true", help="also write the uncorrupted clip as OUT/clean")
     make.add_argument("--no-video", action="store_true", help="image folders only")
     make.add_argument("--no-images", action="store_true", help="videos only")
@@ -65,7 +67,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     ev.add_argument(
         "--peer-every",
-        type=int,
+        type=positive_int,
         default=1,
         help="run the peer on every Nth test frame only (it is the slow one; default 1)",
     )
@@ -78,10 +80,10 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--map", help="SIFT map folder (default: MODEL's folder/sift_map)")
     ev.add_argument("--no-kalman", action="store_true", help="skip the PoseNet + Kalman filter rows")
     ev.add_argument(
-        "--fps", type=float, default=10.0, help="frame rate the Kalman filter assumes (default 10)"
+        "--fps", type=positive_float, default=10.0, help="frame rate the Kalman filter assumes (default 10)"
     )
     ev.add_argument("--bf16", action="store_true", help="bfloat16 autocast for PoseNet")
-    ev.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
+    ev.add_argument("--threads", type=non_negative_int, default=2, help="torch threads (default 2)")
     ev.add_argument(
         "--out",
         help="folder for robust.md, robust.json and robust_severity.png (default: MODEL's folder/robust)",
@@ -92,7 +94,8 @@ def build_parser() -> argparse.ArgumentParser:
     grid = sub.add_parser("grid", help="one PNG of every corruption at every level on one frame")
     grid.add_argument("dataset", help="DATASET or DATASET:split (default split: test)")
     grid.add_argument("--out", required=True, help="PNG to write")
-    grid.add_argument("--frame", type=int, help="index of the frame in the split (default: the middle one)")
+    grid.add_argument("--frame", type=non_negative_int,
+                      help="index of the frame in the split (default: the middle one)")
     _add_common(grid)
     return p
 
@@ -199,4 +202,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_main(main, output_options=("--out", "--json")))

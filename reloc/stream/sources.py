@@ -251,11 +251,13 @@ def open_source(spec: str | None, camera: int | None = None, every: int = 1, max
         raise SourceError(f"--every must be at least 1, got {every}")
     if max_frames is not None and max_frames < 1:
         raise SourceError(f"--max-frames must be at least 1, got {max_frames}")
+    if fps is not None and not fps > 0:  # 0 used to become the default silently
+        raise SourceError(f"--fps must be > 0, got {fps:g}")
     if camera is not None:
         return CameraSource(camera, every, max_frames)
     if not spec:
         raise SourceError("no source given")
-    image_kw = {"every": every, "max_frames": max_frames, "fps": fps or DEFAULT_IMAGE_FPS}
+    image_kw = {"every": every, "max_frames": max_frames, "fps": DEFAULT_IMAGE_FPS if fps is None else fps}
     _, split = parse_dataset_spec(spec, default_split="")
     if split:
         return dataset_source(spec, **image_kw)

@@ -1,0 +1,157 @@
+"""What every reloc command line shares: option types with one wording, and the one ``main`` wrapper.
+
+    p.add_argument("--fps", type=positive_float)           # "argument --fps: must be > 0, got '0'"
+    sys.exit(run_main(main, output_options=("--out",)))    # in ``if __name__ == "__main__":``
+
+``run_main`` turns an expected failure (bad data, checkpoint, source, option, an output that cannot be
+written, a full disk: ValueError and OSError, which every reloc error class derives from) into one
+``error: ...`` line and exit code 2; anything else into one line naming the log file that holds the
+traceback; Ctrl-C into a quiet exit 130. This module imports only the standard library: it is loaded
+before torch so that Ctrl-C during start-up is quiet too (see ``quiet_interrupts_until_main``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import signal
+import sys
+import tempfile
+import traceback
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+EXIT_ERROR = 2
+EXIT_INTERRUPTED = 130
+ERROR_LOG = "reloc-error.log"
+
+
+# ----------------------------------------------------------------------------- option types
+def _number(kind: type, text: str) -> int | float:
+    try:
+        value = kind(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected {'an integer' if kind is int else 'a number'}, "
+                                         f"got {text!r}") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"must be a finite number, got {text!r}")
+    return value
+
+
+def _bounded(kind: type, text: str, ok: Callable[[float], bool], rule: str) -> int | float:
+    value = _number(kind, text)
+    if not ok(value):
+        raise argparse.ArgumentTypeError(f"must be {rule}, got {text!r}")
+    return value
+
+
+def positive_int(text: str) -> int:
+    return _bounded(int, text, lambda v: v > 0, "> 0")
+
+
+def non_negative_int(text: str) -> int:
+    return _bounded(int, text, lambda v: v >= 0, ">= 0")
+
+
+def positive_float(text: str) -> float:
+    return _bounded(float, text, lambda v: v > 0, "> 0")
+
+
+def non_negative_float(text: str) -> float:
+    return _bounded(float, text, lambda v: v >= 0, ">= 0")
+
+
+def unit_interval(text: str) -> float:
+    return _bounded(float, text, lambda v: 0 <= v <= 1, "between 0 and 1")
+
+
+def int_range(low: int, high: int) -> Callable[[str], int]:
+    def in_range(text: str) -> int:
+        return _bounded(int, text, lambda v: low <= v <= high, f"between {low} and {high}")
+
+    in_range.__name__ = f"int_{low}_{high}"  # argparse names the type in its messages
+    return in_range
+
+
+def existing_file(text: str) -> str:
+    if not Path(text).is_file():
+        raise argparse.ArgumentTypeError(f"file not found: {text}" if not Path(text).exists()
+                                         else f"not a file: {text}")
+    return text
+
+
+def existing_folder(text: str) -> str:
+    if not Path(text).is_dir():
+        raise argparse.ArgumentTypeError(f"folder not found: {text}" if not Path(text).exists()
+                                         else f"not a folder: {text}")
+    return text
+
+
+# ----------------------------------------------------------------------------- the main wrapper
+def describe(error: BaseException) -> str:
+    """One line for an expected error; OSErrors as 'what: path' instead of '[Errno 13] ...'."""
+    if isinstance(error, OSError) and error.strerror:
+        where = error.filename if error.filename is not None else ""
+        return f"{error.strerror}: {where}" if where != "" else error.strerror
+    return str(error) or type(error).__name__
+
+
+def _option_value(argv: Sequence[str], names: Sequence[str]) -> str | None:
+    for i, arg in enumerate(argv):
+        for name in names:
+            if arg == name and i + 1 < len(argv):
+                return argv[i + 1]
+            if arg.startswith(name + "="):
+                return arg[len(name) + 1:]
+    return None
+
+
+def write_error_log(text: str, output: str | None) -> Path:
+    """Beside the output (in it when it is a folder), or a temporary file when that cannot be written."""
+    if output:
+        out = Path(output)
+        folder = out if out.is_dir() else out.parent
+        try:
+            log = folder / ERROR_LOG
+            log.write_text(text)
+            return log
+        except OSError:
+            pass
+    fd, name = tempfile.mkstemp(prefix="reloc-error-", suffix=".log")
+    with os.fdopen(fd, "w") as f:
+        f.write(text)
+    return Path(name)
+
+
+def run_main(main: Callable[[list[str] | None], int], argv: list[str] | None = None,
+             output_options: Sequence[str] = ("--out",)) -> int:
+    """Call ``main(argv)`` and turn whatever escapes it into one line on stderr and an exit code."""
+    signal.signal(signal.SIGINT, signal.default_int_handler)  # from here on Ctrl-C is a KeyboardInterrupt
+    try:
+        return main(argv)
+    except SystemExit as e:  # argparse: its usage and one error line are already printed
+        return e.code if isinstance(e.code, int) else (0 if e.code is None else EXIT_ERROR)
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except (ValueError, OSError) as e:
+        print(f"error: {describe(e)}", file=sys.stderr)
+        return EXIT_ERROR
+    except Exception as e:  # noqa: BLE001  (a bug: the traceback goes to a file, the console gets one line)
+        args = sys.argv[1:] if argv is None else argv
+        log = write_error_log(traceback.format_exc(), _option_value(args, output_options))
+        print(f"error: unexpected {type(e).__name__}: {e} (full traceback in {log})", file=sys.stderr)
+        return 1
+
+
+# ----------------------------------------------------------------------------- Ctrl-C during start-up
+def _exit_quietly(signum, frame) -> None:
+    os.write(2, b"interrupted\n")
+    os._exit(EXIT_INTERRUPTED)  # nothing has been written yet; no cleanup to run, no traceback to print
+
+
+def quiet_interrupts_until_main() -> None:
+    """Ctrl-C while ``python -m reloc.X`` is still importing (torch takes a second or more) exits quietly
+    with 130; ``run_main`` restores the normal KeyboardInterrupt once the command itself starts."""
+    signal.signal(signal.SIGINT, _exit_quietly)
