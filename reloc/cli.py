@@ -1,7 +1,7 @@
 """What every reloc command line shares: option types with one wording, and the one ``main`` wrapper.
 
     p.add_argument("--fps", type=positive_float)           # "argument --fps: must be > 0, got '0'"
-    sys.exit(run_main(main, output_options=("--out",)))    # in ``if __name__ == "__main__":``
+    sys.exit(run_main(main))                               # in ``if __name__ == "__main__":``
 
 ``run_main`` turns an expected failure (bad data, checkpoint, source, option, an output that cannot be
 written, a full disk: ValueError and OSError, which every reloc error class derives from) into one
@@ -25,6 +25,8 @@ from pathlib import Path
 EXIT_ERROR = 2
 EXIT_INTERRUPTED = 130
 ERROR_LOG = "reloc-error.log"
+# Where a command's output goes, first found first: the traceback of a crash is logged beside it.
+OUTPUT_OPTIONS = ("--out", "--json", "--summary", "--trajectory", "--plot", "--rrd")
 
 
 # ----------------------------------------------------------------------------- option types
@@ -125,7 +127,7 @@ def write_error_log(text: str, output: str | None) -> Path:
 
 
 def run_main(main: Callable[[list[str] | None], int], argv: list[str] | None = None,
-             output_options: Sequence[str] = ("--out",)) -> int:
+             output_options: Sequence[str] = OUTPUT_OPTIONS) -> int:
     """Call ``main(argv)`` and turn whatever escapes it into one line on stderr and an exit code."""
     signal.signal(signal.SIGINT, signal.default_int_handler)  # from here on Ctrl-C is a KeyboardInterrupt
     try:

@@ -37,15 +37,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from reloc import sfm
-from reloc.cli import (
-    non_negative_float,
-    non_negative_int,
-    positive_float,
-    positive_int,
-    run_main,
-    unit_interval,
-)
+from reloc import cli, sfm
 from reloc.geometry import Pose
 from reloc.keyframes import Keyframe, KeyframeError, count_distinct, keyframes, thumbnail
 
@@ -452,12 +444,12 @@ def build_parser() -> argparse.ArgumentParser:
                "second of video (30 Hz neighbours are near duplicates that add time, not information).")
     p.add_argument("source", help="video file, or a folder of images (all used, in name order)")
     p.add_argument("--out", required=True, help="dataset folder to create")
-    p.add_argument("--fps", type=positive_float, default=d.fps,
+    p.add_argument("--fps", type=cli.positive_float, default=d.fps,
                    help="frames per second kept from a video: the "
                    "sharpest (variance of Laplacian) of each 1/fps window")
     p.add_argument("--test-video", help="second video (or folder) of the same place, registered into the "
                    "same model: its frames become the test split")
-    p.add_argument("--max-size", type=positive_int, default=d.max_size,
+    p.add_argument("--max-size", type=cli.positive_int, default=d.max_size,
                    help="longest image side written and used")
     p.add_argument("--camera-model", default=s.camera_model, help="COLMAP camera model, shared per video")
     p.add_argument("--camera-params", default="", help="known intrinsics in the model's order at the "
@@ -467,12 +459,12 @@ def build_parser() -> argparse.ArgumentParser:
                         "incremental mapper")
     p.add_argument("--recalibrate", action="store_true",
                    help="estimated intrinsics: map a second time from the self-calibrated camera")
-    p.add_argument("--overlap", type=non_negative_int, default=s.overlap,
+    p.add_argument("--overlap", type=cli.non_negative_int, default=s.overlap,
                    help="video neighbours matched per frame")
     p.add_argument("--no-quadratic", action="store_true", help="do not also match frames 2^k apart")
-    p.add_argument("--loop-candidates", type=non_negative_int, default=s.loop_candidates,
+    p.add_argument("--loop-candidates", type=cli.non_negative_int, default=s.loop_candidates,
                    help="far-away frames matched per loop-closure query (0 = no loop closure)")
-    p.add_argument("--scale", type=positive_float, default=d.scale,
+    p.add_argument("--scale", type=cli.positive_float, default=d.scale,
                    help="multiply all positions by this factor")
     p.add_argument("--known-distance", nargs=3, metavar=("FRAME_A", "FRAME_B", "DISTANCE"),
                    help="metric scale from the distance between two frames' camera centres (frame names "
@@ -481,12 +473,12 @@ def build_parser() -> argparse.ArgumentParser:
                    "(default: 'units', or 'm' with --known-distance)")
     p.add_argument("--no-up", dest="align_up", action="store_false",
                    help="keep the SfM orientation instead of turning the estimated up to +z")
-    p.add_argument("--speed-factor", type=non_negative_float, default=d.speed_factor,
+    p.add_argument("--speed-factor", type=cli.non_negative_float, default=d.speed_factor,
                    help="drop frames whose camera centre would move faster than this many times the median "
                         "speed of the video (teleports of frames registered from far-away points); 0 = off")
-    p.add_argument("--min-registered", type=unit_interval, default=d.min_registered,
+    p.add_argument("--min-registered", type=cli.unit_interval, default=d.min_registered,
                    help="fail when the largest model has fewer than this fraction of the frames")
-    p.add_argument("--threads", type=non_negative_int, default=s.threads)
+    p.add_argument("--threads", type=cli.non_negative_int, default=s.threads)
     p.add_argument("--seed", type=int, default=s.seed)
     p.add_argument("--rrd", help="also save a Rerun recording of the reconstruction here")
     p.add_argument("--no-database", dest="keep_database", action="store_false",
@@ -533,4 +525,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(run_main(main, output_options=("--out", "--rrd")))
+    sys.exit(cli.run_main(main))

@@ -195,7 +195,7 @@ def report(ckpt: Checkpoint, source: Source, opts: RunOptions, model_name: str) 
 def cli_main() -> int:
     """Ctrl-C during start-up (model loading, opening the source) ends quietly too; during the stream it
     is handled by the loop, which closes the recording. Unexpected errors: one line, traceback in a log."""
-    return run_main(main, output_options=("--out", "--summary", "--trajectory"))
+    return run_main(main)
 
 
 if __name__ == "__main__":

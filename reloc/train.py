@@ -32,7 +32,7 @@ from reloc.cli import (
     run_main,
     unit_interval,
 )
-from reloc.datasets import Dataset, DatasetError, Intrinsics, open_dataset
+from reloc.datasets import Dataset, DatasetError, Intrinsics, MissingSplitError, open_dataset
 from reloc.geometry import (
     crop_camera_rotation,
     pose_errors,
@@ -371,8 +371,8 @@ def train(dataset_path: str | Path, out_dir: str | Path, cfg: TrainConfig = Trai
     if val_split:
         try:
             val_set = open_dataset(dataset_path, val_split)
-        except DatasetError:
-            val_set = None  # no such split: train without validation
+        except MissingSplitError:
+            val_set = None  # no such split: train without validation (a broken one is an error)
 
     rng = np.random.default_rng(cfg.seed)
     torch.manual_seed(cfg.seed)

@@ -25,3 +25,20 @@ def rooftop() -> Path:
 @pytest.fixture(scope="session")
 def sevenscenes() -> Path:
     return require(SEVENSCENES)
+
+
+# ----------------------------------------------------------------------------- bad-input corpus (issue 16)
+# One tiny synthetic scene and one checkpoint trained on it for a single step, shared by the whole session.
+@pytest.fixture(scope="session")
+def tiny_scene(tmp_path_factory) -> Path:
+    from reloc import synth
+
+    return synth.write_demo_dataset(tmp_path_factory.mktemp("tiny_scene"), step=8, size=(64, 48))
+
+
+@pytest.fixture(scope="session")
+def tiny_model(tiny_scene, tmp_path_factory) -> Path:
+    from reloc.train import TrainConfig, train
+
+    cfg = TrainConfig(epochs=1, max_steps=1, batch_size=4, short_side=64, crop_size=56, freeze=12)
+    return train(tiny_scene, tmp_path_factory.mktemp("tiny_model"), cfg, val_split=None, quiet=True)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from reloc.datasets.base import Dataset, DatasetError, Frame, Intrinsics
+from reloc.datasets.base import Dataset, DatasetError, Frame, Intrinsics, MissingSplitError
 from reloc.datasets.readers import (
     find_colmap_model,
     read_cambridge,
@@ -61,6 +61,7 @@ __all__ = [
     "DatasetError",
     "Frame",
     "Intrinsics",
+    "MissingSplitError",
     "detect_format",
     "open_dataset",
     "parse_dataset_spec",

@@ -14,6 +14,10 @@ class DatasetError(ValueError):
     """A dataset folder or file that cannot be read; the message names the file (and line)."""
 
 
+class MissingSplitError(DatasetError):
+    """The dataset does not define the split asked for (as opposed to defining it wrongly)."""
+
+
 @dataclass(frozen=True)
 class Intrinsics:
     """Pinhole intrinsics in pixels for an image of ``width`` x ``height``."""
@@ -74,9 +78,9 @@ class Dataset:
         return next((f.intrinsics for f in self.frames if f.intrinsics is not None), None)
 
 
-def require_file(path: Path, what: str) -> Path:
+def require_file(path: Path, what: str, error: type[DatasetError] = DatasetError) -> Path:
     if not path.is_file():
-        raise DatasetError(f"{what} not found: {path}")
+        raise error(f"{what} not found: {path}")
     return path
 
 

@@ -14,6 +14,7 @@ from reloc.datasets.base import (
     DatasetError,
     Frame,
     Intrinsics,
+    MissingSplitError,
     check_images_exist,
     parse_floats,
     require_file,
@@ -52,7 +53,7 @@ def read_cambridge(root: Path, split: str) -> Dataset:
     _check_split(split)
     frames: list[Frame] = []
     for s in ("train", "test") if split == "all" else (split,):
-        listing = require_file(root / f"dataset_{s}.txt", "Cambridge Landmarks split file")
+        listing = require_file(root / f"dataset_{s}.txt", "Cambridge Landmarks split file", MissingSplitError)
         lines = listing.read_text().splitlines()
         for lineno, line in enumerate(lines[3:], start=4):
             if not line.strip():
@@ -89,7 +90,7 @@ def read_sevenscenes(root: Path, split: str) -> Dataset:
     names = {"train": ["TrainSplit.txt"], "test": ["TestSplit.txt"], "all": ["TrainSplit.txt", "TestSplit.txt"]}
     frames: list[Frame] = []
     for listing_name in names[split]:
-        listing = require_file(root / listing_name, "7-Scenes split file")
+        listing = require_file(root / listing_name, "7-Scenes split file", MissingSplitError)
         for seq in _sevenscenes_sequences(listing):
             seq_dir = root / seq
             if not seq_dir.is_dir():
@@ -121,8 +122,9 @@ def _split_names(root: Path, meta: dict, split: str, source: Path) -> tuple[set[
         return {str(Path(str(n))) for n in meta[key]}, f"{source}: '{key}'"
     listing = root / f"{split}.txt"
     if listing.is_file():
-        return {str(Path(line.strip())) for line in listing.read_text().splitlines() if line.strip()}, str(listing)
-    raise DatasetError(f"{source}: no '{key}' key and no {listing.name} beside it; "
+        names = {str(Path(line.strip())) for line in listing.read_text().splitlines() if line.strip()}
+        return names, str(listing)
+    raise MissingSplitError(f"{source}: no '{key}' key and no {listing.name} beside it; "
                        f"cannot make the {split!r} split (use split 'all')")
 
 

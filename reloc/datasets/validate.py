@@ -33,6 +33,8 @@ def check_camera_to_world(T: np.ndarray, where: str) -> None:
     """A 4x4 (or 3x4) rigid transform: finite, a proper rotation, bottom row 0 0 0 1."""
     T = np.asarray(T, dtype=np.float64)
     check_finite(T, "pose matrix", where)
+    if not np.any(T):  # what a failed export writes; it used to pass as the identity at the origin
+        raise DatasetError(f"{where}: the pose matrix is all zeros")
     if T.shape == (4, 4) and not np.allclose(T[3], [0.0, 0.0, 0.0, 1.0], atol=ROTATION_TOLERANCE):
         raise DatasetError(f"{where}: the pose matrix's last row is {T[3].tolist()}, expected [0, 0, 0, 1]")
     check_rotation(T[:3, :3], where)
@@ -60,7 +62,7 @@ def check_intrinsics(intr: Intrinsics, where: str) -> None:
 
 
 def check_frame(frame: Frame, where: str) -> None:
-    """What every reader yields, whatever it converted from: a finite centre and rotation, valid intrinsics."""
+    """What every reader yields, whatever it converted from: finite centre and rotation, valid intrinsics."""
     check_finite(frame.pose.position, "camera centre", where)
     check_finite(frame.pose.quaternion, "rotation", where)
     if frame.intrinsics is not None:

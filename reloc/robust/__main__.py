@@ -202,4 +202,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(run_main(main, output_options=("--out", "--json")))
+    sys.exit(run_main(main))
