@@ -18,6 +18,7 @@ import os
 import signal
 import sys
 import tempfile
+import threading
 import traceback
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -129,7 +130,8 @@ def write_error_log(text: str, output: str | None) -> Path:
 def run_main(main: Callable[[list[str] | None], int], argv: list[str] | None = None,
              output_options: Sequence[str] = OUTPUT_OPTIONS) -> int:
     """Call ``main(argv)`` and turn whatever escapes it into one line on stderr and an exit code."""
-    signal.signal(signal.SIGINT, signal.default_int_handler)  # from here on Ctrl-C is a KeyboardInterrupt
+    if threading.current_thread() is threading.main_thread():  # signal handlers can only be set there
+        signal.signal(signal.SIGINT, signal.default_int_handler)  # from here on Ctrl-C is a KeyboardInterrupt
     try:
         return main(argv)
     except SystemExit as e:  # argparse: its usage and one error line are already printed
