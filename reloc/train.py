@@ -12,6 +12,7 @@ from dataclasses import fields
 from pathlib import Path
 
 from reloc.checkpoint import CheckpointError
+from reloc.cli import run_main
 from reloc.datasets import DatasetError
 from reloc.preprocess import ImageReadError
 from reloc.trainer import TrainConfig, train
@@ -32,10 +33,9 @@ def build_parser() -> argparse.ArgumentParser:
     defaults = TrainConfig()
     for f in fields(TrainConfig):
         default = getattr(defaults, f.name)
-        cli = {k: v for k, v in f.metadata.items() if k != "help"}
         kind = {"action": argparse.BooleanOptionalAction} if isinstance(default, bool) else {"type": type(default)}
-        p.add_argument("--" + f.name.replace("_", "-"), default=default, help=f.metadata["help"],
-                       **kind, **cli)
+        kind.update({k: v for k, v in f.metadata.items() if k != "help"})  # a field's own type= checks its range
+        p.add_argument("--" + f.name.replace("_", "-"), default=default, help=f.metadata["help"], **kind)
     p.add_argument("--val-split", default="test", help="split shown as validation ('' = none); "
                    "monitoring only, never used to pick a checkpoint")
     p.add_argument("--resume", action="store_true", help="continue OUT/model.pt")
@@ -60,4 +60,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_main(main))

@@ -22,7 +22,8 @@ from tqdm import tqdm
 import reloc
 from reloc.augment import ViewRotation, augmented_batch
 from reloc.checkpoint import Checkpoint, CheckpointError, load_checkpoint, read_payload, save_checkpoint
-from reloc.datasets import Dataset, DatasetError, open_dataset
+from reloc.cli import non_negative_float, non_negative_int, positive_float, positive_int, unit_interval
+from reloc.datasets import Dataset, DatasetError, MissingSplitError, open_dataset
 from reloc.geometry import pose_errors
 from reloc.losses import make_loss, pose_loss
 from reloc.model import BACKBONES, HEADS, ModelConfig, PoseNet
@@ -45,42 +46,54 @@ class TrainConfig:
         "position head. anchor: the most likely of --anchors anchors placed at the training cameras "
         "(a classifier over places); affine: the paper's regressor"))
     anchors: int = option(ModelConfig.anchors, metavar="A", help=(
-        "anchor head: at most A anchors, at most one per training camera, spread by farthest-point sampling"))
+        "anchor head: at most A anchors, at most one per training camera, spread by farthest-point sampling"),
+        type=non_negative_int)
     anchor_smoothing: float = option(0.2, metavar="EPS", help=(
-        "label smoothing of the anchor classification (caps over-confident logits; 0 = off)"))
-    dropout: float = option(ModelConfig.dropout, "dropout on the 2048-d localization feature")
-    epochs: int = option(90, "passes over the training set")
-    batch_size: int = option(16, "training images per step")
+        "label smoothing of the anchor classification (caps over-confident logits; 0 = off)"),
+        type=unit_interval)
+    dropout: float = option(ModelConfig.dropout, "dropout on the 2048-d localization feature",
+        type=unit_interval)
+    epochs: int = option(90, "passes over the training set", type=positive_int)
+    batch_size: int = option(16, "training images per step", type=positive_int)
     optimizer: str = option("adam", choices=("adam", "sgd"), help=(
         "adam: AdamW. sgd: the paper's SGD with momentum 0.9 (with --lr-step 80, its step decay); it trains, "
         "but its accuracy was not measured on rooftop"))
-    lr: float = option(1e-3, "learning rate of the heads (a pretrained backbone gets lr * --backbone-lr-factor)")
-    backbone_lr_factor: float = option(0.3, "backbone learning rate = lr * this (pretrained backbones only)")
-    lr_step: int = option(0, "divide the lr by 10 every N epochs (paper: 80); 0 = at 2/3 and 9/10 of training")
-    weight_decay: float = option(1e-5, "weight decay of the optimiser")
+    lr: float = option(1e-3, "learning rate of the heads (a pretrained backbone gets lr * --backbone-lr-factor)",
+        type=positive_float)
+    backbone_lr_factor: float = option(0.3, "backbone learning rate = lr * this (pretrained backbones only)",
+        type=non_negative_float)
+    lr_step: int = option(0, "divide the lr by 10 every N epochs (paper: 80); 0 = at 2/3 and 9/10 of training",
+        type=non_negative_int)
+    weight_decay: float = option(1e-5, "weight decay of the optimiser", type=non_negative_float)
     loss: str = option("beta", choices=("beta", "learned"), help=(
         "beta: ||x-x'|| + beta*||q-q'|| (paper); learned: homoscedastic weighting (Kendall & Cipolla 2017)"))
-    beta: float = option(0.0, "orientation weight in scene units; 0 = --beta-per-unit-extent * scene extent")
+    beta: float = option(0.0, "orientation weight in scene units; 0 = --beta-per-unit-extent * scene extent",
+        type=non_negative_float)
     beta_per_unit_extent: float = option(0.6, "beta per unit of the scene's extent (rooftop: 13.6 u -> beta 8)")
     freeze: int = option(8, "freeze the stem and the first N of 16 blocks (efficientnet_lite0 with ImageNet "
-                            "weights; nothing is frozen when training from scratch)")
+                            "weights; nothing is frozen when training from scratch)", type=non_negative_int)
     bf16: bool = option(factory=native_bf16, help=(
         "bfloat16 autocast on the CPU; on by default where the CPU computes bfloat16 natively (faster there)"))
-    bn_momentum: float = option(0.1, "BatchNorm momentum (EfficientNet's 0.01 is tuned for long ImageNet runs)")
-    jitter: float = option(0.2, "brightness/contrast/saturation jitter strength (0 = off)")
+    bn_momentum: float = option(0.1, "BatchNorm momentum (EfficientNet's 0.01 is tuned for long ImageNet runs)",
+        type=unit_interval)
+    jitter: float = option(0.2, "brightness/contrast/saturation jitter strength (0 = off)",
+        type=non_negative_float)
     view_rotation: float = option(20.0, metavar="DEG", help=(
         "train also on synthetic views of each camera turned by up to DEG degrees (exact homography; uses "
-        "the dataset's intrinsics, or a 60 degree field of view); 0 = off"))
+        "the dataset's intrinsics, or a 60 degree field of view); 0 = off"), type=non_negative_float)
     mean_image: bool = option(False, "subtract the per-scene mean image (the paper's recipe; not measured "
                                      "here) instead of the ImageNet mean")
-    short_side: int = option(PreprocessConfig.short_side, "resize the images to this short side")
-    crop_size: int = option(PreprocessConfig.crop_size, "side of the square crops the network sees")
+    short_side: int = option(PreprocessConfig.short_side, "resize the images to this short side",
+        type=positive_int)
+    crop_size: int = option(PreprocessConfig.crop_size, "side of the square crops the network sees",
+        type=positive_int)
     squash: bool = option(PreprocessConfig.squash, "resize to a square (ignoring the aspect ratio) so crops keep "
                                                    "the whole field of view; --no-squash: the paper's resize")
-    val_every: int = option(5, "validate every N epochs (and after the last)")
+    val_every: int = option(5, "validate every N epochs (and after the last)", type=non_negative_int)
     seed: int = option(0, "random seed of the initial weights, the batch order and the augmentation")
-    max_steps: int = option(0, "stop after this many steps (tests, smoke runs); 0 = no limit")
-    threads: int = option(0, "torch threads; 0 = torch's default")
+    max_steps: int = option(0, "stop after this many steps (tests, smoke runs); 0 = no limit",
+        type=non_negative_int)
+    threads: int = option(0, "torch threads; 0 = torch's default", type=non_negative_int)
     map: bool = option(True, "also build the map beside the model (OUT/map: local features of the training "
                              "images triangulated at their poses), which reloc.run uses to refine PoseNet")
 
@@ -99,8 +112,8 @@ def open_splits(dataset_path: str | Path, val_split: str | None) -> tuple[Datase
         raise DatasetError(f"{dataset_path}: the train split has {len(train_set)} frame(s); need at least 2")
     try:
         return train_set, open_dataset(dataset_path, val_split) if val_split else None
-    except DatasetError:
-        return train_set, None  # no such split: train without validation
+    except MissingSplitError:
+        return train_set, None  # no such split: train without validation (a broken one is an error)
 
 
 def load_images(dataset: Dataset, preprocessor: Preprocessor, desc: str) -> list[np.ndarray]:

@@ -1,5 +1,6 @@
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -63,11 +64,13 @@ def test_video_with_ground_truth_end_to_end(scene, model, tmp_path, capsys):
                "--out", rrd, "--summary", summary, "--trajectory", tmp_path / "t.txt")
     assert code == 0
     out = capsys.readouterr().out
-    assert "median error filtered" in out and f"rerun {rrd}" in out
+    assert "median error fused (output)" in out and f"rerun {rrd}" in out  # the model has a map: refined
     s = json.loads(summary.read_text())
     assert set(SUMMARY_KEYS) <= set(s)
     assert s["frames"] == 30 and s["dropped"] == 0 and s["fps"] > 0
-    assert set(s["latency_ms"]) == {"decode", "preprocess", "model", "filter", "record", "total"}
+    assert s["refine"] == "map" and sum(s["source_share"].values()) == pytest.approx(1.0)
+    assert s["position_median_posenet_filtered"] is not None and s["position_median_refined"] is not None
+    assert set(s["latency_ms"]) == {"decode", "preprocess", "model", "refine", "filter", "record", "total"}
     assert all(set(v) == {"p50", "p95"} for v in s["latency_ms"].values())
     assert s["position_median_raw"] > 0 and s["rotation_median_filtered"] > 0
     verify(rrd)
@@ -76,6 +79,26 @@ def test_video_with_ground_truth_end_to_end(scene, model, tmp_path, capsys):
     assert len([f for f in frames["/errors/position/filtered"] if f >= 0]) == 30
     times, poses = read_tum(tmp_path / "t.txt")
     assert len(poses) == 30 and times[1] == pytest.approx(times[0] + 1 / 3.75, abs=1e-5)  # 30 fps / step 8
+
+
+def test_refine_none_streams_posenet_alone(scene, model, tmp_path, capsys):
+    summary = tmp_path / "s.json"
+    assert cli(f"{scene}:test", "--model", model, "--refine", "none", "--summary", summary, "--no-recording") == 0
+    s = json.loads(summary.read_text())
+    assert s["refine"] == "none" and "refine" not in s["latency_ms"]
+    assert s["position_median_refined"] is None and s["position_median_filtered"] is not None
+    assert "median error filtered" in capsys.readouterr().out
+
+
+def test_a_missing_or_corrupt_map_is_one_error_line(scene, model, tmp_path, capsys):
+    assert cli(f"{scene}:test", "--model", model, "--map", tmp_path / "nowhere", "--no-recording") == 2
+    corrupt = tmp_path / "map"
+    shutil.copytree(Path(model).parent / "map", corrupt)
+    (corrupt / "map.npz").write_bytes(b"\x00" * 100)
+    assert cli(f"{scene}:test", "--model", model, "--map", corrupt, "--no-recording") == 2
+    err = capsys.readouterr().err
+    lines = [line for line in err.splitlines() if line.startswith("error:")]
+    assert len(lines) == 2 and "no map in" in lines[0] and "cannot be read" in lines[1] and "Traceback" not in err
 
 
 def test_corrupt_frame_mid_stream_is_skipped_with_a_warning(scene, model, tmp_path, capsys):

@@ -10,7 +10,7 @@ import numpy as np
 
 # The pipeline's stages, in data-flow order. "total" is one frame's wall time in the loop, source wait
 # included; "decode" runs in the prefetch thread, overlapping the others.
-STAGES = ("decode", "preprocess", "model", "filter", "record", "total")
+STAGES = ("decode", "preprocess", "model", "refine", "filter", "record", "total")
 
 
 class StageTimer:
