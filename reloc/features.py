@@ -2,9 +2,9 @@
 SIFT peer), and cosine retrieval over global features (the nearest-neighbour baseline, the filter's
 confidence, the map's image retrieval).
 
-Descriptors of every kind are stored as unit vectors, so one matcher serves all of them: the similarity
-matrix of two sets is one matrix product. SIFT becomes RootSIFT (L1-normalised, square-rooted; Arandjelović
-& Zisserman 2012), ORB's 256 bits become ±1/16 vectors whose dot product is 1 - 2·Hamming/256.
+SIFT (OpenCV), chosen by measurement over ORB (docs/experiments.md), is stored as RootSIFT (L1-normalised,
+square-rooted; Arandjelović & Zisserman 2012): unit vectors, so the similarity matrix of two sets is one
+matrix product and the ratio test works on it directly.
 """
 
 from __future__ import annotations
@@ -13,8 +13,6 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-
-FEATURE_KINDS = ("sift", "orb")
 
 
 @dataclass
@@ -34,34 +32,23 @@ def grey(rgb: np.ndarray) -> np.ndarray:
 
 
 class FeatureExtractor:
-    """``kind`` ('sift' or 'orb') capped at ``max_keypoints`` per image."""
+    """SIFT keypoints (at most ``max_keypoints``, the strongest) and their RootSIFT descriptors."""
 
-    def __init__(self, kind: str = "sift", max_keypoints: int = 1024):
-        if kind not in FEATURE_KINDS:
-            raise ValueError(f"unknown local feature {kind!r}; expected one of {', '.join(FEATURE_KINDS)}")
-        self.kind = kind
+    def __init__(self, max_keypoints: int = 1024):
         self.max_keypoints = max_keypoints
-        if kind == "sift":
-            self._detector = cv2.SIFT_create(nfeatures=max_keypoints)
-        else:
-            self._detector = cv2.ORB_create(nfeatures=max_keypoints, fastThreshold=10)
+        self._sift = cv2.SIFT_create(nfeatures=max_keypoints)
 
     def __call__(self, rgb: np.ndarray) -> LocalFeatures:
-        keypoints, desc = self._detector.detectAndCompute(grey(rgb), None)
+        keypoints, desc = self._sift.detectAndCompute(grey(rgb), None)
         if desc is None or not keypoints:
-            dim = 128 if self.kind == "sift" else 256
-            return LocalFeatures(np.zeros((0, 2), np.float32), np.zeros((0, dim), np.float32))
-        xy = np.array([k.pt for k in keypoints], dtype=np.float32)
-        return LocalFeatures(xy, unit_descriptors(desc, self.kind))
+            return LocalFeatures(np.zeros((0, 2), np.float32), np.zeros((0, 128), np.float32))
+        return LocalFeatures(np.array([k.pt for k in keypoints], dtype=np.float32), root_sift(desc))
 
 
-def unit_descriptors(desc: np.ndarray, kind: str) -> np.ndarray:
-    if kind == "sift":
-        d = desc.astype(np.float32)
-        d /= np.maximum(d.sum(axis=1, keepdims=True), 1e-12)
-        return np.sqrt(d)  # RootSIFT: unit length in L2 by construction
-    bits = np.unpackbits(desc, axis=1).astype(np.float32)
-    return (2.0 * bits - 1.0) / np.sqrt(bits.shape[1])
+def root_sift(desc: np.ndarray) -> np.ndarray:
+    d = desc.astype(np.float32)
+    d /= np.maximum(d.sum(axis=1, keepdims=True), 1e-12)
+    return np.sqrt(d)  # unit length in L2 by construction
 
 
 def match(a: np.ndarray, b: np.ndarray, ratio: float = 0.85) -> np.ndarray:

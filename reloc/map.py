@@ -2,7 +2,7 @@
 triangulated at the KNOWN training poses (the map lives in the dataset's frame and units), plus the
 model's 2048-d feature per image for retrieval.
 
-    python -m reloc.map DATASET --model runs/NAME/model.pt [--out runs/NAME/map] [--features sift|orb]
+    python -m reloc.map DATASET --model runs/NAME/model.pt [--out runs/NAME/map] [--max-keypoints 1024]
 
 Build: features of every training image -> image pairs (neighbours in time and by retrieval feature) ->
 mutual-nearest matches -> epipolar check against the known relative pose -> tracks (connected matches)
@@ -31,10 +31,11 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from tqdm import tqdm
 
-from reloc.datasets import Dataset, DatasetError, Intrinsics, open_dataset
-from reloc.features import FEATURE_KINDS, FeatureExtractor, LocalFeatures, match, nearest_by_cosine
+from reloc.cli import positive_int, run_main
+from reloc.datasets import Dataset, Intrinsics, open_dataset
+from reloc.features import FeatureExtractor, LocalFeatures, match, nearest_by_cosine
 from reloc.geometry import Pose
-from reloc.preprocess import ImageReadError, load_rgb
+from reloc.preprocess import load_rgb
 
 MAP_ARRAYS = "map.npz"
 MAP_META = "map.json"
@@ -48,8 +49,7 @@ class MapError(ValueError):
 
 @dataclass(frozen=True)
 class MapConfig:
-    features: str = "sift"  # local features (reloc.features.FEATURE_KINDS)
-    max_keypoints: int = 1024  # per image
+    max_keypoints: int = 1024  # SIFT keypoints per image
     max_width: int = 640  # images are downscaled to at most this width before detection
     temporal_neighbours: int = 3  # each image is matched with the next N in time ...
     retrieval_neighbours: int = 5  # ... and with its N nearest by the model's feature
@@ -300,7 +300,7 @@ def build_map(dataset: Dataset, retrieval: np.ndarray, config: MapConfig = MapCo
     first = load_rgb(frames[0].image_path)
     size = working_size(first.shape[1], first.shape[0], config.max_width)
     camera = dataset_camera(dataset).at_size(*size)
-    extract = FeatureExtractor(config.features, config.max_keypoints)
+    extract = FeatureExtractor(config.max_keypoints)
     feats = [extract(resized(load_rgb(f.image_path), size))
              for f in tqdm(frames, desc="map: features", disable=quiet, leave=False)]
     normalised = [camera.normalised(f.xy) for f in feats]
@@ -367,26 +367,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("dataset", help="the dataset folder the model was trained on (its train split is mapped)")
     p.add_argument("--model", required=True, help="checkpoint (model.pt) the map belongs to")
     p.add_argument("--out", help="map folder (default: map/ beside the model)")
-    p.add_argument("--features", choices=FEATURE_KINDS, default=d.features, help="local features")
-    p.add_argument("--max-keypoints", type=int, default=d.max_keypoints, help="keypoints per image")
+    p.add_argument("--max-keypoints", type=positive_int, default=d.max_keypoints, help="SIFT keypoints per image")
     p.add_argument("--quiet", action="store_true")
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Errors (a bad dataset, checkpoint or image) become one line in ``run_main``; the map is written
+    atomically, so an interrupted build leaves none."""
     args = build_parser().parse_args(argv)
-    from reloc.checkpoint import CheckpointError
-
-    config = MapConfig(features=args.features, max_keypoints=args.max_keypoints)
     t0 = time.perf_counter()
-    try:
-        folder = build_map_for_model(args.dataset, args.model, args.out, config, args.quiet)
-    except (MapError, DatasetError, CheckpointError, ImageReadError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("interrupted: no map written", file=sys.stderr)
-        return 130
+    folder = build_map_for_model(args.dataset, args.model, args.out, MapConfig(max_keypoints=args.max_keypoints),
+                                 args.quiet)
     info = json.loads((folder / MAP_META).read_text())
     print(f"wrote {folder}: {info['n_points3D']} points, {info['n_observations']} observations, "
           f"{folder_bytes(folder) / 2**20:.1f} MiB, {time.perf_counter() - t0:.0f} s")
@@ -394,4 +386,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_main(main))

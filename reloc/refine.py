@@ -134,7 +134,9 @@ def pnp_covariance(obj, img, rvec, tvec, K, dist) -> tuple[np.ndarray, float]:
     dof = max(2 * len(obj) - 6, 1)
     s2 = float((residual**2).sum()) / dof
     cov = s2 * np.linalg.pinv(J.T @ J)
-    centre = lambda r, t: -cv2.Rodrigues(r)[0].T @ t  # noqa: E731
+    def centre(r, t):
+        return -cv2.Rodrigues(r)[0].T @ t
+
     c0 = centre(rvec, tvec).ravel()
     Jc = np.zeros((3, 6))
     for k in range(3):  # rotation part numerically, translation part is -Rᵀ
@@ -156,7 +158,7 @@ class MapLocalizer:
         self.map = the_map
         self.config = config
         info = the_map.info.get("config", {})
-        self.extract = FeatureExtractor(info.get("features", "sift"), info.get("max_keypoints", 1024))
+        self.extract = FeatureExtractor(info.get("max_keypoints", 1024))
         self.max_width = int(info.get("max_width", 640))
         self.descriptors = the_map.descriptors.astype(np.float32)
         self.optical_axes = np.stack([quat_to_rotmat(q)[:, 2] for q in the_map.quaternions])

@@ -70,7 +70,7 @@ def plane_map(tmp_path_factory) -> Map:
 def test_features_match_a_shifted_view_to_itself():
     tex = texture(1)
     a, b = render(tex, camera_pose(0.0)), render(tex, camera_pose(0.05))
-    extract = FeatureExtractor("sift", 500)
+    extract = FeatureExtractor(500)
     fa, fb = extract(a), extract(b)
     m = match(fa.descriptors, fb.descriptors)
     assert len(m) > 100
