@@ -1,24 +1,37 @@
-"""Image(s) -> Pose with a trained model: the one inference path used by evaluate, train's
-validation and the streaming pipeline."""
+"""Image(s) -> Prediction with a trained model: the one inference path used by evaluate, train's validation,
+the robustness evaluation and the streaming pipeline, whatever runs the network (eager torch or ONNX Runtime).
+
+A backend maps a normalised batch (N, 3, crop, crop) to the named outputs ``position``, ``quaternion``,
+``feature`` and (anchor head) ``anchor_logits``, as float32 numpy arrays; everything after that (dense crop
+voting, confidence) is computed here from those outputs alone, so both backends give the same poses.
+"""
 
 from __future__ import annotations
 
 import contextlib
-from dataclasses import dataclass
+import importlib.util
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 import torch
 
-from reloc.datasets import Intrinsics
-from reloc.geometry import Pose, average_quaternions, crop_camera_rotation, quat_conjugate, quat_multiply
-from reloc.model import PoseNet
-from reloc.preprocess import Preprocessor, crop_centre_shift, dense_offsets, focal_in_resized
+from reloc.geometry import Pose, average_quaternions
+from reloc.preprocess import Preprocessor
+
+BACKENDS = ("auto", "onnxruntime", "torch")
+OUTPUTS = ("position", "quaternion", "feature", "anchor_logits")
+BACKEND_HELP = ("what runs the model: onnxruntime (MODEL exported to .onnx beside it on first use, re-exported "
+                "when MODEL changes), torch, or auto (default: onnxruntime if installed and no --bf16)")
 
 
 @dataclass
 class Prediction:
     pose: Pose
     feature: np.ndarray  # the 2048-d localization feature (mean over crops)
+    confidence: float | None = None  # anchor head: the top anchor's softmax probability; affine head: None
+    timings: dict[str, float] = field(default_factory=dict)  # ms of the call that made it: preprocess, model
 
 
 def native_bf16() -> bool:
@@ -33,61 +46,143 @@ def autocast(enabled: bool):
     return torch.autocast("cpu", dtype=torch.bfloat16) if enabled else contextlib.nullcontext()
 
 
+def softmax(logits: np.ndarray) -> np.ndarray:
+    e = np.exp(logits - logits.max(-1, keepdims=True))
+    return e / e.sum(-1, keepdims=True)
+
+
 def dense_position(out: dict[str, np.ndarray]) -> np.ndarray:
-    """The position from many crops: their mean, or with an anchor head the anchor the crops vote for
-    (mean softmax), refined by the mean of its offsets if it has them; averaging crops that picked different anchors
-    would land between places."""
+    """The position from many crops: their mean, or with an anchor head the anchor the crops vote for (mean
+    softmax), as the crops that picked it place it; averaging crops that picked different anchors would land
+    between places. Should no crop pick the voted anchor, the crop most confident in it decides."""
     if "anchor_logits" not in out:
         return out["position"].mean(0)
-    logits = out["anchor_logits"] - out["anchor_logits"].max(1, keepdims=True)
-    probs = np.exp(logits) / np.exp(logits).sum(1, keepdims=True)
+    probs = softmax(out["anchor_logits"])
     best = int(probs.mean(0).argmax())
-    return out["anchor_positions"][:, best].mean(0)
+    voters = probs.argmax(1) == best
+    if not voters.any():
+        voters = np.arange(len(probs)) == probs[:, best].argmax()
+    return out["position"][voters].mean(0)
 
 
-class Predictor:
-    def __init__(self, model: PoseNet, preprocessor: Preprocessor, bf16: bool = False,
-                 crop_intrinsics: Intrinsics | None = None):
-        """``crop_intrinsics``: set for models trained with rotation-consistent crops; a dense crop then
-        predicts the virtual camera looking through it, which is rotated back before averaging."""
+def confidence_of(out: dict[str, np.ndarray]) -> np.ndarray | None:
+    """Per crop (or, for a dense set, see ``predict_dense``) the top anchor's probability; None without anchors."""
+    return None if "anchor_logits" not in out else softmax(out["anchor_logits"]).max(1)
+
+
+# ----------------------------------------------------------------------------- backends
+class TorchBackend:
+    name = "torch"
+
+    def __init__(self, model: torch.nn.Module, bf16: bool = False):
         self.model = model.eval()
-        self.preprocessor = preprocessor
         self.bf16 = bf16
-        self.crop_intrinsics = crop_intrinsics
-
-    @classmethod
-    def from_checkpoint(cls, ckpt, bf16: bool = False) -> Predictor:
-        rotate = ckpt.meta.get("config", {}).get("crop_rotation", False)
-        return cls(ckpt.model, ckpt.preprocessor(), bf16, ckpt.intrinsics if rotate else None)
 
     @torch.inference_mode()
-    def forward(self, batch: torch.Tensor) -> dict[str, np.ndarray]:
+    def __call__(self, batch: torch.Tensor) -> dict[str, np.ndarray]:
         with autocast(self.bf16):
             out = self.model(batch)
-        keys = ("position", "quaternion", "feature", "anchor_logits", "anchor_positions")
-        return {k: out[k].float().numpy() for k in keys if k in out}
+        return {k: out[k].float().numpy() for k in OUTPUTS if k in out}
+
+
+def onnxruntime_installed() -> bool:
+    return importlib.util.find_spec("onnxruntime") is not None
+
+
+class OnnxRuntimeBackend:
+    name = "onnxruntime"
+
+    def __init__(self, path: str | Path, threads: int = 1):
+        """``threads``: intra-op threads of the one session (inter-op parallelism off: the graph is a chain)."""
+        import onnxruntime as ort
+
+        options = ort.SessionOptions()
+        options.intra_op_num_threads = threads
+        options.inter_op_num_threads = 1
+        options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        self.session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+        self.output_names = [o.name for o in self.session.get_outputs()]
+
+    def __call__(self, batch: torch.Tensor | np.ndarray) -> dict[str, np.ndarray]:
+        x = np.ascontiguousarray(batch.numpy() if isinstance(batch, torch.Tensor) else batch, dtype=np.float32)
+        return dict(zip(self.output_names, self.session.run(self.output_names, {"images": x})))
+
+
+def resolve_backend(backend: str, bf16: bool = False) -> str:
+    """``auto``: ONNX Runtime when it is installed, torch when it is not or bf16 autocast (a torch feature)
+    is asked for."""
+    if backend not in BACKENDS:
+        raise ValueError(f"unknown backend {backend!r}; expected one of {', '.join(BACKENDS)}")
+    if backend == "auto":
+        return "onnxruntime" if onnxruntime_installed() and not bf16 else "torch"
+    if backend == "onnxruntime" and not onnxruntime_installed():
+        raise ValueError("--backend onnxruntime: onnxruntime is not installed (pip install onnxruntime)")
+    return backend
+
+
+# ----------------------------------------------------------------------------- predictor
+class Predictor:
+    def __init__(self, model: torch.nn.Module | TorchBackend | OnnxRuntimeBackend, preprocessor: Preprocessor,
+                 bf16: bool = False):
+        """``model``: a PoseNet (run by eager torch, bf16 autocast if asked) or a backend."""
+        self.backend = TorchBackend(model, bf16) if isinstance(model, torch.nn.Module) else model
+        self.preprocessor = preprocessor
+
+    @classmethod
+    def from_checkpoint(cls, ckpt, bf16: bool = False, backend: str = "torch", path: str | Path | None = None,
+                        threads: int | None = None, quiet: bool = False) -> Predictor:
+        """``backend`` onnxruntime (or auto, where it is installed) runs the graph exported beside the
+        checkpoint file ``path`` (exported on first use, rebuilt when the checkpoint changes) on ``threads``
+        intra-op threads (default: torch's thread count)."""
+        if resolve_backend(backend, bf16) == "torch" or (backend == "auto" and path is None):
+            return cls(ckpt.model, ckpt.preprocessor(), bf16)
+        if path is None:
+            raise ValueError("the onnxruntime backend needs the checkpoint's file (to export it beside)")
+        from reloc.export import cached_onnx
+
+        graph = cached_onnx(path, ckpt, quiet=quiet)
+        return cls(OnnxRuntimeBackend(graph, threads or torch.get_num_threads()), ckpt.preprocessor())
+
+    @property
+    def backend_name(self) -> str:
+        return self.backend.name
+
+    def preprocess(self, image: np.ndarray) -> torch.Tensor:
+        """One image's centre crop, normalised: (1, 3, crop, crop)."""
+        return self.preprocessor.center(image)
+
+    def infer(self, batch: torch.Tensor) -> dict[str, np.ndarray]:
+        """The backend's named outputs for a normalised batch."""
+        return self.backend(batch)
+
+    def warm_up(self) -> None:
+        """One untimed pass: the first call allocates and picks kernels (far slower than the next ones)."""
+        c = self.preprocessor.config.crop_size
+        self.infer(torch.zeros(1, 3, c, c))
 
     def predict_center(self, images: list[np.ndarray]) -> list[Prediction]:
-        """One centre crop per image, all images in one batch."""
-        batch = torch.cat([self.preprocessor.center(img) for img in images])
-        out = self.forward(batch)
-        return [Prediction(Pose(p, q), f) for p, q, f in zip(out["position"], out["quaternion"], out["feature"])]
+        """One centre crop per image, all images in one batch (the timings are the batch's)."""
+        t0 = time.perf_counter()
+        batch = torch.cat([self.preprocess(img) for img in images])
+        t1 = time.perf_counter()
+        out = self.infer(batch)
+        timings = {"preprocess": 1000 * (t1 - t0), "model": 1000 * (time.perf_counter() - t1)}
+        conf = confidence_of(out)
+        return [Prediction(Pose(p, q), f, None if conf is None else float(conf[i]), timings)
+                for i, (p, q, f) in enumerate(zip(out["position"], out["quaternion"], out["feature"]))]
 
     def predict_dense(self, image: np.ndarray, n_crops: int = 128) -> Prediction:
-        """Average of the poses of ~n_crops uniformly spaced crops (quaternions averaged sign-invariantly)."""
-        resized = self.preprocessor.resize(image)
-        c = self.preprocessor.config.crop_size
-        offsets = dense_offsets(resized.shape, c, n_crops)
-        out = self.forward(self.preprocessor.crops_to_tensor(resized, offsets))
-        quats = out["quaternion"]
-        if self.crop_intrinsics is not None:
-            k = self.crop_intrinsics
-            fx, fy = focal_in_resized(k.fx, k.fy, k.width, k.height, resized.shape)
-            quats = np.stack([quat_multiply(q, quat_conjugate(crop_camera_rotation(*crop_centre_shift(o, resized.shape, c),
-                                                                                   fx, fy)))
-                              for q, o in zip(quats, offsets)])
-        pose = Pose(dense_position(out), average_quaternions(quats))
-        return Prediction(pose, out["feature"].mean(0))
+        """Pose from ~n_crops uniformly spaced crops in one batch: the voted anchor (or mean position) and the
+        sign-invariant mean quaternion; confidence = the voted anchor's mean probability."""
+        t0 = time.perf_counter()
+        batch = self.preprocessor.dense(image, n_crops)
+        t1 = time.perf_counter()
+        out = self.infer(batch)
+        timings = {"preprocess": 1000 * (t1 - t0), "model": 1000 * (time.perf_counter() - t1)}
+        conf = None if "anchor_logits" not in out else float(softmax(out["anchor_logits"]).mean(0).max())
+        pose = Pose(dense_position(out), average_quaternions(out["quaternion"]))
+        return Prediction(pose, out["feature"].mean(0), conf, timings)
 
     def predict(self, images: list[np.ndarray], crops: str = "center", n_crops: int = 128) -> list[Prediction]:
         if crops == "center":

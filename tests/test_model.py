@@ -147,5 +147,5 @@ def test_dense_position_votes_for_one_anchor_instead_of_averaging_places():
     logits = np.array([[5.0, 0.0], [4.0, 0.0], [0.0, 3.0]])  # two crops pick anchor 0, one anchor 1
     candidates = np.array([[[0.0, 0, 0], [10, 0, 0]], [[0.2, 0, 0], [10, 0, 0]], [[0.4, 0, 0], [10, 0, 0]]])
     out = {"anchor_logits": logits, "anchor_positions": candidates, "position": candidates[[0, 1, 2], [0, 0, 1]]}
-    np.testing.assert_allclose(dense_position(out), [0.2, 0, 0])
+    np.testing.assert_allclose(dense_position(out), [0.1, 0, 0])  # the crops that picked anchor 0
     np.testing.assert_allclose(dense_position({"position": out["position"]}), [(0 + 0.2 + 10) / 3, 0, 0])

@@ -121,7 +121,7 @@ def test_bad_input_is_one_line_and_leaves_nothing(scene, model, tmp_path, capsys
 
 def test_exception_mid_stream_still_leaves_a_complete_recording(scene, model, tmp_path, capsys, monkeypatch):
     calls = {"n": 0}
-    original = Predictor.forward
+    original = Predictor.infer
 
     def failing(self, batch):
         calls["n"] += 1
@@ -129,7 +129,7 @@ def test_exception_mid_stream_still_leaves_a_complete_recording(scene, model, tm
             raise RuntimeError("out of memory (simulated)")
         return original(self, batch)
 
-    monkeypatch.setattr(Predictor, "forward", failing)
+    monkeypatch.setattr(Predictor, "infer", failing)
     rrd = tmp_path / "r.rrd"
     assert cli(f"{scene}:test", "--model", model, "--out", rrd) == 1
     err = capsys.readouterr().err.strip().splitlines()

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from reloc.geometry import Pose, pose_from_tum, pose_to_tum, rotvec_to_quat
+from reloc.predict import Prediction
 from reloc.stream.loop import StreamLoop
 from reloc.stream.prefetch import Prefetcher
 from reloc.stream.sources import (
@@ -198,14 +199,12 @@ def test_jitter_is_the_deviation_of_steps_within_segments():
 class FakePredictor:
     """Stands in for reloc.predict.Predictor: position = mean brightness, so the output is checkable."""
 
-    class preprocessor:
-        @staticmethod
-        def center(rgb):
-            return rgb.mean()
+    def warm_up(self):
+        pass
 
-    def forward(self, brightness):
-        return {"position": np.array([[brightness, 0.0, 0.0]]), "quaternion": np.array([[1.0, 0, 0, 0]]),
-                "feature": np.zeros((1, 4))}
+    def predict_center(self, images):
+        return [Prediction(Pose(np.array([rgb.mean(), 0.0, 0.0]), np.array([1.0, 0, 0, 0])), np.zeros(4),
+                           timings={"preprocess": 0.1, "model": 0.2}) for rgb in images]
 
 
 def test_loop_skips_bad_frames_breaks_segments_at_gaps_and_times_stages(tmp_path):
@@ -227,11 +226,11 @@ def test_ctrl_c_mid_stream_ends_the_loop_cleanly(tmp_path):
     class Interrupting(FakePredictor):
         calls = 0
 
-        def forward(self, x):
+        def predict_center(self, images):
             Interrupting.calls += 1
             if Interrupting.calls == 4:
                 raise KeyboardInterrupt
-            return super().forward(x)
+            return super().predict_center(images)
 
     result = StreamLoop(Interrupting(), progress=False).run(open_source(str(tmp_path)))
     assert result.interrupted and len(result.records) == 3

@@ -1,8 +1,8 @@
 """The per-frame loop: source -> preprocess -> model -> filter -> sinks, each stage timed.
 
-Preprocessing and inference are the evaluation's own: ``Predictor.preprocessor.center`` and
-``Predictor.forward``, the two halves of ``Predictor.predict_center`` (split only to time them apart;
-tests/test_run.py checks that the poses equal reloc.evaluate's).
+Preprocessing and inference are the evaluation's own: each frame is one ``Predictor.predict_center`` call,
+whose ``Prediction`` carries the pose, the feature and the preprocess and model times (tests/test_run.py
+checks that the poses equal reloc.evaluate's), whatever backend runs the model.
 """
 
 from __future__ import annotations
@@ -14,7 +14,6 @@ import time
 from dataclasses import dataclass, field
 from typing import Self
 
-import torch
 from tqdm import tqdm
 
 from reloc.filter import FeatureConfidence, FilterConfig, PoseFilter
@@ -96,7 +95,7 @@ class StreamLoop:
         """Process every frame of ``source``. Ctrl-C ends the stream early (``result.interrupted``); any
         other exception propagates once the source is closed (the caller closes the recorder)."""
         result = StreamResult()
-        self._warm_up()
+        self.predictor.warm_up()
         frames = Prefetcher(source) if self.prefetch else source
         bar = tqdm(total=source.length, desc="streaming", unit="frame", disable=not self.progress, leave=False)
         gap_s = self.max_gap_frames * every / source.fps
@@ -128,12 +127,6 @@ class StreamLoop:
             source.close()
         return result
 
-    def _warm_up(self) -> None:
-        """One untimed forward pass: the first call allocates and picks kernels (seconds, not milliseconds)."""
-        config = getattr(self.predictor.preprocessor, "config", None)
-        if config is not None:
-            self.predictor.forward(torch.zeros(1, 3, config.crop_size, config.crop_size))
-
     def _skip(self, frame: SourceFrame, result: StreamResult) -> None:
         message = f"skipped frame {frame.index}: {frame.error}"
         result.dropped.append(message)
@@ -148,15 +141,14 @@ class StreamLoop:
                  t0: float) -> None:
         timer = result.timer
         timer.add("decode", frame.decode_ms)
-        with timer.stage("preprocess"):
-            batch = self.predictor.preprocessor.center(frame.rgb)
-        with timer.stage("model"):
-            out = self.predictor.forward(batch)
-        raw = Pose(out["position"][0], out["quaternion"][0])
+        prediction = self.predictor.predict_center([frame.rgb])[0]
+        timer.add("preprocess", prediction.timings["preprocess"])
+        timer.add("model", prediction.timings["model"])
+        raw = prediction.pose
         filtered, status = None, None
         if self.pose_filter is not None:
             with timer.stage("filter"):
-                scale = 1.0 if self.confidence is None else self.confidence.noise_scale(out["feature"][0])
+                scale = 1.0 if self.confidence is None else self.confidence.noise_scale(prediction.feature)
                 step = self.pose_filter.step(raw, frame.time_s, scale)
             filtered, status = step.pose, step.status
             if status == "start" and not new_segment:
