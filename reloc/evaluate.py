@@ -21,7 +21,7 @@ from reloc.checkpoint import Checkpoint, CheckpointError, load_checkpoint
 from reloc.datasets import Dataset, DatasetError, open_dataset
 from reloc.geometry import Pose, pose_errors
 from reloc.metrics import THRESHOLDS, error_summary, threshold_key
-from reloc.predict import Prediction, Predictor
+from reloc.predict import BACKEND_HELP, BACKENDS, Prediction, Predictor
 from reloc.preprocess import ImageReadError, load_rgb
 
 
@@ -59,16 +59,18 @@ def train_features_of(ckpt: Checkpoint, predictor: Predictor, dataset_path: Path
 
 
 def evaluate(model_path: str | Path, dataset_path: str | Path, split: str = "test", crops: str = "center",
-             n_crops: int = 128, baseline: str | None = None, bf16: bool = False, quiet: bool = False) -> dict:
+             n_crops: int = 128, baseline: str | None = None, bf16: bool = False, quiet: bool = False,
+             backend: str = "auto") -> dict:
     ckpt = load_checkpoint(model_path)
     dataset = open_dataset(dataset_path, split)
-    predictor = Predictor.from_checkpoint(ckpt, bf16)
+    predictor = Predictor.from_checkpoint(ckpt, bf16, backend, model_path, quiet=quiet)
     truth = [f.pose for f in dataset.frames]
     preds, fps = predict_dataset(predictor, dataset, crops, n_crops, quiet=quiet)
     pos, rot = pose_errors([p.pose for p in preds], truth)
     result = {
         "model": str(model_path), "dataset": str(dataset_path), "split": split, "crops": crops,
         "n_crops": n_crops if crops == "dense" else 1, "units": dataset.units, "n_frames": len(dataset),
+        "backend": predictor.backend_name,
         **error_summary(pos, rot), "fps": fps, "ms_per_frame": 1000.0 / fps,
         "frames": [{"name": f.name, "position_error": float(p), "rotation_error": float(r)}
                    for f, p, r in zip(dataset.frames, pos, rot)],
@@ -96,8 +98,8 @@ def format_table(result: dict) -> str:
         lines.append(f"{name:38s} {r['position_median']:8.3f} {r['rotation_median']:8.2f} {r['position_mean']:8.3f} "
                      f"{r['rotation_mean']:8.2f} {r['position_p90']:8.3f} {r['rotation_p90']:8.2f} "
                      + " ".join(f"{100 * r[threshold_key(p, q)]:8.1f}%" for p, q in THRESHOLDS))
-    lines.append(f"model speed: {result['fps']:.1f} frames/s ({result['ms_per_frame']:.1f} ms/frame, "
-                 "decoding excluded)")
+    lines.append(f"model speed ({result.get('backend', 'torch')}): {result['fps']:.1f} frames/s "
+                 f"({result['ms_per_frame']:.1f} ms/frame, decoding excluded)")
     return "\n".join(lines)
 
 
@@ -138,12 +140,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--crops", default="center", choices=("center", "dense"))
     p.add_argument("--n-crops", type=int, default=128, help="dense crops per image (paper: 128)")
     p.add_argument("--baseline", choices=("nn",), help="also run the nearest-neighbour baseline")
-    p.add_argument("--bf16", action="store_true", help="bfloat16 autocast on the CPU")
+    p.add_argument("--bf16", action="store_true", help="bfloat16 autocast on the CPU (torch backend)")
+    p.add_argument("--backend", choices=BACKENDS, default="auto", help=BACKEND_HELP)
     p.add_argument("--json", help="write the numbers (and per-frame errors) to this file")
     p.add_argument("--plot", help="save cumulative error histograms to this PNG")
     args = p.parse_args(argv)
     try:
-        result = evaluate(args.model, args.dataset, args.split, args.crops, args.n_crops, args.baseline, args.bf16)
+        result = evaluate(args.model, args.dataset, args.split, args.crops, args.n_crops, args.baseline, args.bf16,
+                          backend=args.backend)
     except (CheckpointError, DatasetError, ImageReadError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -47,7 +47,7 @@ LOG = "log"
 KINDS = ("raw", "filtered", "ground_truth")
 COLORS = {"raw": (230, 80, 60), "filtered": (40, 140, 240), "ground_truth": (40, 180, 90)}
 DEFAULT_HFOV_DEG = 60.0  # assumed horizontal field of view when neither source nor checkpoint has intrinsics
-MAX_IMAGE_WIDTH = 640  # larger frames are downscaled before JPEG encoding: the recording stays small
+RECORD_SIZE = 640  # long side of the recorded images: larger frames are shrunk before JPEG encoding (faster, smaller)
 
 
 @dataclass(frozen=True)
@@ -140,11 +140,13 @@ def jpeg(rgb: np.ndarray, quality: int) -> bytes:
     return buf.tobytes()
 
 
-def fit_width(rgb: np.ndarray, max_width: int) -> np.ndarray:
+def fit_long_side(rgb: np.ndarray, size: int) -> np.ndarray:
+    """The image shrunk so that its long side is at most ``size`` pixels (0: unchanged)."""
     h, w = rgb.shape[:2]
-    if w <= max_width:
+    if size <= 0 or max(h, w) <= size:
         return rgb
-    return cv2.resize(rgb, (max_width, round(h * max_width / w)), interpolation=cv2.INTER_AREA)
+    scale = size / max(h, w)
+    return cv2.resize(rgb, (round(w * scale), round(h * scale)), interpolation=cv2.INTER_AREA)
 
 
 def image_intrinsics(intrinsics: Intrinsics | None, width: int, height: int) -> Intrinsics:
@@ -174,14 +176,15 @@ class Recorder:
     complete recording of everything logged so far."""
 
     def __init__(self, path: str | Path | None, scene: Scene, has_truth: bool, spawn: bool = False,
-                 jpeg_quality: int = 75, max_image_width: int = MAX_IMAGE_WIDTH, name: str = "reloc",
+                 jpeg_quality: int = 75, record_size: int = RECORD_SIZE, name: str = "reloc",
                  fps: float = 30.0):
+        """``record_size``: long side (px) of the logged images; the pinhole is logged at that size."""
         if path is None and not spawn:
             raise ValueError("a recording needs a file, a live viewer, or both")
         self.path = None if path is None else Path(path)
         self.scene = scene
         self.jpeg_quality = jpeg_quality
-        self.max_image_width = max_image_width
+        self.record_size = record_size
         self.frames_logged = 0
         self._last: dict[str, np.ndarray] = {}
         self._pinhole_size: tuple[int, int] | None = None
@@ -225,7 +228,7 @@ class Recorder:
         """One processed frame: camera pose + image, trajectory segments, errors."""
         self._set_time(frame_index, time_s)
         log = self.rec.log
-        image = fit_width(rgb, self.max_image_width)
+        image = fit_long_side(rgb, self.record_size)
         h, w = image.shape[:2]
         if self._pinhole_size != (w, h):  # once, or when the frame size changes
             plane = 0.05 * self.scene.extent

@@ -21,8 +21,8 @@ import torch
 
 from reloc.checkpoint import Checkpoint, CheckpointError, load_checkpoint
 from reloc.filter import FeatureConfidence, FilterConfig, PoseFilter, typical_motion
-from reloc.predict import Predictor
-from reloc.recording import Recorder, Scene
+from reloc.predict import BACKEND_HELP, BACKENDS, Predictor
+from reloc.recording import RECORD_SIZE, Recorder, Scene
 from reloc.stream.loop import StreamLoop, StreamResult
 from reloc.stream.sources import Source, SourceError, open_source
 from reloc.stream.summary import build_summary, format_summary, write_summary
@@ -42,7 +42,9 @@ class RunOptions:
     jpeg_quality: int = 75
     quiet: bool = False
     filter_overrides: dict | None = None
-    threads: int = 0  # torch threads for the model; 0 = streaming_threads() (all cores but one)
+    threads: int = 0  # threads for the model; 0 = streaming_threads() (all cores but one)
+    backend: str = "auto"  # reloc.predict.BACKENDS
+    record_size: int = RECORD_SIZE  # long side of the recorded images (px); 0 = as decoded
 
 
 def scene_of(ckpt: Checkpoint) -> Scene:
@@ -75,13 +77,16 @@ def default_output(spec: str | None, camera: int | None) -> Path:
 def run(ckpt: Checkpoint, source: Source, opts: RunOptions, model_name: str = "") -> tuple[dict, int]:
     """Stream ``source`` through the checkpoint; returns the summary and the exit code.
     The recording is closed (complete and verifiable) whatever happens during the stream."""
-    torch.set_num_threads(opts.threads or streaming_threads())  # also for the demo and the benchmarks
-    predictor = Predictor.from_checkpoint(ckpt, bf16=opts.bf16)  # as reloc.evaluate builds it
+    threads = opts.threads or streaming_threads()
+    torch.set_num_threads(threads)  # also for the demo and the benchmarks
+    predictor = Predictor.from_checkpoint(ckpt, opts.bf16, opts.backend, model_name or None, threads,
+                                          quiet=opts.quiet)  # as reloc.evaluate builds it
     pose_filter = make_filter(ckpt, source, opts.every, opts.filter_overrides) if opts.filter == "kalman" else None
     recorder = None
     if opts.out is not None or opts.spawn:
         recorder = Recorder(opts.out, scene_of(ckpt), source.has_truth, spawn=opts.spawn,
-                            jpeg_quality=opts.jpeg_quality, name=source.description, fps=source.fps / opts.every)
+                            jpeg_quality=opts.jpeg_quality, name=source.description, fps=source.fps / opts.every,
+                            record_size=opts.record_size)
     confidence = make_confidence(ckpt) if pose_filter is not None else None
     loop = StreamLoop(predictor, pose_filter, recorder, progress=not opts.quiet, confidence=confidence)
     result = StreamResult()
@@ -122,8 +127,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-frames", type=int, help="stop after this many frames")
     p.add_argument("--fps", type=float, help="frame rate of an image sequence (default 30)")
     p.add_argument("--bf16", action="store_true", help="bfloat16 autocast for the model (faster on AMX CPUs)")
-    p.add_argument("--threads", type=int, default=0, help="torch threads (default: all cores but one; the other decodes and records)")
+    p.add_argument("--threads", type=int, default=0, help="model threads (default: all cores but one; the other decodes and records)")
+    p.add_argument("--backend", choices=BACKENDS, default="auto", help=BACKEND_HELP)
     p.add_argument("--jpeg-quality", type=int, default=75, help="quality of the images in the recording")
+    p.add_argument("--record-size", type=int, default=RECORD_SIZE, help="long side in pixels of the images in "
+                   f"the recording, which are shrunk to it before JPEG encoding (default {RECORD_SIZE}; 0: as decoded)")
     p.add_argument("--position-noise", type=float, help="filter: measurement std of positions, scene units "
                    "(default 5%% of the scene extent)")
     p.add_argument("--rotation-noise", type=float, help="filter: measurement std of orientations, degrees "
@@ -163,7 +171,7 @@ def main(argv: list[str] | None = None) -> int:
     out = None if args.no_recording else Path(args.out) if args.out else default_output(args.source, args.camera)
     opts = RunOptions(args.filter, out, args.spawn, Path(args.trajectory) if args.trajectory else None,
                       Path(args.summary) if args.summary else None, args.every, args.bf16, args.jpeg_quality,
-                      args.quiet, filter_overrides(args), args.threads)
+                      args.quiet, filter_overrides(args), args.threads, args.backend, args.record_size)
     return report(ckpt, source, opts, args.model)
 
 

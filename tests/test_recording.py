@@ -74,11 +74,13 @@ def test_recording_has_the_documented_entities_and_one_row_per_frame(tmp_path):
 
 def test_frames_larger_than_the_limit_are_downscaled_and_jpeg_encoded(tmp_path):
     big = np.random.default_rng(0).integers(0, 255, (720, 1280, 3), dtype=np.uint8)
-    small = recording.fit_width(big, 640)
+    small = recording.fit_long_side(big, 640)
     assert small.shape == (360, 640, 3)
     data = recording.jpeg(small, 75)
     assert data[:2] == b"\xff\xd8"  # JPEG start-of-image
-    assert recording.fit_width(small, 640) is small
+    assert recording.fit_long_side(small, 640) is small
+    assert recording.fit_long_side(big.transpose(1, 0, 2), 320).shape == (320, 180, 3)  # portrait: the height
+    assert recording.fit_long_side(big, 0) is big
 
 
 def test_pinhole_from_intrinsics_or_a_stated_default_field_of_view():

@@ -51,6 +51,8 @@ def build_parser() -> argparse.ArgumentParser:
     make.add_argument("--no-video", action="store_true", help="image folders only")
     make.add_argument("--no-images", action="store_true", help="videos only")
 
+    from reloc.predict import BACKEND_HELP, BACKENDS  # here: the make and grid commands need no torch
+
     ev = sub.add_parser(
         "eval",
         help="the robustness table: PoseNet (+ Kalman) vs the SIFT peer",
@@ -81,7 +83,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--fps", type=float, default=10.0, help="frame rate the Kalman filter assumes (default 10)"
     )
     ev.add_argument("--bf16", action="store_true", help="bfloat16 autocast for PoseNet")
-    ev.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
+    ev.add_argument("--backend", choices=BACKENDS, default="auto", help=BACKEND_HELP)
+    ev.add_argument("--threads", type=int, default=2, help="model threads (default 2)")
     ev.add_argument(
         "--out",
         help="folder for robust.md, robust.json and robust_severity.png (default: MODEL's folder/robust)",
@@ -144,6 +147,7 @@ def cmd_eval(args) -> int:
         not args.no_kalman,
         args.fps,
         args.bf16,
+        args.backend,
     )
     path, split = parse_dataset_spec(args.dataset)
     if not Path(args.model).is_file():
