@@ -1,12 +1,14 @@
 """Streaming speed: the 302 rooftop frames as a 480x270 H.264 video (made here, in a temporary folder) through
 the whole reloc.run pipeline (PyAV decoding in a background thread, preprocessing, PoseNet, Kalman filter,
-JPEG images + poses + errors + latencies logged to an .rrd) on this machine's CPU.
+JPEG images + poses + errors + latencies logged to an .rrd) on this machine's CPU, for each inference backend
+side by side in one run.
 
-    python pipelines/bench_run.py [--model runs/rooftop/model.pt] [--variants fp32,bf16] [--threads N]
+    python pipelines/bench_run.py [--model runs/rooftop/model.pt] [--backends torch,onnxruntime] [--threads 0]
                                   [--jpeg-quality 75] [--json out.json]
 
-Reports per variant: end-to-end frames/s, per-stage latency p50/p95 (ms), .rrd bytes per frame; and the
-model alone (batch 1, fp32 vs bf16 autocast). Prints the load average, since other jobs skew every number.
+Reports per backend (and thread count): the model alone at batch 1 (ms p50/p95, preprocessing excluded), the
+end-to-end frames/s, per-stage latency p50/p95 (ms) and .rrd bytes per frame. ``torch-bf16`` is torch with
+bf16 autocast. Prints the CPU model and the load average, since other jobs skew every number.
 Recipe: `just bench-run`.
 """
 
@@ -15,6 +17,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import subprocess
 import sys
 import tempfile
 import time
@@ -57,70 +60,98 @@ def make_video(data: Path, folder: Path) -> tuple[Path, Path, int]:
     return video, truth, len(ds)
 
 
-def model_only(ckpt, image: np.ndarray, repeats: int = 40) -> dict[str, float]:
-    """Milliseconds per forward pass at batch 1 (preprocessing excluded), fp32 and bf16 autocast."""
-    out = {}
-    for bf16 in (False, True):
-        p = Predictor(ckpt.model, ckpt.preprocessor(), bf16=bf16)
-        batch = p.preprocessor.center(image)
-        for _ in range(5):
-            p.forward(batch)
-        times = []
-        for _ in range(repeats):
-            t0 = time.perf_counter()
-            p.forward(batch)
-            times.append(1000 * (time.perf_counter() - t0))
-        out["bf16" if bf16 else "fp32"] = float(np.median(times))
-    return out
+BACKENDS = {"torch": ("torch", False), "torch-bf16": ("torch", True), "onnxruntime": ("onnxruntime", False)}
 
 
-def stream_once(ckpt, video: Path, truth: Path, folder: Path, variant: str, jpeg_quality: int) -> dict:
+def cpu_model() -> str:
+    try:
+        out = subprocess.run(["lscpu"], capture_output=True, text=True, check=False).stdout
+    except OSError:
+        return "unknown CPU"
+    return next((line.split(":", 1)[1].strip() for line in out.splitlines() if line.startswith("Model name")),
+                "unknown CPU")
+
+
+def percentiles(ms: list[float]) -> dict[str, float]:
+    return {"p50": float(np.percentile(ms, 50)), "p95": float(np.percentile(ms, 95))}
+
+
+def model_only(predictor: Predictor, image: np.ndarray, repeats: int = 60) -> dict[str, float]:
+    """Milliseconds per forward pass at batch 1 (preprocessing excluded)."""
+    batch = predictor.preprocess(image)
+    for _ in range(5):
+        predictor.infer(batch)
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        predictor.infer(batch)
+        times.append(1000 * (time.perf_counter() - t0))
+    return percentiles(times)
+
+
+def stream_once(ckpt, model: Path, video: Path, truth: Path, folder: Path, variant: str, threads: int,
+                jpeg_quality: int) -> dict:
     from reloc.stream.tum import read_tum
 
+    backend, bf16 = BACKENDS[variant]
     rrd = folder / f"bench_{variant}.rrd"
     source = WithGroundTruth(VideoSource(video), *read_tum(truth))
-    summary, _ = run(ckpt, source, RunOptions(out=rrd, bf16=variant == "bf16", jpeg_quality=jpeg_quality,
-                                              quiet=True, threads=torch.get_num_threads()), "bench")
+    summary, _ = run(ckpt, source, RunOptions(out=rrd, bf16=bf16, jpeg_quality=jpeg_quality, quiet=True,
+                                              threads=threads, backend=backend), str(model))
     summary["rrd_bytes"] = rrd.stat().st_size
     summary["rrd_bytes_per_frame"] = rrd.stat().st_size / max(summary["frames"], 1)
     return summary
 
 
-def report(variant: str, s: dict) -> str:
+def bench_variant(ckpt, model: Path, image: np.ndarray, video: Path, truth: Path, folder: Path, variant: str,
+                  threads: int, jpeg_quality: int) -> dict:
+    """The model alone, then the whole stream, with one backend on ``threads`` threads."""
+    backend, bf16 = BACKENDS[variant]
+    torch.set_num_threads(threads)
+    predictor = Predictor.from_checkpoint(ckpt, bf16, backend, model, threads, quiet=True)
+    alone = model_only(predictor, image)
+    return {"model_only_ms": alone, **stream_once(ckpt, model, video, truth, folder, variant, threads, jpeg_quality)}
+
+
+def report(name: str, s: dict) -> str:
     lat = " | ".join(f"{v['p50']:.1f} / {v['p95']:.1f}" for v in s["latency_ms"].values())
-    return (f"| {variant} | {s['frames']} | {s['fps']:.1f} | {lat} | {s['rrd_bytes_per_frame'] / 1024:.1f} KiB |")
+    alone = s["model_only_ms"]
+    return (f"| {name} | {alone['p50']:.1f} / {alone['p95']:.1f} | {s['frames']} | {s['fps']:.1f} | {lat} "
+            f"| {s['rrd_bytes_per_frame'] / 1024:.1f} KiB |")
 
 
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--model", type=Path)
     p.add_argument("--data", type=Path, default=ROOT.parent / "shared" / "data" / "rooftop")
-    p.add_argument("--variants", default="fp32,bf16", help="comma-separated: fp32, bf16")
-    p.add_argument("--threads", type=int, default=0, help="torch threads (0: all cores but one, as reloc.run)")
+    p.add_argument("--backends", default="torch,onnxruntime", help=f"comma-separated: {', '.join(BACKENDS)}")
+    p.add_argument("--threads", default="0", help="comma-separated model thread counts to compare "
+                   "(0: all cores but one, as reloc.run)")
     p.add_argument("--jpeg-quality", type=int, default=75)
     p.add_argument("--json", type=Path)
     args = p.parse_args()
-    torch.set_num_threads(args.threads or streaming_threads())
     model = args.model or default_model()
     ckpt = load_checkpoint(model)
-    print(f"model {model}; torch threads {torch.get_num_threads()}; {os.cpu_count()} CPUs; "
+    thread_counts = [int(t) or streaming_threads() for t in args.threads.split(",")]
+    print(f"model {model}; CPU: {cpu_model()}, {os.cpu_count()} cores; "
           f"load average before: {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
-    results = {"model": str(model), "threads": torch.get_num_threads(), "load_before": os.getloadavg()}
+    results = {"model": str(model), "cpu": cpu_model(), "cpu_count": os.cpu_count(), "load_before": os.getloadavg()}
+    image = load_rgb(open_dataset(args.data, "test").frames[0].image_path)
+    rows, stages = [], []
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
         video, truth, n = make_video(args.data, folder)
         print(f"video: {n} frames, 480x270, {video.stat().st_size / 1024:.0f} KiB")
-        results["model_only_ms"] = model_only(ckpt, load_rgb(open_dataset(args.data, "test").frames[0].image_path))
-        print("model alone, batch 1: " + ", ".join(f"{k} {v:.1f} ms" for k, v in results["model_only_ms"].items()))
-        stages = None
-        rows = []
-        for variant in args.variants.split(","):
-            s = stream_once(ckpt, video, truth, folder, variant, args.jpeg_quality)
-            results[variant] = s
-            stages = list(s["latency_ms"])
-            rows.append(report(variant, s))
-    print(f"\n| variant | frames | fps | {' | '.join(f'{k} p50 / p95 ms' for k in stages)} | .rrd per frame |")
-    print("|---" * (len(stages) + 4) + "|")
+        for variant in args.backends.split(","):
+            for threads in thread_counts:
+                name = f"{variant}, {threads} thread{'s' if threads > 1 else ''}"
+                s = bench_variant(ckpt, model, image, video, truth, folder, variant, threads, args.jpeg_quality)
+                results[name] = s
+                stages = list(s["latency_ms"])
+                rows.append(report(name, s))
+    print(f"\n| backend | model alone p50 / p95 ms | frames | fps | {' | '.join(f'{k} p50 / p95 ms' for k in stages)} "
+          "| .rrd per frame |")
+    print("|---" * (len(stages) + 5) + "|")
     print("\n".join(rows))
     results["load_after"] = os.getloadavg()
     print(f"load average after: {' '.join(f'{x:.2f}' for x in results['load_after'])}")

@@ -13,10 +13,10 @@ from __future__ import annotations
 
 import argparse
 import hashlib
+import io
 import json
 import os
 import sys
-import tempfile
 import warnings
 from pathlib import Path
 
@@ -67,7 +67,7 @@ def output_names(model: nn.Module, crop_size: int) -> list[str]:
 
 
 def export_model(model: nn.Module, crop_size: int, out: str | Path, metadata: dict[str, str]) -> Path:
-    """Write ``model`` (in eval mode, float32) as ONNX to ``out`` atomically, with ``metadata`` in the graph's
+    """Write ``model`` (in eval mode, float32) as ONNX to ``out``, with ``metadata`` in the graph's
     metadata_props. The TorchScript exporter (``dynamo=False``) needs no onnxscript and gives outputs equal to
     eager torch to float rounding."""
     import onnx
@@ -75,29 +75,25 @@ def export_model(model: nn.Module, crop_size: int, out: str | Path, metadata: di
     model = model.eval().float()
     names = output_names(model, crop_size)
     wrapper = ExportedOutputs(model, names).eval()
+    buffer = io.BytesIO()
+    try:
+        with warnings.catch_warnings():
+            # the tracer's notes on shapes: the padding of each convolution is fixed for the crop size, which
+            # the graph's input fixes too; only the batch dimension varies
+            warnings.simplefilter("ignore")
+            torch.onnx.export(wrapper, (torch.zeros(1, 3, crop_size, crop_size),), buffer, dynamo=False,
+                              input_names=["images"], output_names=names, opset_version=OPSET,
+                              dynamic_axes={name: {0: "batch"} for name in ["images", *names]})
+    except Exception as e:  # any exporter failure is one clear message
+        raise ExportError(f"cannot export this model to ONNX: {type(e).__name__}: {str(e).splitlines()[0]}") from e
+    graph = onnx.load_from_string(buffer.getvalue())
+    for key, value in {"format": FORMAT, **metadata}.items():
+        graph.metadata_props.add(key=key, value=value)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=out.parent, prefix=f".{out.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        try:
-            with warnings.catch_warnings():
-                # the tracer's notes on shapes: the padding of each convolution is fixed for the crop size, which
-                # the graph's input fixes too; only the batch dimension varies
-                warnings.simplefilter("ignore")
-                torch.onnx.export(wrapper, (torch.zeros(1, 3, crop_size, crop_size),), tmp, dynamo=False,
-                                  input_names=["images"], output_names=names, opset_version=OPSET,
-                                  dynamic_axes={name: {0: "batch"} for name in ["images", *names]})
-        except Exception as e:  # any exporter failure is one clear message
-            raise ExportError(f"cannot export this model to ONNX: {type(e).__name__}: {str(e).splitlines()[0]}") from e
-        graph = onnx.load(tmp)
-        for key, value in {"format": FORMAT, **metadata}.items():
-            graph.metadata_props.add(key=key, value=value)
-        onnx.save(graph, tmp)
-        os.replace(tmp, out)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    partial = out.with_name(out.name + ".partial")  # renamed into place: a reader never sees half a graph
+    partial.write_bytes(graph.SerializeToString())
+    os.replace(partial, out)
     return out
 
 
