@@ -51,19 +51,44 @@ def synthetic_frame(walk: list[np.ndarray], i: int) -> np.ndarray:
     return cv2.warpAffine(small, warp, SIZE, flags=cv2.INTER_LINEAR)
 
 
-def make_video(data: Path, path: Path, minutes: float) -> Path:
+def encode(walk: list[np.ndarray], path: Path, n_frames: int) -> Path:
     import av
 
-    walk = [load_rgb(f.image_path) for f in open_dataset(data, "all").frames]
     with av.open(str(path), "w") as out:
-        stream = out.add_stream("libx264", rate=FPS, options={"crf": "23", "preset": "ultrafast"})
+        stream = out.add_stream("libx264", rate=FPS, options={"crf": "28", "preset": "ultrafast"})  # no B-frames
         stream.width, stream.height, stream.pix_fmt = *SIZE, "yuv420p"
         stream.time_base = Fraction(1, FPS)
-        for i in range(round(minutes * 60 * FPS)):
+        for i in range(n_frames):
             frame = av.VideoFrame.from_ndarray(synthetic_frame(walk, i), format="rgb24")
             frame.pts = i
             out.mux(stream.encode(frame))
         out.mux(stream.encode())
+    return path
+
+
+def make_video(data: Path, path: Path, minutes: float) -> Path:
+    """One pass of the walk there and back (about 20 s) encoded once, its packets then repeated with shifted
+    timestamps up to ``minutes``: encoding 1080p is slower than streaming it, repeating packets is not."""
+    import av
+
+    walk = [load_rgb(f.image_path) for f in open_dataset(data, "all").frames]
+    total = round(minutes * 60 * FPS)
+    segment = encode(walk, path.with_name("segment.mp4"), min(total, 2 * len(walk) - 2))
+    with av.open(str(path), "w") as out:
+        written = 0
+        while written < total:
+            with av.open(str(segment)) as src:
+                if written == 0:
+                    stream = out.add_stream_from_template(src.streams.video[0])
+                step = src.streams.video[0].time_base  # packet timestamps are in the stream's time base
+                offset = round(written / FPS / step)
+                for packet in src.demux(src.streams.video[0]):
+                    if packet.dts is None or written >= total:
+                        continue
+                    packet.pts, packet.dts = packet.pts + offset, packet.dts + offset
+                    packet.stream = stream
+                    out.mux(packet)
+                    written += 1
     return path
 
 
