@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import importlib.util
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -139,9 +140,15 @@ class Predictor:
             return cls(ckpt.model, ckpt.preprocessor(), bf16)
         if path is None:
             raise ValueError("the onnxruntime backend needs the checkpoint's file (to export it beside)")
-        from reloc.export import cached_onnx
+        from reloc.export import ExportError, cached_onnx
 
-        graph = cached_onnx(path, ckpt, quiet=quiet)
+        try:
+            graph = cached_onnx(path, ckpt, quiet=quiet)
+        except (OSError, ExportError) as e:  # e.g. a read-only model folder: auto still runs, on torch
+            if backend != "auto":
+                raise
+            print(f"warning: running the model with torch: no ONNX graph ({e})", file=sys.stderr)
+            return cls(ckpt.model, ckpt.preprocessor(), bf16)
         return cls(OnnxRuntimeBackend(graph, threads or torch.get_num_threads()), ckpt.preprocessor())
 
     @property

@@ -123,6 +123,18 @@ def test_onnxruntime_needs_the_checkpoint_file(anchor_model):
         Predictor.from_checkpoint(load_checkpoint(anchor_model), backend="onnxruntime")
 
 
+def test_auto_falls_back_to_torch_when_no_graph_can_be_written(anchor_model, monkeypatch, capsys):
+    def unwritable(*args, **kwargs):
+        raise PermissionError("read-only folder")
+
+    monkeypatch.setattr(export, "cached_onnx", unwritable)
+    ckpt = load_checkpoint(anchor_model)
+    assert Predictor.from_checkpoint(ckpt, backend="auto", path=anchor_model).backend_name == "torch"
+    assert "read-only folder" in capsys.readouterr().err
+    with pytest.raises(PermissionError):
+        Predictor.from_checkpoint(ckpt, backend="onnxruntime", path=anchor_model)
+
+
 def test_run_streams_the_same_poses_with_either_backend(rooftop, anchor_model, tmp_path):
     path = copy_of(anchor_model, tmp_path)
     for backend in ("torch", "onnxruntime"):
