@@ -4,6 +4,7 @@ and read back with ``weights_only=True`` (no pickled code runs on load). The net
 
 from __future__ import annotations
 
+import hashlib
 import os
 import tempfile
 from dataclasses import dataclass, field
@@ -46,6 +47,15 @@ def _tensor(a):
 
 def _array(t):
     return None if t is None else t.numpy()
+
+
+def file_sha256(path: str | Path) -> str:
+    """The identity of a checkpoint file: the ONNX graph and the map beside a model are keyed by it."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
 
 
 def save_checkpoint(ckpt: Checkpoint, path: str | Path, extra: dict | None = None) -> Path:

@@ -288,13 +288,10 @@ class FeatureConfidence:
         return float(np.clip(self.distance(feature) / self.reference, *self.bounds))
 
 
-def anchor_noise_scale(anchor_logits: np.ndarray, reference: float = 0.5, bounds: tuple[float, float] = (0.1, 20.0)
-                       ) -> float:
+def anchor_noise_scale(top_probability: float, reference: float = 0.5,
+                       bounds: tuple[float, float] = (0.1, 20.0)) -> float:
     """How much to trust a prediction of the anchor head: the measurement noise std is scaled by
     (reference / p)², p the probability of the chosen anchor, so a head torn between two places
     (p = 0.5) gets the nominal noise and one spread over many places far more. It predicts the head's
     own error better than the feature distance (docs/experiments.md)."""
-    logits = np.asarray(anchor_logits, dtype=np.float64)
-    p = np.exp(logits - logits.max())
-    top = float(p.max() / p.sum())
-    return float(np.clip((reference / max(top, 1e-6)) ** 2, *bounds))
+    return float(np.clip((reference / max(float(top_probability), 1e-6)) ** 2, *bounds))

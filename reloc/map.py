@@ -16,7 +16,6 @@ with one clear error when it was built for another model.
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import shutil
 import sys
@@ -133,7 +132,7 @@ class Map:
             raise MapError(f"{folder}: the map cannot be read ({type(e).__name__}: {e})") from None
         if meta.get("format") != MAP_FORMAT or meta.get("version") != MAP_VERSION:
             raise MapError(f"{folder}: not a reloc map of version {MAP_VERSION}; rebuild it with python -m reloc.map")
-        if model_path is not None and meta.get("model_sha256") != file_sha256(model_path):
+        if model_path is not None and meta.get("model_sha256") != checkpoint_sha256(model_path):
             raise MapError(f"{folder} was built for another model than {model_path}; rebuild it with "
                            f"python -m reloc.map DATASET --model {model_path}")
         try:
@@ -157,14 +156,6 @@ class Map:
     @property
     def size_bytes(self) -> int:
         return sum(a.nbytes for a in (self.retrieval, self.descriptors, self.point_index, self.points3D))
-
-
-def file_sha256(path: str | Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 # ----------------------------------------------------------------------------- building
@@ -334,6 +325,12 @@ def build_map(dataset: Dataset, retrieval: np.ndarray, config: MapConfig = MapCo
                descriptors[kept].astype(np.float16), point_of[kept].astype(np.int32), points, info)
 
 
+def checkpoint_sha256(model_path: str | Path) -> str:
+    from reloc.checkpoint import file_sha256  # torch only when a model is involved
+
+    return file_sha256(model_path)
+
+
 def map_folder_for(model_path: str | Path) -> Path:
     """Where a model's map lives by default: ``map/`` beside ``model.pt``."""
     return Path(model_path).parent / "map"
@@ -351,7 +348,7 @@ def build_map_for_model(dataset_path: str | Path, model_path: str | Path, out: s
     retrieval = np.stack([p.feature for f in tqdm(dataset.frames, desc="map: retrieval features", disable=quiet,
                                                   leave=False)
                           for p in predictor.predict([load_rgb(f.image_path)])])
-    the_map = build_map(dataset, retrieval, config, quiet, file_sha256(model_path))
+    the_map = build_map(dataset, retrieval, config, quiet, checkpoint_sha256(model_path))
     return the_map.save(out or map_folder_for(model_path))
 
 

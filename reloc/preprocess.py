@@ -65,17 +65,6 @@ def resize_square(rgb: np.ndarray, size: int) -> np.ndarray:
     return cv2.resize(rgb, (size, size), interpolation=cv2.INTER_AREA if min(h, w) > size else cv2.INTER_LINEAR)
 
 
-def crop_centre_shift(offset: tuple[int, int], resized_shape: tuple[int, ...], crop: int) -> tuple[float, float]:
-    """(dx, dy) in pixels from the resized image's centre to the centre of the crop at ``offset``."""
-    y, x = offset
-    return x + crop / 2 - resized_shape[1] / 2, y + crop / 2 - resized_shape[0] / 2
-
-
-def focal_in_resized(fx: float, fy: float, width: int, height: int, resized_shape: tuple[int, ...]):
-    """Focal lengths in pixels of the resized image (squash scales x and y differently)."""
-    return fx * resized_shape[1] / width, fy * resized_shape[0] / height
-
-
 def center_offset(shape: tuple[int, ...], crop: int) -> tuple[int, int]:
     return (shape[0] - crop) // 2, (shape[1] - crop) // 2
 
@@ -127,6 +116,11 @@ class Preprocessor:
         if self.mean_image.shape[:2] != shape[:2]:  # a source of another aspect ratio
             return cv2.resize(self.mean_image, (shape[1], shape[0]), interpolation=cv2.INTER_LINEAR)
         return self.mean_image
+
+    def dense(self, rgb: np.ndarray, n_crops: int = 128) -> torch.Tensor:
+        """About ``n_crops`` crops spaced uniformly over the resized image, as one batch."""
+        resized = self.resize(rgb)
+        return self.crops_to_tensor(resized, dense_offsets(resized.shape, self.config.crop_size, n_crops))
 
     def center(self, rgb: np.ndarray) -> torch.Tensor:
         resized = self.resize(rgb)

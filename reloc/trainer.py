@@ -47,7 +47,7 @@ class TrainConfig:
         "(a classifier over places); affine: the paper's regressor"))
     anchors: int = option(ModelConfig.anchors, metavar="A", help=(
         "anchor head: at most A anchors, at most one per training camera, spread by farthest-point sampling"),
-        type=non_negative_int)
+        type=positive_int)
     anchor_smoothing: float = option(0.2, metavar="EPS", help=(
         "label smoothing of the anchor classification (caps over-confident logits; 0 = off)"),
         type=unit_interval)

@@ -52,5 +52,5 @@ def tiny_scene(tmp_path_factory) -> Path:
 def tiny_model(tiny_scene, tmp_path_factory) -> Path:
     from reloc.train import TrainConfig, train
 
-    cfg = TrainConfig(epochs=1, max_steps=1, batch_size=4, short_side=64, crop_size=56, freeze=12)
+    cfg = TrainConfig(epochs=1, max_steps=1, batch_size=4, short_side=64, crop_size=56, freeze=12, map=False)
     return train(tiny_scene, tmp_path_factory.mktemp("tiny_model"), cfg, val_split=None, quiet=True)

@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 
 import cv2
@@ -95,7 +96,7 @@ def test_map_points_lie_on_the_plane(plane_map):
 def test_map_save_load_round_trip_and_refusals(plane_map, tmp_path):
     model = tmp_path / "model.pt"
     model.write_bytes(b"a model")
-    plane_map.info["model_sha256"] = __import__("hashlib").sha256(b"a model").hexdigest()
+    plane_map.info["model_sha256"] = hashlib.sha256(b"a model").hexdigest()
     folder = plane_map.save(tmp_path / "map")
     loaded = Map.load(folder, model)
     assert loaded.names == plane_map.names

@@ -64,7 +64,8 @@ def test_video_with_ground_truth_end_to_end(scene, model, tmp_path, capsys):
                "--out", rrd, "--summary", summary, "--trajectory", tmp_path / "t.txt")
     assert code == 0
     out = capsys.readouterr().out
-    assert "median error fused (output)" in out and f"rerun {rrd}" in out  # the model has a map: refined
+    assert (Path(model).parent / "map" / "map.npz").is_file()  # reloc.train built the map beside the model
+    assert "median error fused (output)" in out and f"rerun {rrd}" in out  # ... so the stream is refined
     s = json.loads(summary.read_text())
     assert set(SUMMARY_KEYS) <= set(s)
     assert s["frames"] == 30 and s["dropped"] == 0 and s["fps"] > 0
@@ -144,7 +145,7 @@ def test_bad_input_is_one_line_and_leaves_nothing(scene, model, tmp_path, capsys
 
 def test_exception_mid_stream_still_leaves_a_complete_recording(scene, model, tmp_path, capsys, monkeypatch):
     calls = {"n": 0}
-    original = Predictor.forward
+    original = Predictor.infer
 
     def failing(self, batch):
         calls["n"] += 1
@@ -152,7 +153,7 @@ def test_exception_mid_stream_still_leaves_a_complete_recording(scene, model, tm
             raise RuntimeError("out of memory (simulated)")
         return original(self, batch)
 
-    monkeypatch.setattr(Predictor, "forward", failing)
+    monkeypatch.setattr(Predictor, "infer", failing)
     rrd = tmp_path / "r.rrd"
     assert cli(f"{scene}:test", "--model", model, "--out", rrd) == 1
     err = capsys.readouterr().err.strip().splitlines()

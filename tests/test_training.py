@@ -17,7 +17,7 @@ from reloc.losses import make_loss
 from reloc.predict import Predictor
 from reloc.trainer import TrainConfig, build_model, make_optimizer, scene_statistics, step
 
-TINY = {"short_side": 64, "crop_size": 56, "batch_size": 8, "freeze": 10, "jitter": 0.0, "dropout": 0.0}
+TINY = {"short_side": 64, "crop_size": 56, "batch_size": 8, "freeze": 10, "jitter": 0.0, "dropout": 0.0, "map": False}
 
 
 @pytest.mark.parametrize("head, optimizer, lr", [("affine", "adam", 3e-3), ("anchor", "adam", 3e-3),

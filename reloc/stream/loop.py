@@ -1,8 +1,8 @@
 """The per-frame loop: source -> preprocess -> model -> refine -> filter -> sinks, each stage timed.
 
-Preprocessing and inference are the evaluation's own: ``Predictor.preprocessor.center`` and
-``Predictor.forward``, the two halves of ``Predictor.predict_center`` (split only to time them apart;
-tests/test_run.py checks that the poses equal reloc.evaluate's).
+Preprocessing and inference are the evaluation's own: each frame is one ``Predictor.predict_center`` call,
+whose ``Prediction`` carries the pose, the feature and the preprocess and model times (tests/test_run.py
+checks that the poses equal reloc.evaluate's), whatever backend runs the model.
 """
 
 from __future__ import annotations
@@ -14,12 +14,11 @@ import time
 from dataclasses import dataclass, field
 from typing import Self
 
-import torch
 from tqdm import tqdm
 
 from reloc.filter import FeatureConfidence, FilterConfig, MeasurementNoise, PoseFilter, anchor_noise_scale
 from reloc.geometry import Pose, position_error, rotation_error_deg
-from reloc.predict import Predictor
+from reloc.predict import Prediction, Predictor
 from reloc.recording import Recorder
 from reloc.refine import Refiner
 from reloc.stream.prefetch import Prefetcher
@@ -108,7 +107,7 @@ class StreamLoop:
         """Process every frame of ``source``. Ctrl-C ends the stream early (``result.interrupted``); any
         other exception propagates once the source is closed (the caller closes the recorder)."""
         result = StreamResult()
-        self._warm_up()
+        self.predictor.warm_up()
         frames = Prefetcher(source) if self.prefetch else source
         bar = tqdm(total=source.length, desc="streaming", unit="frame", disable=not self.progress, leave=False)
         gap_s = self.max_gap_frames * every / source.fps
@@ -140,12 +139,6 @@ class StreamLoop:
             source.close()
         return result
 
-    def _warm_up(self) -> None:
-        """One untimed forward pass: the first call allocates and picks kernels (seconds, not milliseconds)."""
-        config = getattr(self.predictor.preprocessor, "config", None)
-        if config is not None:
-            self.predictor.forward(torch.zeros(1, 3, config.crop_size, config.crop_size))
-
     def _skip(self, frame: SourceFrame, result: StreamResult) -> None:
         message = f"skipped frame {frame.index}: {frame.error}"
         result.dropped.append(message)
@@ -160,20 +153,18 @@ class StreamLoop:
                  t0: float) -> None:
         timer = result.timer
         timer.add("decode", frame.decode_ms)
-        with timer.stage("preprocess"):
-            batch = self.predictor.preprocessor.center(frame.rgb)
-        with timer.stage("model"):
-            out = self.predictor.forward(batch)
-        raw = Pose(out["position"][0], out["quaternion"][0])
-        feature = out["feature"][0]
+        prediction = self.predictor.predict_center([frame.rgb])[0]
+        timer.add("preprocess", prediction.timings["preprocess"])
+        timer.add("model", prediction.timings["model"])
+        raw = prediction.pose
         refined = None
         if self.refiner is not None:
             with timer.stage("refine"):
-                refined = self.refiner.step(frame.rgb, raw, feature, new_segment, source.intrinsics)
+                refined = self.refiner.step(frame.rgb, raw, prediction.feature, new_segment, source.intrinsics)
         filtered, status, posenet_filtered = None, None, None
         if self.pose_filter is not None:
             with timer.stage("filter"):
-                posenet_noise = self.posenet_noise(self.pose_filter, out)
+                posenet_noise = self.posenet_noise(self.pose_filter, prediction)
                 noise = posenet_noise if refined is None or refined.source == "posenet" else refined.noise
                 step = self.pose_filter.step(raw if refined is None else refined.pose, frame.time_s, noise=noise)
                 if self.posenet_filter is not None:
@@ -201,10 +192,10 @@ class StreamLoop:
                                           "posenet" if refined is None else refined.source,
                                           0 if refined is None else refined.inliers, posenet_filtered))
 
-    def posenet_noise(self, pose_filter: PoseFilter, out: dict) -> MeasurementNoise:
+    def posenet_noise(self, pose_filter: PoseFilter, prediction: Prediction) -> MeasurementNoise:
         """PoseNet's uncertainty: the filter's nominal level scaled by the anchor head's confidence, or
         without one by the frame's feature distance to the training images."""
-        if "anchor_logits" in out:
-            return pose_filter.default_noise(anchor_noise_scale(out["anchor_logits"][0]))
-        feature = out["feature"][0]
-        return pose_filter.default_noise(1.0 if self.confidence is None else self.confidence.noise_scale(feature))
+        if prediction.confidence is not None:
+            return pose_filter.default_noise(anchor_noise_scale(prediction.confidence))
+        scale = 1.0 if self.confidence is None else self.confidence.noise_scale(prediction.feature)
+        return pose_filter.default_noise(scale)
