@@ -295,3 +295,13 @@ def anchor_noise_scale(top_probability: float, reference: float = 0.5,
     (p = 0.5) gets the nominal noise and one spread over many places far more. It predicts the head's
     own error better than the feature distance (docs/experiments.md)."""
     return float(np.clip((reference / max(float(top_probability), 1e-6)) ** 2, *bounds))
+
+
+def posenet_noise(pose_filter: PoseFilter, anchor_probability: float | None, feature: np.ndarray,
+                  feature_confidence: FeatureConfidence | None) -> MeasurementNoise:
+    """PoseNet's uncertainty for one frame: the filter's nominal level scaled by the anchor head's confidence
+    (its top probability), or without an anchor head by the feature distance to the training images."""
+    if anchor_probability is not None:
+        return pose_filter.default_noise(anchor_noise_scale(anchor_probability))
+    scale = 1.0 if feature_confidence is None else feature_confidence.noise_scale(feature)
+    return pose_filter.default_noise(scale)

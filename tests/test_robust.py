@@ -11,7 +11,6 @@ import numpy as np
 import pytest
 
 from reloc.datasets import Dataset, Intrinsics, open_dataset
-from reloc.geometry import position_error, rotation_error_deg
 from reloc.preprocess import load_rgb
 from reloc.robust import corruptions as C
 from reloc.robust.sequences import frame_numbers, stretches
@@ -169,38 +168,13 @@ def test_make_clips_writes_videos_and_datasets(tmp_path):
     assert not list(tmp_path.glob(".*"))  # no temporary leftovers
 
 
-# ----------------------------------------------------------------------------- the SIFT peer
-@pytest.fixture(scope="module")
-def mini_map(tmp_path_factory):
-    from reloc.robust.peer import build_map
-
-    folder = tmp_path_factory.mktemp("peer") / "sift_map"
-    return build_map(_mini_split("train"), folder, quiet=True), folder
-
-
-def test_peer_registers_a_query_on_a_small_map(mini_map):
-    from reloc.robust.peer import SiftLocalizer
-
-    sift_map, folder = mini_map
-    assert len(sift_map.points3D) > 500 and (folder / "map.npz").is_file() and (folder / "sparse").is_dir()
-    assert sift_map.info["mean_reprojection_error_px"] < 2.0
-    localizer = SiftLocalizer(sift_map)
-    query = _mini_split("test").frames[0]  # frame 31, just after the map's last frame
-    answer = localizer.localize(load_rgb(query.image_path))
-    assert answer.registered and answer.num_inliers >= 50
-    assert position_error(answer.pose, query.pose) < 0.1
-    assert rotation_error_deg(answer.pose, query.pose) < 1.0
-    noise = np.random.default_rng(0).integers(0, 256, (270, 480, 3), dtype=np.uint8)
-    failed = localizer.localize(cv2.GaussianBlur(noise, (0, 0), 8))
-    assert not failed.registered and failed.pose is None
-
-
-def test_eval_end_to_end_on_a_mini_dataset(tmp_path, mini_map):
-    """A tiny model, a 16+4 frame dataset folder, two corruptions at one level: table, JSON, plot."""
+# ----------------------------------------------------------------------------- the peer and PoseNet + map
+def test_eval_end_to_end_on_a_mini_dataset(tmp_path):
+    """A tiny model trained with its map on a 16+4 frame dataset folder, two corruptions at one level:
+    table, JSON, plot; the peer localises against the model's map, PoseNet + map falls back to PoseNet."""
     from reloc.robust.__main__ import main
     from reloc.train import TrainConfig, train
 
-    _, map_folder = mini_map
     data = tmp_path / "mini"
     (data / "images").mkdir(parents=True)
     meta = json.loads((_rooftop() / "transforms.json").read_text())
@@ -219,42 +193,26 @@ def test_eval_end_to_end_on_a_mini_dataset(tmp_path, mini_map):
         quiet=True,
     )
     out = tmp_path / "robust"
-    # The map of the same 16 frames (thumbnail retrieval, default settings) is reused, not rebuilt.
-    rc = main(
-        [
-            "eval",
-            str(model),
-            f"{data}:test",
-            "--corruptions",
-            "night,zoom",
-            "--levels",
-            "2",
-            "--retrieval",
-            "thumbnail",
-            "--map",
-            str(map_folder),
-            "--out",
-            str(out),
-            "--quiet",
-        ]
-    )
+    rc = main(["eval", str(model), f"{data}:test", "--corruptions", "night,zoom", "--levels", "2",
+               "--out", str(out), "--quiet"])
     assert rc == 0
     result = json.loads((out / "robust.json").read_text())
-    assert result["methods"]["sift"]["map_build"]["reused"] is True
-    for method in ("posenet", "posenet_kalman", "sift"):
+    assert result["methods"]["sift"]["map_build"]["reused"] is True  # the map reloc.train wrote
+    for method in ("posenet", "posenet_kalman", "sift", "posenet_map"):
         for corruption, level in (("clean", "0"), ("night", "2"), ("zoom", "2")):
             cell = result["results"][method][corruption][level]
-            assert {
-                "position_median",
-                "rotation_median",
-                "success_rate",
-                "ms_per_query",
-                "cpu_ms_per_query",
-            } <= set(cell)
-    clean_sift = result["results"]["sift"]["clean"]["0"]
-    assert clean_sift["registration_rate"] >= 0.75 and clean_sift["position_median"] < 0.2
+            assert {"position_median", "rotation_median", "success_rate", "ms_per_query",
+                    "cpu_ms_per_query"} <= set(cell)
+    clean = result["results"]
+    # a model trained for two steps retrieves poorly: half the clean frames register, and those precisely
+    assert clean["sift"]["clean"]["0"]["registration_rate"] >= 0.5
+    assert clean["sift"]["clean"]["0"]["position_median_registered"] < 0.05
+    for corruption, level in (("clean", "0"), ("night", "2"), ("zoom", "2")):  # never worse than either alone
+        fused = clean["posenet_map"][corruption][level]["success_rate"]
+        assert fused >= clean["sift"][corruption][level]["success_rate"]
+        assert fused >= clean["posenet"][corruption][level]["success_rate"] - 0.25  # one of 4 frames at most
     assert (out / "robust_severity.png").stat().st_size > 10_000
-    assert "## Clean images" in (out / "robust.md").read_text()
+    assert "PoseNet + map" in (out / "robust.md").read_text()
 
 
 def test_cli_bad_input_is_one_line(tmp_path, capsys):

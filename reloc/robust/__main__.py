@@ -1,4 +1,4 @@
-"""Robustness runs: corrupted clips, and PoseNet vs a SIFT + PnP peer on every corruption and level.
+"""Robustness runs: corrupted clips, and PoseNet vs the SIFT peer and PoseNet + map on every corruption and level.
 
     python -m reloc.robust make DATASET[:test] --out clips/ [--corruptions blur,night,...] [--levels 1-5]
     python -m reloc.robust eval MODEL DATASET[:test] --peer sift [--json out.json] [--peer-every 2]
@@ -57,29 +57,24 @@ def build_parser() -> argparse.ArgumentParser:
 
     ev = sub.add_parser(
         "eval",
-        help="the robustness table: PoseNet (+ Kalman) vs the SIFT peer",
+        help="the robustness table: PoseNet (+ Kalman), the SIFT peer and PoseNet + map",
         description="Print and save the robustness table (markdown, JSON with stable keys, "
-        "plot of median error vs severity). The SIFT map is built on the first run from the "
-        "dataset's train split and cached (default: beside the model, sift_map/).",
+        "plot of median error vs severity). The peer and PoseNet + map use the model's map (map/ beside "
+        "the model, as reloc.train writes it; built from the dataset's train split if missing).",
     )
     ev.add_argument("model", help="checkpoint written by reloc.train (model.pt)")
     ev.add_argument("dataset", help="DATASET or DATASET:split (default split: test)")
     ev.add_argument(
-        "--peer", choices=("sift", "none"), default="sift", help="the structure-based peer (default sift)"
+        "--peer", choices=("sift", "none"), default="sift",
+        help="sift: also the map rows (the SIFT peer and PoseNet + map); none: PoseNet only (default sift)"
     )
     ev.add_argument(
         "--peer-every",
         type=positive_int,
         default=1,
-        help="run the peer on every Nth test frame only (it is the slow one; default 1)",
+        help="run the map rows on every Nth test frame only (the slow ones; default 1)",
     )
-    ev.add_argument(
-        "--retrieval",
-        choices=("posenet", "thumbnail"),
-        default="posenet",
-        help="global descriptor the peer uses to pick its neighbours (default: PoseNet's feature)",
-    )
-    ev.add_argument("--map", help="SIFT map folder (default: MODEL's folder/sift_map)")
+    ev.add_argument("--map", help="the model's map folder (default: map/ beside MODEL, built there if missing)")
     ev.add_argument("--no-kalman", action="store_true", help="skip the PoseNet + Kalman filter rows")
     ev.add_argument(
         "--fps", type=positive_float, default=10.0, help="frame rate the Kalman filter assumes (default 10)"
@@ -138,15 +133,12 @@ def cmd_eval(args) -> int:
     from reloc.robust.report import markdown, plot_severity
 
     torch.set_num_threads(args.threads)
-    if args.peer_every < 1:
-        raise ValueError("--peer-every must be at least 1")
     config = RobustConfig(
         resolve_corruptions(args.corruptions),
         parse_levels(args.levels),
         args.seed,
         None if args.peer == "none" else args.peer,
         args.peer_every,
-        args.retrieval,
         not args.no_kalman,
         args.fps,
         args.bf16,

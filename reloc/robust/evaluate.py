@@ -1,14 +1,16 @@
-"""The robustness table: PoseNet (centre crop), PoseNet + Kalman filter and the SIFT peer on every
-corruption and level of a test split.
+"""The robustness table: PoseNet (centre crop), PoseNet + Kalman filter, the SIFT peer and PoseNet + map
+on every corruption and level of a test split.
 
 Methods (keys of ``results``):
   * ``posenet``: one centre crop per frame, one frame at a time (as in streaming);
   * ``posenet_kalman``: the same predictions through reloc.filter's Kalman filter set up as
-    ``reloc.run`` sets it up (incl. its per-frame feature confidence), run along the test split's
+    ``reloc.run`` sets it up (incl. PoseNet's per-frame confidence), run along the test split's
     sequential stretches (restarted at each);
-  * ``sift``: the structure-based peer (reloc.robust.peer). Its time per query includes the PoseNet
-    forward pass when retrieval uses PoseNet's feature. A query it cannot register counts as a
-    failure with infinite error.
+  * ``sift``: the structure-based peer: each frame on its own localised against the model's map
+    (reloc.refine.MapLocalizer: SIFT, retrieval by PoseNet's feature, PnP); its time per query includes
+    the PoseNet forward pass. A query it cannot register counts as a failure with infinite error;
+  * ``posenet_map``: PoseNet + map, as reloc.run refines a frame it has no track for: the map's pose
+    where the frame registers, PoseNet's where it does not.
 
 Success means within ``SUCCESS`` (1 unit and 10°). Medians with more than half the queries failed
 are infinite (``null`` in JSON). ``ms_per_query`` is the median wall time per query, ``cpu_ms_per_query``
@@ -28,17 +30,20 @@ import torch
 from tqdm import tqdm
 
 from reloc.checkpoint import Checkpoint, load_checkpoint
-from reloc.datasets import Dataset, open_dataset
+from reloc.datasets import open_dataset
+from reloc.features import grey
+from reloc.filter import posenet_noise
 from reloc.geometry import Pose, pose_errors
+from reloc.map import Camera, Map, build_map_for_model, folder_bytes, map_folder_for, resized, working_size
 from reloc.predict import Prediction, Predictor
 from reloc.preprocess import load_rgb
+from reloc.refine import MapLocalizer
 from reloc.robust.corruptions import SEVERITIES
 from reloc.robust.make import CLEAN, corrupt_clip
-from reloc.robust.peer import MAP_FILE, PeerConfig, SiftLocalizer, SiftMap, build_map, folder_bytes
 from reloc.robust.sequences import frame_numbers, stretches
 
 SUCCESS = (1.0, 10.0)  # (position in dataset units, rotation in degrees)
-METHODS = ("posenet", "posenet_kalman", "sift")
+METHODS = ("posenet", "posenet_kalman", "sift", "posenet_map")
 
 
 @dataclass
@@ -47,8 +52,7 @@ class RobustConfig:
     levels: list[int] = field(default_factory=lambda: list(SEVERITIES))
     seed: int = 0
     peer: str | None = "sift"  # or None: PoseNet only
-    peer_every: int = 1  # the peer localizes every Nth test frame (it is ~50x slower than PoseNet)
-    retrieval: str = "posenet"  # global descriptor for the peer's neighbours: "posenet" or "thumbnail"
+    peer_every: int = 1  # the map methods localise every Nth test frame (they are the slow ones)
     kalman: bool = True
     fps: float = 10.0  # the rate the filter assumes between consecutive frames
     bf16: bool = False
@@ -130,60 +134,22 @@ def kalman_poses(
         pose_filter, confidence = stream_filter(ckpt, fps)
         for pred, n in zip(preds[stretch], numbers[stretch]):
             t0 = clock()
-            scale = 1.0 if confidence is None else confidence.noise_scale(pred.feature)
-            out.append(pose_filter.step(pred.pose, float(n) / fps, scale).pose)
+            noise = posenet_noise(pose_filter, pred.confidence, pred.feature, confidence)
+            out.append(pose_filter.step(pred.pose, float(n) / fps, noise=noise).pose)
             times.append(clock() - t0)
     return out, np.array(times)
 
 
-def posenet_features(predictor: Predictor, dataset: Dataset, batch: int = 16) -> np.ndarray:
-    feats = []
-    for i in range(0, len(dataset), batch):
-        feats += [
-            p.feature
-            for p in predictor.predict_center([load_rgb(f.image_path) for f in dataset.frames[i : i + batch]])
-        ]
-    return np.stack(feats)
-
-
-def map_matches(map_dir: Path, train: Dataset, retrieval: str, model_path: Path, config: PeerConfig) -> bool:
-    """Whether the map in ``map_dir`` was built from this training split with these settings."""
-    try:
-        info = json.loads((map_dir / "manifest.json").read_text())
-    except (OSError, json.JSONDecodeError):
-        return False
-    return (
-        info.get("names") == [f.name for f in train.frames]
-        and info.get("retrieval") == retrieval
-        and {k: info.get("config", {}).get(k) for k in config.map_settings()} == config.map_settings()
-        and (retrieval != "posenet" or info.get("model") == _model_id(model_path))
-    )
-
-
-def _model_id(model_path: Path) -> dict:
-    st = Path(model_path).stat()
-    return {"path": str(Path(model_path).resolve()), "bytes": st.st_size, "mtime": st.st_mtime}
-
-
-def load_or_build_map(
-    map_dir: Path,
-    train: Dataset,
-    predictor: Predictor,
-    retrieval: str,
-    model_path: Path,
-    config: PeerConfig,
-    quiet: bool,
-) -> tuple[SiftMap, dict]:
-    build = {"reused": True}
-    if not map_matches(map_dir, train, retrieval, model_path, config):
-        t0 = time.perf_counter()
-        feats = posenet_features(predictor, train) if retrieval == "posenet" else None
-        build_map(train, map_dir, feats, config, retrieval, quiet)
-        info = json.loads((map_dir / "manifest.json").read_text())
-        info["model"] = _model_id(model_path) if retrieval == "posenet" else None
-        (map_dir / "manifest.json").write_text(json.dumps(info, indent=1))
-        build = {"reused": False, "seconds": time.perf_counter() - t0}
-    return SiftMap.load(map_dir), build
+def map_answers(localizer: MapLocalizer, images: list[np.ndarray], preds: list[Prediction],
+                camera: Camera) -> list[tuple[Pose | None, np.ndarray]]:
+    """Each frame on its own against the map: (pose or None, (wall, CPU) seconds of the localisation)."""
+    out = []
+    for image, pred in zip(images, preds, strict=True):
+        t0 = clock()
+        size = working_size(image.shape[1], image.shape[0], localizer.max_width)
+        solution, _, _ = localizer.localize(grey(resized(image, size)), camera.at_size(*size), pred.feature)
+        out.append((None if solution is None else solution.pose, clock() - t0))
+    return out
 
 
 # ----------------------------------------------------------------------------- the run
@@ -210,32 +176,22 @@ def run_robustness(
 
     localizer, peer_info = None, {}
     if config.peer == "sift":
-        map_dir = Path(map_dir) if map_dir else model_path.parent / "sift_map"
-        peer_config = PeerConfig()
-        sift_map, build = load_or_build_map(
-            map_dir,
-            open_dataset(dataset_path, "train"),
-            predictor,
-            config.retrieval,
-            model_path,
-            peer_config,
-            quiet,
-        )
-        localizer = SiftLocalizer(sift_map, peer_config)
-        peer_info = {
-            "map_dir": str(map_dir),
-            "map_build": build,
-            "retrieval": config.retrieval,
-            "config": peer_config.to_dict(),
-            "map_file_bytes": (map_dir / MAP_FILE).stat().st_size,
-            "map_folder_bytes": folder_bytes(map_dir),
-            "map_ram_bytes": sift_map.nbytes,
-            "map_points3D": len(sift_map.points3D),
-            "map_observations": len(sift_map.point_index),
-        }
+        map_dir = Path(map_dir) if map_dir else map_folder_for(model_path)
+        build = {"reused": map_dir.exists()}
+        if not map_dir.exists():
+            t0 = time.perf_counter()
+            build_map_for_model(dataset_path, model_path, map_dir, quiet=quiet)
+            build["seconds"] = time.perf_counter() - t0
+        the_map = Map.load(map_dir, model_path)
+        localizer = MapLocalizer(the_map)
+        camera = the_map.camera if test.intrinsics is None else Camera(test.intrinsics, the_map.camera.distortion)
+        peer_info = {"map_dir": str(map_dir), "map_build": build, "config": the_map.info.get("config", {}),
+                     "map_folder_bytes": folder_bytes(map_dir), "map_ram_bytes": the_map.size_bytes,
+                     "map_points3D": len(the_map.points3D), "map_observations": len(the_map.point_index),
+                     "retrieve": localizer.config.retrieve}
     peer_idx = np.arange(0, len(test), max(1, config.peer_every))
 
-    results: dict = {m: {} for m in METHODS if m != "sift" or localizer is not None}
+    results: dict = {m: {} for m in METHODS if m in ("posenet", "posenet_kalman") or localizer is not None}
     if not config.kalman:
         results.pop("posenet_kalman")
     per_frame: dict = {m: {} for m in results}
@@ -248,18 +204,14 @@ def run_robustness(
             filtered, filter_times = kalman_poses(ckpt, preds, names, config.fps)
             cells["posenet_kalman"] = (errors_with_failures(filtered, truth), net_times + filter_times, None)
         if localizer is not None:
-            answers = [
-                localizer.localize(images[i], preds[i].feature if config.retrieval == "posenet" else None)
-                for i in peer_idx
-            ]
-            times = np.array([[a.seconds, a.cpu_seconds] for a in answers])
-            if config.retrieval == "posenet":
-                times = times + net_times[peer_idx]  # the retrieval feature is part of the peer's work
-            cells["sift"] = (
-                errors_with_failures([a.pose for a in answers], [truth[i] for i in peer_idx]),
-                times,
-                np.array([a.registered for a in answers]),
-            )
+            answers = map_answers(localizer, [images[i] for i in peer_idx], [preds[i] for i in peer_idx], camera)
+            poses = [pose for pose, _ in answers]
+            registered = np.array([pose is not None for pose in poses])
+            times = np.array([t for _, t in answers]) + net_times[peer_idx]  # retrieval needs PoseNet's feature
+            peer_truth = [truth[i] for i in peer_idx]
+            cells["sift"] = (errors_with_failures(poses, peer_truth), times, registered)
+            fused = [pose or preds[i].pose for pose, i in zip(poses, peer_idx)]
+            cells["posenet_map"] = (errors_with_failures(fused, peer_truth), times, registered)
         for method, ((pos, rot), times, registered) in cells.items():
             results[method].setdefault(corruption, {})[str(level)] = summarize(pos, rot, times, registered)
             per_frame[method].setdefault(corruption, {})[str(level)] = {
@@ -292,7 +244,8 @@ def run_robustness(
             },
             **({"posenet_kalman": {"n_queries": len(test)}} if config.kalman else {}),
             **(
-                {"sift": {**peer_info, "n_queries": len(peer_idx), "query_indices": peer_idx.tolist()}}
+                {m: {**peer_info, "n_queries": len(peer_idx), "query_indices": peer_idx.tolist()}
+                 for m in ("sift", "posenet_map")}
                 if localizer is not None
                 else {}
             ),

@@ -21,10 +21,10 @@ from tqdm import tqdm
 
 from reloc.datasets import Dataset, Intrinsics
 from reloc.geometry import pose_to_nerfstudio
+from reloc.map import dataset_camera
 from reloc.preprocess import load_rgb
 from reloc.robust.corruptions import corrupt, frame_rng
 from reloc.robust.grid import save_grid
-from reloc.robust.peer import dataset_distortion
 from reloc.robust.sequences import frame_numbers
 
 CLEAN = "clean"
@@ -62,7 +62,7 @@ def transforms_json(
 ) -> dict:
     meta: dict = {}
     if intrinsics is not None:
-        distortion = dataset_distortion(dataset)
+        distortion = dataset_camera(dataset).distortion
         meta = {
             "camera_model": "OPENCV" if any(distortion) else "PINHOLE",
             "fl_x": intrinsics.fx,

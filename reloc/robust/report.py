@@ -6,8 +6,9 @@ from pathlib import Path
 
 import numpy as np
 
-LABELS = {"posenet": "PoseNet", "posenet_kalman": "PoseNet + Kalman", "sift": "SIFT + PnP"}
-COLOURS = {"posenet": "tab:blue", "posenet_kalman": "tab:green", "sift": "tab:red"}
+LABELS = {"posenet": "PoseNet", "posenet_kalman": "PoseNet + Kalman", "sift": "SIFT + PnP",
+          "posenet_map": "PoseNet + map"}
+COLOURS = {"posenet": "tab:blue", "posenet_kalman": "tab:green", "sift": "tab:red", "posenet_map": "tab:orange"}
 
 
 def _num(x: float | None, digits: int) -> str:
@@ -56,8 +57,9 @@ def clean_table(result: dict) -> list[str]:
             else "-"
         )
         if m == "sift":
-            s = methods["sift"]
-            mem = f"map {_mib(s['map_file_bytes'])} on disk ({_mib(s['map_folder_bytes'])} with the COLMAP model)"
+            mem = f"map {_mib(methods['sift']['map_folder_bytes'])} on disk"
+        elif m == "posenet_map":
+            mem = "model + map"
         else:
             p = methods["posenet"]
             mem = f"model {_mib(p['model_file_bytes'])} on disk ({_mib(p['parameter_bytes'])} of weights)"
@@ -106,10 +108,11 @@ def markdown(result: dict) -> str:
     if "sift" in methods:
         s = methods["sift"]
         lines.append(
-            f"SIFT peer: retrieval by {s['retrieval']} descriptor, {s['config']['query_neighbours']} "
-            f"neighbours per query, map of {s['map_points3D']} points; run on {s['n_queries']} of "
-            f"{result['n_frames']} frames (`--peer-every {cfg['peer_every']}`). Under `zoom` it assumes the "
-            "map's camera (the new intrinsics are unknown to it, as to PoseNet)."
+            f"SIFT peer: each frame alone against the model's map ({s['map_points3D']} points), the "
+            f"{s['retrieve']} map images nearest by PoseNet's feature, PnP + RANSAC; PoseNet + map: the "
+            f"peer's pose where it registers, PoseNet's where not; run on {s['n_queries']} of "
+            f"{result['n_frames']} frames (`--peer-every {cfg['peer_every']}`). Under `zoom` both assume the "
+            "map's camera (the new intrinsics are unknown to them, as to PoseNet)."
         )
     if "posenet_kalman" in result["results"]:
         lines.append(

@@ -16,9 +16,10 @@ from typing import Self
 
 from tqdm import tqdm
 
-from reloc.filter import FeatureConfidence, FilterConfig, MeasurementNoise, PoseFilter, anchor_noise_scale
+from reloc.filter import FeatureConfidence, FilterConfig, PoseFilter
+from reloc.filter import posenet_noise as noise_of
 from reloc.geometry import Pose, position_error, rotation_error_deg
-from reloc.predict import Prediction, Predictor
+from reloc.predict import Predictor
 from reloc.recording import Recorder
 from reloc.refine import Refiner
 from reloc.stream.prefetch import Prefetcher
@@ -164,7 +165,7 @@ class StreamLoop:
         filtered, status, posenet_filtered = None, None, None
         if self.pose_filter is not None:
             with timer.stage("filter"):
-                posenet_noise = self.posenet_noise(self.pose_filter, prediction)
+                posenet_noise = noise_of(self.pose_filter, prediction.confidence, prediction.feature, self.confidence)
                 noise = posenet_noise if refined is None or refined.source == "posenet" else refined.noise
                 step = self.pose_filter.step(raw if refined is None else refined.pose, frame.time_s, noise=noise)
                 if self.posenet_filter is not None:
@@ -191,11 +192,3 @@ class StreamLoop:
                                           status, new_segment, None if refined is None else refined.pose,
                                           "posenet" if refined is None else refined.source,
                                           0 if refined is None else refined.inliers, posenet_filtered))
-
-    def posenet_noise(self, pose_filter: PoseFilter, prediction: Prediction) -> MeasurementNoise:
-        """PoseNet's uncertainty: the filter's nominal level scaled by the anchor head's confidence, or
-        without one by the frame's feature distance to the training images."""
-        if prediction.confidence is not None:
-            return pose_filter.default_noise(anchor_noise_scale(prediction.confidence))
-        scale = 1.0 if self.confidence is None else self.confidence.noise_scale(prediction.feature)
-        return pose_filter.default_noise(scale)
