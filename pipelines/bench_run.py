@@ -1,7 +1,8 @@
 """Streaming speed: the 302 rooftop frames as a 480x270 H.264 video (made here, in a temporary folder) through
-the whole reloc.run pipeline (PyAV decoding in a background thread, preprocessing, PoseNet, Kalman filter,
-JPEG images + poses + errors + latencies logged to an .rrd) on this machine's CPU, for each inference backend
-side by side in one run.
+the whole reloc.run pipeline (PyAV decoding in a background thread, preprocessing, PoseNet, refinement
+against the model's map, Kalman filter, JPEG images + poses + errors + latencies logged to an .rrd) on this
+machine's CPU, for each inference backend side by side in one run, PoseNet only and refined (when the model
+has a map).
 
     python pipelines/bench_run.py [--model runs/rooftop/model.pt] [--backends torch,onnxruntime] [--threads 0]
                                   [--jpeg-quality 75] [--json out.json]
@@ -30,11 +31,12 @@ from common import ROOT, default_model  # also puts the project root on sys.path
 
 from reloc.checkpoint import load_checkpoint
 from reloc.datasets import open_dataset
+from reloc.map import Map
 from reloc.predict import Predictor
 from reloc.preprocess import load_rgb
-from reloc.run import RunOptions, run
+from reloc.run import RunOptions, load_map, run
 from reloc.stream.sources import VideoSource
-from reloc.stream.timing import streaming_threads
+from reloc.stream.timing import STAGES, streaming_threads
 from reloc.stream.tum import WithGroundTruth, write_tum
 
 FPS = 30
@@ -90,31 +92,35 @@ def model_only(predictor: Predictor, image: np.ndarray, repeats: int = 60) -> di
 
 
 def stream_once(ckpt, model: Path, video: Path, truth: Path, folder: Path, variant: str, threads: int,
-                jpeg_quality: int) -> dict:
+                jpeg_quality: int, the_map: Map | None) -> dict:
     from reloc.stream.tum import read_tum
 
     backend, bf16 = BACKENDS[variant]
     rrd = folder / f"bench_{variant}.rrd"
     source = WithGroundTruth(VideoSource(video), *read_tum(truth))
     summary, _ = run(ckpt, source, RunOptions(out=rrd, bf16=bf16, jpeg_quality=jpeg_quality, quiet=True,
-                                              threads=threads, backend=backend), str(model))
+                                              threads=threads, backend=backend, map=the_map), str(model))
     summary["rrd_bytes"] = rrd.stat().st_size
     summary["rrd_bytes_per_frame"] = rrd.stat().st_size / max(summary["frames"], 1)
     return summary
 
 
 def bench_variant(ckpt, model: Path, image: np.ndarray, video: Path, truth: Path, folder: Path, variant: str,
-                  threads: int, jpeg_quality: int) -> dict:
-    """The model alone, then the whole stream, with one backend on ``threads`` threads."""
+                  threads: int, jpeg_quality: int, the_map: Map | None) -> dict[str, dict]:
+    """The model alone, then the whole stream PoseNet only and (with a map) refined, with one backend on
+    ``threads`` threads."""
     backend, bf16 = BACKENDS[variant]
     torch.set_num_threads(threads)
     predictor = Predictor.from_checkpoint(ckpt, bf16, backend, model, threads, quiet=True)
     alone = model_only(predictor, image)
-    return {"model_only_ms": alone, **stream_once(ckpt, model, video, truth, folder, variant, threads, jpeg_quality)}
+    maps = {"PoseNet only": None, **({"refined": the_map} if the_map is not None else {})}
+    return {mode: {"model_only_ms": alone, **stream_once(ckpt, model, video, truth, folder, variant, threads,
+                                                         jpeg_quality, m)} for mode, m in maps.items()}
 
 
-def report(name: str, s: dict) -> str:
-    lat = " | ".join(f"{v['p50']:.1f} / {v['p95']:.1f}" for v in s["latency_ms"].values())
+def report(name: str, s: dict, stages: list[str]) -> str:
+    lat = " | ".join(f"{s['latency_ms'][k]['p50']:.1f} / {s['latency_ms'][k]['p95']:.1f}" if k in s["latency_ms"]
+                     else "-" for k in stages)
     alone = s["model_only_ms"]
     return (f"| {name} | {alone['p50']:.1f} / {alone['p95']:.1f} | {s['frames']} | {s['fps']:.1f} | {lat} "
             f"| {s['rrd_bytes_per_frame'] / 1024:.1f} KiB |")
@@ -137,18 +143,19 @@ def main() -> int:
           f"load average before: {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
     results = {"model": str(model), "cpu": cpu_model(), "cpu_count": os.cpu_count(), "load_before": os.getloadavg()}
     image = load_rgb(open_dataset(args.data, "test").frames[0].image_path)
-    rows, stages = [], []
+    the_map = load_map(str(model), None, None)  # the model's map, when it has one
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
         video, truth, n = make_video(args.data, folder)
         print(f"video: {n} frames, 480x270, {video.stat().st_size / 1024:.0f} KiB")
         for variant in args.backends.split(","):
             for threads in thread_counts:
-                name = f"{variant}, {threads} thread{'s' if threads > 1 else ''}"
-                s = bench_variant(ckpt, model, image, video, truth, folder, variant, threads, args.jpeg_quality)
-                results[name] = s
-                stages = list(s["latency_ms"])
-                rows.append(report(name, s))
+                for mode, s in bench_variant(ckpt, model, image, video, truth, folder, variant, threads,
+                                             args.jpeg_quality, the_map).items():
+                    results[f"{variant}, {threads} thread{'s' if threads > 1 else ''}, {mode}"] = s
+    runs = {k: v for k, v in results.items() if isinstance(v, dict) and "latency_ms" in v}
+    stages = [k for k in STAGES if any(k in s["latency_ms"] for s in runs.values())]
+    rows = [report(name, s, stages) for name, s in runs.items()]
     print(f"\n| backend | model alone p50 / p95 ms | frames | fps | {' | '.join(f'{k} p50 / p95 ms' for k in stages)} "
           "| .rrd per frame |")
     print("|---" * (len(stages) + 5) + "|")
