@@ -48,6 +48,7 @@ class RefineConfig:
     klt_levels: int = 3
     gate_fraction: float = 0.25  # disagreement with PoseNet beyond this fraction of the scene extent ...
     gate_deg: float = 45.0  # ... or these many degrees: localise against the map
+    max_width: int = 640  # frames are downscaled to at most this width for matching and tracking
     covariance_inflation: float = 3.0  # the linearised PnP covariance is optimistic (map and match errors)
 
 
@@ -159,7 +160,7 @@ class MapLocalizer:
         self.config = config
         info = the_map.info.get("config", {})
         self.extract = FeatureExtractor(info.get("max_keypoints", 1024))
-        self.max_width = int(info.get("max_width", 640))
+        self.max_width = config.max_width
         self.descriptors = the_map.descriptors.astype(np.float32)
         self.optical_axes = np.stack([quat_to_rotmat(q)[:, 2] for q in the_map.quaternions])
 
