@@ -24,7 +24,7 @@ bench-rooftop:
 bench-run:
     {{py}} pipelines/bench_run.py
 
-# Kalman filter on the rooftop test stretches: raw vs filtered
+# the rooftop test stretches through reloc.run with the map: PoseNet raw / filtered, refined, fused
 bench-filter:
     {{py}} pipelines/rooftop_filter.py
 
@@ -33,6 +33,10 @@ bench-filter:
 bench-label MODE="folder" *ARGS:
     {{py}} pipelines/rooftop_label.py {{MODE}} {{ARGS}}
 
-# robustness table: corruptions x severities, PoseNet vs SIFT peer
+# robustness table: corruptions x severities, PoseNet, the SIFT peer and PoseNet + map
 bench-robust:
     {{py}} pipelines/rooftop_robust.py
+
+# long run: a synthetic 1080p video of MINUTES minutes, memory and fps per minute, the .rrd verified
+soak MINUTES="10":
+    {{py}} pipelines/soak_run.py --minutes {{MINUTES}}

@@ -1,11 +1,11 @@
 """The robustness table on ../shared/data/rooftop: every corruption x levels 1-5, PoseNet (centre crop),
-PoseNet + Kalman filter and the SIFT + PnP peer, plus the corruption grid and the night clip.
+PoseNet + Kalman filter, the SIFT + PnP peer (the model's map) and PoseNet + map, plus the corruption grid
+and the night clip.
 
-    python pipelines/rooftop_robust.py [--model runs/rooftop/model.pt] [--peer-every 2] [--out runs/rooftop/robust]
+    python pipelines/rooftop_robust.py [--model runs/rooftop/model.pt] [--peer-every 1] [--out runs/rooftop/robust]
 
-One command, about 30 minutes on 2 cores: PoseNet sees all 70 test frames of every condition; the peer
-(about 50x slower) sees every second one (35), which --peer-every changes. The SIFT map is built once
-(about 3 minutes) and cached beside the model. Writes OUT/robust.md, OUT/robust.json,
+Every method sees all 70 test frames of every condition (--peer-every N: the map rows every Nth). The map
+is the one reloc.train wrote beside the model (built if missing). Writes OUT/robust.md, OUT/robust.json,
 OUT/robust_severity.png, OUT/grid.png and, with --clips, the night_3 clip under OUT/clips/.
 """
 
@@ -28,7 +28,7 @@ def main() -> int:
         "--model", help="checkpoint (default runs/rooftop/model.pt, else the newest runs/*/model.pt)"
     )
     p.add_argument("--out", help="output folder (default: MODEL's folder/robust)")
-    p.add_argument("--peer-every", type=int, default=2, help="the peer sees every Nth test frame (default 2)")
+    p.add_argument("--peer-every", type=int, default=1, help="the map rows see every Nth test frame (default 1)")
     p.add_argument("--levels", default="1-5")
     p.add_argument("--clips", action="store_true", help="also write the night_3 clip (mp4 + frames)")
     args = p.parse_args()

@@ -5,7 +5,8 @@ outside the package.
    video and its ground truth (TUM);
 2. reloc.train fits a small PoseNet on the train views (about two minutes on two CPU cores);
    both are cached under the user's cache directory, so the second run starts streaming at once;
-3. the test video is streamed with the Kalman filter into recordings/demo.rrd, errors against the truth.
+3. the test video is streamed, refined against the model's map (built beside it by reloc.train) and
+   filtered, into recordings/demo.rrd, errors against the truth.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from pathlib import Path
 
 from reloc import synth
 from reloc.checkpoint import CheckpointError, load_checkpoint
+from reloc.map import MAP_META, build_map_for_model, map_folder_for
 from reloc.stream.sources import VideoSource
 from reloc.stream.tum import WithGroundTruth, read_tum
 from reloc.train import TrainConfig, train
@@ -60,6 +62,8 @@ def prepare(root: Path | None = None, config: TrainConfig = DEMO_TRAIN, quiet: b
         t0 = time.perf_counter()
         train(scene, model.parent, config, val_split=None, quiet=quiet)
         say(quiet, f"trained in {time.perf_counter() - t0:.0f} s")
+    if not (map_folder_for(model) / MAP_META).is_file():  # a cache from before maps were built
+        build_map_for_model(scene, model, quiet=quiet)
     return scene, model
 
 
@@ -78,12 +82,13 @@ def say(quiet: bool, message: str) -> None:
 
 def run_demo(out: Path = DEMO_RECORDING, root: Path | None = None, config: TrainConfig = DEMO_TRAIN,
              quiet: bool = False) -> int:
-    from reloc.run import RunOptions, report
+    from reloc.run import RunOptions, load_map, report
 
     scene, model = prepare(root, config, quiet)
     source = WithGroundTruth(VideoSource(scene / "test.mp4"), *read_tum(scene / "test_groundtruth.txt"))
     say(quiet, f"streaming {scene / 'test.mp4'} through {model} ...")
-    code = report(load_checkpoint(model), source, RunOptions(out=out, quiet=quiet), str(model))
+    options = RunOptions(out=out, quiet=quiet, map=load_map(str(model), None, None))
+    code = report(load_checkpoint(model), source, options, str(model))
     if code == 0 and not quiet:
         print(f"(demo inputs cached in {demo_dir(root)}; try also: python -m reloc.run {scene}:test "
               f"--model {model} --filter none)", file=sys.stderr)

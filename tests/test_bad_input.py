@@ -293,7 +293,7 @@ def test_ctrl_c_mid_stream_closes_the_recording(tiny_model, tiny_scene, tmp_path
     from reloc.predict import Predictor
 
     calls = {"n": 0}
-    original = Predictor.forward
+    original = Predictor.infer
 
     def interrupted(self, batch):
         calls["n"] += 1
@@ -301,7 +301,7 @@ def test_ctrl_c_mid_stream_closes_the_recording(tiny_model, tiny_scene, tmp_path
             raise KeyboardInterrupt
         return original(self, batch)
 
-    monkeypatch.setattr(Predictor, "forward", interrupted)
+    monkeypatch.setattr(Predictor, "infer", interrupted)
     rrd, summary = tmp_path / "r.rrd", tmp_path / "s.json"
     code, _, err = call(run, [f"{tiny_scene}:test", "--model", tiny_model, "--out", rrd, "--summary", summary,
                               "--quiet"], capsys)

@@ -200,7 +200,7 @@ def test_demo_with_no_arguments_uses_its_cache(tmp_path, monkeypatch, capsys):
     assert model_path.is_file() and scene_dir.is_relative_to(tmp_path / "cache")
     assert run.main([]) == 0
     out = capsys.readouterr().out
-    assert "rerun recordings/demo.rrd" in out and "median error filtered" in out
+    assert "rerun recordings/demo.rrd" in out and "median error fused (output)" in out  # refined: it has a map
     verify(tmp_path / "recordings" / "demo.rrd")
     assert len(read_back(tmp_path / "recordings" / "demo.rrd")["/world/camera/image"]) == 30
 
