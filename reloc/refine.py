@@ -49,6 +49,8 @@ class RefineConfig:
     gate_fraction: float = 0.25  # disagreement with PoseNet beyond this fraction of the scene extent ...
     gate_deg: float = 45.0  # ... or these many degrees: localise against the map
     max_width: int = 640  # frames are downscaled to at most this width for matching and tracking
+    max_off_map: float = 0.25  # a map pose farther than this fraction of the map's extent from every map
+    #                            camera is refused (wrong intrinsics or wrong matches put it far outside)
     covariance_inflation: float = 3.0  # the linearised PnP covariance is optimistic (map and match errors)
 
 
@@ -163,6 +165,8 @@ class MapLocalizer:
         self.max_width = config.max_width
         self.descriptors = the_map.descriptors.astype(np.float32)
         self.optical_axes = np.stack([quat_to_rotmat(q)[:, 2] for q in the_map.quaternions])
+        extent = float(np.linalg.norm(np.ptp(the_map.positions, axis=0)))
+        self.max_distance = config.max_off_map * extent
 
     def candidate_images(self, feature: np.ndarray, prior: Pose | None) -> np.ndarray:
         """The map images nearest by the model's feature, and with a recent pose the map cameras nearest
@@ -193,8 +197,13 @@ class MapLocalizer:
             return None, np.zeros((0, 2)), np.zeros((0, 3))
         guided = self.guided(query, rows, camera, solution)
         if guided is None:
-            return solution, xy[solution.inliers], xyz[solution.inliers]
+            guided = solution, xy[solution.inliers], xyz[solution.inliers]
+        if not self.near_the_map(guided[0].pose):
+            return None, np.zeros((0, 2)), np.zeros((0, 3))
         return guided
+
+    def near_the_map(self, pose: Pose) -> bool:
+        return float(np.min(np.linalg.norm(self.map.positions - pose.position, axis=1))) <= self.max_distance
 
     def guided(self, query, rows: np.ndarray, camera: Camera,
                solution: PnPSolution) -> tuple[PnPSolution, np.ndarray, np.ndarray] | None:

@@ -203,3 +203,21 @@ def test_tracker_alone_follows_points_with_their_3d_positions(plane_map):
     tracker.start(image0, xy, xyz, solution)
     moved = tracker.track(cv2.cvtColor(render(tex, truth1), cv2.COLOR_RGB2GRAY), Camera(K))
     assert moved is not None and position_error(moved.pose, truth1) < 0.01
+
+
+def test_a_frame_seen_through_another_lens_is_refused_not_placed_far_away(plane_map):
+    """Zoomed 1.5x but localised with the map's focal length, PnP explains the frame by a camera much closer
+    to the plane than any map camera: refused, so PoseNet's pose is kept instead of a wrong one."""
+    global K
+    tex, truth = texture(), camera_pose(0.0)
+    nominal = K
+    try:
+        K = Intrinsics(nominal.fx * 1.5, nominal.fy * 1.5, nominal.cx, nominal.cy, W, H)
+        zoomed = render(tex, truth)
+    finally:
+        K = nominal
+    refiner = Refiner(plane_map, extent=10.0, config=RefineConfig(latency_frames=0))
+    feature = np.eye(1, 16, 3, dtype=np.float32)[0]
+    out = refiner.step(zoomed, truth, feature, True, K)
+    assert out.source == "posenet"
+    assert refiner.step(render(tex, truth), truth, feature, True, K).source == "map"  # the right lens works
