@@ -152,6 +152,9 @@ def pnp_covariance(obj, img, rvec, tvec, K, dist) -> tuple[np.ndarray, float]:
     return position_cov, rotation_std
 
 
+NOT_LOCALISED = (None, np.zeros((0, 2)), np.zeros((0, 3)))  # MapLocalizer.localize's answer on failure
+
+
 class MapLocalizer:
     """One frame against the map: retrieval, matching, PnP, then guided matching of every point of the
     retrieved images that the first pose projects into the frame (more and better spread inliers: a
@@ -187,20 +190,18 @@ class MapLocalizer:
                                for i in self.candidate_images(feature, prior)])
         m = match(query.descriptors, self.descriptors[rows])
         if len(m) == 0:
-            return None, np.zeros((0, 2)), np.zeros((0, 3))
+            return NOT_LOCALISED
         points = self.map.point_index[rows[m[:, 1]]]
         # one 2D keypoint per 3D point: the same point is often matched through several map images
         _, first = np.unique(points, return_index=True)
         xy, xyz = query.xy[m[first, 0]], self.map.points3D[points[first]]
         solution = solve_pnp(xy, xyz, camera, self.config)
         if solution is None:
-            return None, np.zeros((0, 2)), np.zeros((0, 3))
+            return NOT_LOCALISED
         guided = self.guided(query, rows, camera, solution)
         if guided is None:
             guided = solution, xy[solution.inliers], xyz[solution.inliers]
-        if not self.near_the_map(guided[0].pose):
-            return None, np.zeros((0, 2)), np.zeros((0, 3))
-        return guided
+        return guided if self.near_the_map(guided[0].pose) else NOT_LOCALISED
 
     def near_the_map(self, pose: Pose) -> bool:
         return float(np.min(np.linalg.norm(self.map.positions - pose.position, axis=1))) <= self.max_distance
@@ -221,7 +222,7 @@ class MapLocalizer:
         sim = np.einsum("ij,ij->i", self.descriptors[rows[first]][point_row], query.descriptors[keypoint])
         good = sim > self.config.guided_similarity
         point_row, keypoint, sim = point_row[good], keypoint[good], sim[good]
-        # most similar pairs first; each point and each keypoint used once
+        # greedy, most similar pairs first: a pair is kept when it is the best of its point and of its keypoint
         order = np.argsort(-sim, kind="stable")
         point_row, keypoint = point_row[order], keypoint[order]
         _, first_kp = np.unique(keypoint, return_index=True)
@@ -236,6 +237,8 @@ class MapLocalizer:
         if refined is None or len(refined.inliers) < len(solution.inliers):
             return None
         return refined, xy[refined.inliers], xyz[refined.inliers]
+
+
 class Tracker:
     """Pyramidal Lucas-Kanade on the inlier keypoints of the last frame, keeping their 3D points."""
 
