@@ -14,6 +14,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Self
 
+import numpy as np
 from tqdm import tqdm
 
 from reloc.filter import FeatureConfidence, FilterConfig, PoseFilter
@@ -48,22 +49,37 @@ class DeferredInterrupt:
             signal.signal(signal.SIGINT, self._previous)
 
 
-@dataclass
 class FrameRecord:
-    """What the loop keeps of a processed frame (no pixels)."""
+    """What the loop keeps of a processed frame (no pixels). Its poses are packed into one small array:
+    a long stream keeps a record per frame, and five Pose objects a frame cost about 1 KB each minute
+    of video at 30 fps would keep for good."""
 
-    index: int
-    time_s: float
-    name: str
-    raw: Pose
-    filtered: Pose | None
-    truth: Pose | None
-    filter_status: str | None
-    new_segment: bool  # first frame after a gap (or the first frame): trajectories break here
-    refined: Pose | None = None  # the refiner's pose (PoseNet's own where refinement failed); None: off
-    source: str = "posenet"  # where the refined pose came from: "map", "tracked" or "posenet"
-    inliers: int = 0
-    posenet_filtered: Pose | None = None  # PoseNet alone through its own filter (with refinement on)
+    __slots__ = ("_poses", "filter_status", "index", "inliers", "name", "new_segment", "source", "time_s")
+    POSES = ("raw", "filtered", "truth", "refined", "posenet_filtered")
+
+    def __init__(self, index: int, time_s: float, name: str, raw: Pose, filtered: Pose | None, truth: Pose | None,
+                 filter_status: str | None, new_segment: bool, refined: Pose | None = None,
+                 source: str = "posenet", inliers: int = 0, posenet_filtered: Pose | None = None):
+        """``new_segment``: first frame after a gap (or the first frame), where trajectories break;
+        ``refined``: the refiner's pose (PoseNet's own where refinement failed; None: refinement off);
+        ``source``: where it came from ("map", "tracked", "posenet"); ``posenet_filtered``: PoseNet alone
+        through its own filter (with refinement on)."""
+        self.index, self.time_s, self.name = index, time_s, name
+        self.filter_status, self.new_segment, self.source, self.inliers = filter_status, new_segment, source, inliers
+        self._poses = np.full((len(self.POSES), 7), np.nan)
+        for row, pose in enumerate((raw, filtered, truth, refined, posenet_filtered)):
+            if pose is not None:
+                self._poses[row] = np.concatenate([pose.position, pose.quaternion])
+
+    def _pose(self, row: int) -> Pose | None:
+        values = self._poses[row]
+        return None if np.isnan(values[0]) else Pose(values[:3], values[3:])
+
+    raw = property(lambda self: self._pose(0))
+    filtered = property(lambda self: self._pose(1))
+    truth = property(lambda self: self._pose(2))
+    refined = property(lambda self: self._pose(3))
+    posenet_filtered = property(lambda self: self._pose(4))
 
 
 @dataclass

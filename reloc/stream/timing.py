@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from array import array
 from collections import defaultdict
 from contextlib import contextmanager
 
@@ -17,7 +18,7 @@ class StageTimer:
     """Collects one duration per stage per frame, in milliseconds."""
 
     def __init__(self):
-        self.samples: dict[str, list[float]] = defaultdict(list)
+        self.samples: dict[str, array] = defaultdict(lambda: array("d"))  # 8 bytes a sample, for long streams
         self.current: dict[str, float] = {}
 
     @contextmanager
