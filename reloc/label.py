@@ -210,41 +210,6 @@ def camera_records(rec) -> list[dict]:
     return out
 
 
-def record_reconstruction(rec, poses: dict[str, Pose], path: str, test_names: set[str]) -> None:
-    """Rerun recording of the model: sparse points (coloured) and one camera frustum per frame."""
-    import rerun as rr
-
-    from reloc.geometry import quat_wxyz_to_xyzw
-
-    stream = rr.RecordingStream("reloc_label")
-    stream.save(path)
-    stream.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
-    points = rec.points3D.values()
-    stream.log("world/points", rr.Points3D([p.xyz for p in points], colors=[p.color for p in points],
-                                           radii=rr.Radius.ui_points(1.5)), static=True)
-    for group in ("train", "test"):  # each video's path, in frame order
-        names = sorted(n for n in poses if (n in test_names) == (group == "test"))
-        if len(names) > 1:
-            strip = np.array([poses[n].position for n in names])
-            stream.log(f"world/trajectory/{group}", rr.LineStrips3D([strip]), static=True)
-    centres = np.array([p.position for p in poses.values()])
-    frustum = 0.03 * float(np.ptp(centres, axis=0).max())  # frustum size: a small fraction of the scene
-    for image in rec.images.values():
-        if not image.has_pose:
-            continue
-        pose, cam = poses[image.name], image.camera
-        group = "test" if image.name in test_names else "train"
-        entity = f"world/cameras/{group}/{Path(image.name).stem}"
-        rotation = rr.Quaternion(xyzw=quat_wxyz_to_xyzw(pose.quaternion))
-        stream.log(entity, rr.Transform3D(translation=pose.position, quaternion=rotation), static=True)
-        pinhole = rr.Pinhole(focal_length=[cam.focal_length_x, cam.focal_length_y],
-                             principal_point=[cam.principal_point_x, cam.principal_point_y],
-                             resolution=[cam.width, cam.height], camera_xyz=rr.ViewCoordinates.RDF,
-                             image_plane_distance=frustum)
-        stream.log(f"{entity}/image", pinhole, static=True)
-    stream.flush()
-
-
 # ----------------------------------------------------------------------------- the pipeline
 def has_pose(model, name: str) -> bool:
     image = model.find_image_with_name(name)
@@ -361,6 +326,8 @@ def build_dataset(source: Path, tmp: Path, cfg: LabelConfig, test_source: Path |
             "options": {k: v for k, v in asdict(cfg).items() if k != "sfm"} | {"sfm": asdict(o)},
         }
         if cfg.rrd:
+            from reloc.recording import record_reconstruction  # rerun only when a recording is asked for
+
             record_reconstruction(model, poses, cfg.rrd, set(test_names))
         bar.update(1)
     if cfg.keep_database:

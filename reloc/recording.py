@@ -1,4 +1,5 @@
-"""Every Rerun call of reloc: the entity paths, the timelines, the blueprint, and the logging of one frame.
+"""Every Rerun call of reloc: the entity paths, the timelines, the blueprint, the logging of one frame, and
+reloc.label's recording of a reconstruction (``record_reconstruction``).
 
 Entity paths (3D data under ``world``, in the dataset's own coordinates and units):
   world                          ViewCoordinates: the axis closest to the training cameras' "up"
@@ -307,3 +308,35 @@ class Recorder:
         self.rec.disconnect()
         if self._partial is not None:
             self._partial.unlink(missing_ok=True)
+
+
+# ----------------------------------------------------------------------------- reloc.label's reconstruction
+def record_reconstruction(rec, poses: dict[str, Pose], path: str, test_names: set[str]) -> None:
+    """reloc.label's recording of a pycolmap reconstruction: sparse points (coloured), each video's path and
+    one camera frustum per frame."""
+    stream = rr.RecordingStream(f"{APPLICATION_ID}_label")
+    stream.save(path)
+    stream.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+    points = rec.points3D.values()
+    stream.log("world/points", rr.Points3D([p.xyz for p in points], colors=[p.color for p in points],
+                                           radii=rr.Radius.ui_points(1.5)), static=True)
+    for group in ("train", "test"):  # each video's path, in frame order
+        names = sorted(n for n in poses if (n in test_names) == (group == "test"))
+        if len(names) > 1:
+            strip = np.array([poses[n].position for n in names])
+            stream.log(f"world/trajectory/{group}", rr.LineStrips3D([strip]), static=True)
+    centres = np.array([p.position for p in poses.values()])
+    frustum = 0.03 * float(np.ptp(centres, axis=0).max())  # frustum size: a small fraction of the scene
+    for image in rec.images.values():
+        if not image.has_pose:
+            continue
+        pose, cam = poses[image.name], image.camera
+        group = "test" if image.name in test_names else "train"
+        entity = f"world/cameras/{group}/{Path(image.name).stem}"
+        stream.log(entity, transform(pose), static=True)
+        pinhole = rr.Pinhole(focal_length=[cam.focal_length_x, cam.focal_length_y],
+                             principal_point=[cam.principal_point_x, cam.principal_point_y],
+                             resolution=[cam.width, cam.height], camera_xyz=rr.ViewCoordinates.RDF,
+                             image_plane_distance=frustum)
+        stream.log(f"{entity}/image", pinhole, static=True)
+    stream.flush()
