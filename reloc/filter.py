@@ -190,11 +190,10 @@ class PoseFilter:
         self._q_nominal = None
         self._last_time = None
 
-    def step(self, measured: Pose, time_s: float, noise_scale: float = 1.0,
-             noise: MeasurementNoise | None = None) -> FilterStep:
-        """The measurement's uncertainty is ``noise`` when given (e.g. from a PnP solution), else the
-        configured levels with their std multiplied by ``noise_scale`` (see :class:`FeatureConfidence`)."""
-        noise = noise or self.default_noise(noise_scale)
+    def step(self, measured: Pose, time_s: float, noise: MeasurementNoise | None = None) -> FilterStep:
+        """The measurement's uncertainty is ``noise`` (a PnP solution's covariance, PoseNet's confidence:
+        see :func:`posenet_noise`), or the configured levels."""
+        noise = noise or self.default_noise()
         if self._needs_restart(time_s):
             return self._start(measured, time_s, noise)
         self._predict(time_s - self._last_time)

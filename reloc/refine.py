@@ -171,6 +171,11 @@ class MapLocalizer:
         extent = float(np.linalg.norm(np.ptp(the_map.positions, axis=0)))
         self.max_distance = config.max_off_map * extent
 
+    def working_view(self, rgb: np.ndarray, camera: Camera) -> tuple[np.ndarray, Camera]:
+        """The frame as matching and tracking see it: grey, at most ``max_width`` wide, with its camera."""
+        size = working_size(rgb.shape[1], rgb.shape[0], self.max_width)
+        return grey(resized(rgb, size)), camera.at_size(*size)
+
     def candidate_images(self, feature: np.ndarray, prior: Pose | None) -> np.ndarray:
         """The map images nearest by the model's feature, and with a recent pose the map cameras nearest
         to it that look the same way (retrieval alone fails where PoseNet's feature is ambiguous)."""
@@ -316,18 +321,14 @@ class Refiner:
         self.job = None  # a localisation of the previous segment is not used
         self.last_pose = None
 
-    def working_camera(self, intrinsics: Intrinsics | None, size: tuple[int, int]) -> Camera:
-        """The frame's camera at the working size: its own intrinsics, or the map's lens at that size."""
+    def frame_camera(self, intrinsics: Intrinsics | None) -> Camera:
+        """The frame's camera: its own intrinsics with the map's distortion, or the map's lens."""
         cam = self.localizer.map.camera
-        if intrinsics is None:
-            return cam.at_size(*size)
-        return Camera(intrinsics.scaled_to(*size), cam.distortion)
+        return cam if intrinsics is None else Camera(intrinsics, cam.distortion)
 
     def step(self, rgb: np.ndarray, posenet: Pose, feature: np.ndarray, new_segment: bool,
              intrinsics: Intrinsics | None = None) -> Refined:
-        size = working_size(rgb.shape[1], rgb.shape[0], self.localizer.max_width)
-        image = grey(resized(rgb, size))
-        camera = self.working_camera(intrinsics, size)
+        image, camera = self.localizer.working_view(rgb, self.frame_camera(intrinsics))
         if new_segment:
             self.reset()
         solution, source = None, "posenet"
@@ -348,7 +349,7 @@ class Refiner:
         if solution is None:
             return Refined(posenet, "posenet")
         self.last_pose = solution.pose
-        scale = rgb.shape[1] / size[0]  # keypoints are reported in the frame's own pixels
+        scale = rgb.shape[1] / image.shape[1]  # keypoints are reported in the frame's own pixels
         return Refined(solution.pose, source, len(solution.inliers), solution.position_cov,
                        solution.rotation_std_deg, self.tracker.xy * scale)
 

@@ -31,10 +31,9 @@ from tqdm import tqdm
 
 from reloc.checkpoint import Checkpoint, load_checkpoint
 from reloc.datasets import open_dataset
-from reloc.features import grey
 from reloc.filter import posenet_noise
 from reloc.geometry import Pose, pose_errors
-from reloc.map import Camera, Map, build_map_for_model, folder_bytes, map_folder_for, resized, working_size
+from reloc.map import Camera, Map, build_map_for_model, folder_bytes, map_folder_for
 from reloc.predict import Prediction, Predictor
 from reloc.preprocess import load_rgb
 from reloc.refine import MapLocalizer
@@ -146,8 +145,7 @@ def map_answers(localizer: MapLocalizer, images: list[np.ndarray], preds: list[P
     out = []
     for image, pred in zip(images, preds, strict=True):
         t0 = clock()
-        size = working_size(image.shape[1], image.shape[0], localizer.max_width)
-        solution, _, _ = localizer.localize(grey(resized(image, size)), camera.at_size(*size), pred.feature)
+        solution, _, _ = localizer.localize(*localizer.working_view(image, camera), pred.feature)
         out.append((None if solution is None else solution.pose, clock() - t0))
     return out
 
