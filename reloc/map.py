@@ -90,8 +90,9 @@ class Map:
     points3D: np.ndarray  # (P, 3)
     info: dict = field(default_factory=dict)  # features, config, model hash, build statistics
 
-    def rows(self, i: int) -> slice:
-        return slice(int(self.offsets[i]), int(self.offsets[i + 1]))
+    def rows(self, i: int) -> np.ndarray:
+        """Indices of image ``i``'s observations (rows of ``descriptors`` and ``point_index``)."""
+        return np.arange(self.offsets[i], self.offsets[i + 1])
 
     def nearest_images(self, feature: np.ndarray, k: int) -> np.ndarray:
         return nearest_by_cosine(feature, self.retrieval, k)

@@ -191,8 +191,7 @@ class MapLocalizer:
                  prior: Pose | None = None) -> tuple[PnPSolution | None, np.ndarray, np.ndarray]:
         """(solution or None, its inlier keypoints, their 3D points) at the working resolution."""
         query = self.extract(grey_image)
-        rows = np.concatenate([np.arange(self.map.offsets[i], self.map.offsets[i + 1])
-                               for i in self.candidate_images(feature, prior)])
+        rows = np.concatenate([self.map.rows(i) for i in self.candidate_images(feature, prior)])
         m = match(query.descriptors, self.descriptors[rows])
         if len(m) == 0:
             return NOT_LOCALISED
