@@ -33,6 +33,10 @@ bench-filter:
 bench-label MODE="folder" *ARGS:
     {{py}} pipelines/rooftop_label.py {{MODE}} {{ARGS}}
 
+# labelling a four-fold symmetric object on a repeated floor: an orbit video or a ring of stills (--small)
+bench-label-synthetic MODE="orbit" *ARGS:
+    {{py}} pipelines/label_synthetic.py {{MODE}} {{ARGS}}
+
 # robustness table: corruptions x severities, PoseNet, the SIFT peer and PoseNet + map
 bench-robust:
     {{py}} pipelines/rooftop_robust.py

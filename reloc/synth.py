@@ -64,10 +64,11 @@ def intrinsics(width: int = WIDTH, height: int = HEIGHT) -> Intrinsics:
 
 
 # ----------------------------------------------------------------------------- scene
-def make_texture(width_m: float, height_m: float, seed: int) -> np.ndarray:
+def make_texture(width_m: float, height_m: float, seed: int,
+                 pixels_per_metre: float = PIXELS_PER_METRE) -> np.ndarray:
     """A unique pattern per surface: a coloured gradient, random shapes and a large label."""
     rng = np.random.default_rng(seed)
-    w, h = max(16, int(width_m * PIXELS_PER_METRE)), max(16, int(height_m * PIXELS_PER_METRE))
+    w, h = max(16, int(width_m * pixels_per_metre)), max(16, int(height_m * pixels_per_metre))
     base = rng.uniform(60, 200, 3)
     ramp = np.linspace(0.7, 1.3, w)[None, :, None] * np.linspace(1.2, 0.8, h)[:, None, None]
     tex = np.clip(base * ramp, 0, 255).astype(np.uint8).copy()
@@ -90,9 +91,12 @@ def make_texture(width_m: float, height_m: float, seed: int) -> np.ndarray:
 
 
 def _quad(axis: int, offset: float, ranges, facing: int, seed: int, brightness: float) -> Quad:
-    """The texture is laid out so that it reads left-to-right, upright, when seen from the facing side."""
     (a0, a1), (b0, b1) = ranges
-    tex = make_texture(a1 - a0, b1 - b0, seed)
+    return oriented_quad(axis, offset, ranges, facing, make_texture(a1 - a0, b1 - b0, seed), brightness)
+
+
+def oriented_quad(axis: int, offset: float, ranges, facing: int, tex: np.ndarray, brightness: float) -> Quad:
+    """The texture is laid out so that it reads left-to-right, upright, when seen from the facing side."""
     if axis != 2:
         tex = tex[::-1]  # texture rows run down, z runs up
         normal = np.zeros(3)
