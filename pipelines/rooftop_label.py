@@ -12,7 +12,9 @@ our camera centres to the reference ``transforms.json`` centres with a similarit
 frames registered, camera-centre RMSE (absolute and as % of the scene extent = the largest side of the
 reference centres' bounding box), median / max rotation difference, reprojection error, points, timings,
 and the machine load (`uptime`) next to the wall time, since the CPU is shared.
-Pass: >= 95 % registered, RMSE <= 1 % of extent, median rotation difference <= 1 degree.
+Pass (issue 15): >= 98 % of the frames registered and within 2 % of the extent of the reference, RMSE
+<= 1 % of the extent, median rotation difference <= 1 degree. ``--repeat 3`` labels three times and
+reports how far the runs' camera centres are apart (aligned to each other, % of the extent).
 """
 
 from __future__ import annotations
@@ -34,7 +36,7 @@ sys.path.insert(0, str(ROOT))
 
 from reloc.datasets import open_dataset
 from reloc.geometry import rotation_error_deg, umeyama_sim3
-from reloc.label import LabelConfig, label
+from reloc.label import LabelConfig, LabelError, label
 from reloc.sfm import SfmOptions
 
 REFERENCE = ROOT.parent / "shared" / "data" / "rooftop"
@@ -95,9 +97,29 @@ def compare(dataset: Path, from_video: bool, total: int) -> dict:
         "rmse": rmse, "extent": extent, "rmse_pct_extent": 100 * rmse / extent,
         "position_error_median": float(np.median(err)), "position_error_max": float(err.max()),
         "rotation_diff_median_deg": float(np.median(rot)), "rotation_diff_max_deg": float(rot.max()),
+        "within_2pct": int((err <= 0.02 * extent).sum()),
     }
-    out["pass"] = bool(out["registered_pct"] >= 95 and out["rmse_pct_extent"] <= 1
+    out["within_2pct_pct"] = 100 * out["within_2pct"] / total
+    out["pass"] = bool(out["within_2pct_pct"] >= 98 and out["rmse_pct_extent"] <= 1
                        and out["rotation_diff_median_deg"] <= 1)
+    return out
+
+
+def agreement(runs: list[Path], from_video: bool, extent: float) -> dict:
+    """How far apart the camera centres of repeated runs are: each run aligned (Sim3) to the first on
+    the frames both registered; the largest centre difference, in % of the reference extent."""
+    def centres(dataset: Path) -> dict:
+        return {reference_name(f.name, from_video): f.pose.position for f in open_dataset(dataset, "all").frames}
+
+    first = centres(runs[0])
+    out = {"runs": len(runs), "registered": [len(first)], "max_difference_pct_extent": []}
+    for run in runs[1:]:
+        other = centres(run)
+        names = sorted(set(first) & set(other))
+        A, B = np.array([other[n] for n in names]), np.array([first[n] for n in names])
+        diff = np.linalg.norm(umeyama_sim3(A, B).apply_points(A) - B, axis=1)
+        out["registered"].append(len(other))
+        out["max_difference_pct_extent"].append(float(100 * diff.max() / extent))
     return out
 
 
@@ -108,6 +130,7 @@ def print_result(mode: str, result: dict, report: dict | None) -> None:
     print(f"centre RMSE (Sim3)    {result['rmse']:.4f} units = {result['rmse_pct_extent']:.3f} % of extent "
           f"{result['extent']:.2f} (median {result['position_error_median']:.4f}, max "
           f"{result['position_error_max']:.4f})")
+    print(f"within 2 % of extent  {result['within_2pct']} / {result['frames']} ({result['within_2pct_pct']:.1f} %)")
     print(f"rotation difference   median {result['rotation_diff_median_deg']:.3f} deg, max "
           f"{result['rotation_diff_max_deg']:.3f} deg")
     if report:
@@ -118,6 +141,10 @@ def print_result(mode: str, result: dict, report: dict | None) -> None:
             print("CPU time (all threads) " + ", ".join(f"{k} {v:.0f}s" for k, v in report["cpu_seconds"].items()))
         print(f"load average          {result['load_before']} (before), {result['load_after']} (after); "
               f"{os.cpu_count()} cores")
+    if "repeatability" in result:
+        r = result["repeatability"]
+        print(f"repeatability         {r['runs']} runs, registered {r['registered']}, largest centre "
+              f"difference to run 1: {', '.join(f'{v:.3f}' for v in r['max_difference_pct_extent'])} % of extent")
     print("PASS" if result["pass"] else "FAIL")
 
 
@@ -132,6 +159,9 @@ def main() -> int:
     p.add_argument("--known-intrinsics", action="store_true",
                    help="give the capture's calibration (transforms.json, scaled to 480x270) as a user would "
                         "with --camera-model OPENCV --camera-params; default: estimated")
+    p.add_argument("--recalibrate", action="store_true", help="reloc.label --recalibrate")
+    p.add_argument("--allow-inconsistent", action="store_true", help="reloc.label --allow-inconsistent")
+    p.add_argument("--repeat", type=int, default=1, help="label this many times and compare the runs")
     p.add_argument("--json", type=Path, help="write the numbers here")
     args = p.parse_args()
     images = sorted((REFERENCE / "images").glob("frame_*.png"))
@@ -147,6 +177,7 @@ def main() -> int:
     else:
         camera = known_intrinsics() if args.known_intrinsics else {}
         cfg = LabelConfig(fps=VIDEO_FPS if args.mode == "video" else 2.0, overwrite=True,
+                          recalibrate=args.recalibrate, allow_inconsistent=args.allow_inconsistent,
                           sfm=SfmOptions(threads=args.threads, mapper=args.mapper, **camera))
         with tempfile.TemporaryDirectory(prefix="rooftop_label_") as tmp:
             if args.mode == "folder":
@@ -156,8 +187,18 @@ def main() -> int:
                 source = encode_video(images, Path(tmp) / "rooftop.mp4")
                 print(f"encoded {len(images)} frames into {source} in {time.perf_counter() - t0:.1f}s")
                 out = args.out or Path(tmp) / "rooftop_label_video"
-            report = label(source, out, cfg, quiet=False)
+            runs = []
+            for k in range(args.repeat):
+                run_out = out if k == 0 else out.with_name(f"{out.name}_run{k + 1}")
+                try:
+                    report = label(source, run_out, cfg, quiet=False)
+                except LabelError as e:
+                    print(f"reloc.label refused: {e}")
+                    return 1
+                runs.append(run_out)
             result = compare(out, args.mode == "video", report["frames"])
+            if len(runs) > 1:
+                result["repeatability"] = agreement(runs, args.mode == "video", result["extent"])
     result.update(mode=args.mode, mapper=args.mapper, known_intrinsics=args.known_intrinsics,
                   load_before=load_before, load_after=load_average(),
                   seconds=report.get("seconds") if report else None,

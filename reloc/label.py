@@ -37,7 +37,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from reloc import cli, sfm
+from reloc import cli, sequence, sfm
 from reloc.geometry import Pose
 from reloc.keyframes import Keyframe, KeyframeError, count_distinct, keyframes, thumbnail
 
@@ -58,7 +58,13 @@ class LabelConfig:
     test_every: int = 4  # ...of which every test_every-th (the 4th, 8th, ...) is test
     align_up: bool = True
     recalibrate: bool = False  # with estimated intrinsics: map again from the self-calibrated camera
-    speed_factor: float = 4.0  # drop frames whose camera moves faster than this x the median (0 = keep all)
+    speed_factor: float = sequence.STEP_FACTOR  # video: a step may move/turn this x the median (0 = off)
+    allow_inconsistent: bool = False  # write the dataset even when implausible steps are left
+    # the chain model maps pairs at most this many frames apart: near enough that no look-alike is among
+    # them (a 20 s orbit of a four-fold symmetric object at 2 Hz repeats every 10 frames; a window of 10
+    # let the twins in), far enough for a connected model
+    chain_window: int = 3
+    min_consecutive_overlap: float = 0.9  # an image folder is time-ordered when this share of neighbours match
     scale: float = 1.0
     known_distance: tuple[str, str, float] | None = None  # two frame names and their distance
     units: str | None = None
@@ -237,23 +243,63 @@ def match_everything(db: Path, work: Path, names: list[str], test_names: list[st
 
 
 def map_and_repair(db: Path, images: Path, out_dir: Path, names: list[str], cfg: LabelConfig,
-                   stages: Stages, tag: str = "", calibrate: bool = True) -> tuple:
-    """Map, drop frames that jump away from their neighbours, grow the missing ones back, drop those
-    that still jump. ``tag`` suffixes the stage names of a second pass; ``calibrate``: estimate the
-    focal length first. Returns (largest model, all models, {name: reason} of the frames dropped)."""
-    o = cfg.sfm
+                   stages: Stages, ordered: bool, tag: str = "", calibrate: bool = True) -> tuple:
+    """Map, then :func:`repair`. ``tag`` suffixes the stage names of a second pass; ``calibrate``:
+    estimate the focal length first. Returns (largest model, all models, {name: reason} of the frames
+    dropped)."""
     with stages.stage(f"mapping{tag}", len(names), "image") as bar:  # SfmError: label() names the source
-        model, models = sfm.reconstruct(db, images, out_dir, o, names, progress=bar.update,
+        model, models = sfm.reconstruct(db, images, out_dir, cfg.sfm, names, progress=bar.update,
                                         calibrate=calibrate)
-    rejected = sfm.reject_jumps(model, names, cfg.speed_factor) if cfg.speed_factor > 0 else {}
+    return model, models, repair(db, model, names, cfg, stages, ordered, tag)
+
+
+def repair(db: Path, model, names: list[str], cfg: LabelConfig, stages: Stages, ordered: bool,
+           tag: str = "") -> dict[str, str]:
+    """On time-ordered input drop the frames that jump away from their neighbours; grow every missing
+    frame back from its registered neighbours; drop those that still jump. Returns {name: reason}."""
+    jumps = ordered and cfg.speed_factor > 0
+    rejected = sequence.reject_jumps(model, names, cfg.speed_factor) if jumps else {}
     missing = sum(1 for n in names if not has_pose(model, n))
     if missing:  # frames left out or rejected: grow them back from their registered neighbours
         with stages.stage(f"reregister{tag}", missing, "image") as bar:
-            sfm.register_missing(db, model, names, o, progress=bar.update)
-        if cfg.speed_factor > 0:
+            sfm.register_missing(db, model, names, cfg.sfm, progress=bar.update)
+        if jumps:
             rejected = {n: r for n, r in rejected.items() if not has_pose(model, n)}
-            rejected |= sfm.reject_jumps(model, names, cfg.speed_factor)
-    return model, models, rejected
+            rejected |= sequence.reject_jumps(model, names, cfg.speed_factor)
+    return rejected
+
+
+def verify_against_chain(db: Path, images: Path, work: Path, names: list[str], cfg: LabelConfig,
+                         stages: Stages) -> tuple[dict, object, Path]:
+    """Map the sequence's near neighbours alone (the chain model) and delete the long-range pairs (loop
+    closures, far sequential steps) that it does not confirm. Returns (report, the chain models (its
+    pieces, largest first), their database)."""
+    with stages.stage("chain", len(names), "image") as bar:
+        chain_db = sequence.chain_database(db, work / "chain.db", names, cfg.chain_window)
+        _, chains = sfm.reconstruct(chain_db, images, work / "chain", cfg.sfm, names, progress=bar.update)
+    return sequence.verify_long_range_pairs(db, chains, names, cfg.chain_window), chains, chain_db
+
+
+def time_order(source: Path, db: Path, names: list[str], cfg: LabelConfig) -> tuple[bool, dict]:
+    """A video is time-ordered; an image folder only when its consecutive images match (the frames of a
+    walk, or photos taken in order around an object), since a folder is not assumed to be a walk."""
+    if source.is_file():
+        return True, {"time_ordered": True, "order": "video"}
+    overlap = sequence.consecutive_overlap(db, names, cfg.sfm.min_num_matches)
+    ordered = overlap >= cfg.min_consecutive_overlap
+    return ordered, {"time_ordered": ordered, "order": "image folder, name order",
+                     "consecutive_overlap": round(overlap, 3)}
+
+
+def refuse_if_inconsistent(source: Path, steps: list, cfg: LabelConfig) -> None:
+    if not steps or cfg.allow_inconsistent:
+        return
+    listed = "\n".join(f"  {s.describe()}" for s in steps[:20])
+    more = f"\n  ... and {len(steps) - 20} more" if len(steps) > 20 else ""
+    raise LabelError(f"{source}: the trajectory has {len(steps)} step(s) between consecutive frames that a "
+                     f"hand-held camera cannot make:\n{listed}{more}\nnothing was written; give the "
+                     "intrinsics (--camera-params) if you know them, record the stretch again more slowly, "
+                     "or write the dataset anyway with --allow-inconsistent (label.json then lists the steps)")
 
 
 def build_dataset(source: Path, tmp: Path, cfg: LabelConfig, test_source: Path | None,
@@ -269,15 +315,24 @@ def build_dataset(source: Path, tmp: Path, cfg: LabelConfig, test_source: Path |
         if test_names:  # one camera per video
             sfm.extract_features(db, images, test_names, o, progress=bar.update)
     matching = match_everything(db, work, names, test_names, cfg, stages)
+    ordered, checks = time_order(source, db, names, cfg)
+    if ordered:
+        checks["long_range_pairs"], chains, chain_db = verify_against_chain(db, images, work, names, cfg, stages)
 
-    model, models, rejected = map_and_repair(db, images, work / "models", names, cfg, stages)
+    model, models, rejected = map_and_repair(db, images, work / "models", names, cfg, stages, ordered)
+    if (ordered and (folds := sequence.disagreements_with_chain(model, chains, names))
+            and chains[0].num_reg_images() >= model.num_reg_images()):
+        # the full model folded where the chain, in one piece, did not: keep the chain (no loop closures)
+        checks["chain_model_used"] = {"folds_in_full_model": sequence.steps_report(folds)}
+        model, models = chains[0], chains
+        rejected = repair(chain_db, model, names, cfg, stages, ordered, "/chain")
     if cfg.recalibrate and not o.camera_params and o.mapper == "global":
         # Second pass from the self-calibrated camera: global mapping is only as good as its focal prior
         # (rooftop: 0.51 % of the extent with the true calibration, 1.22 % estimated). Off by default: on
         # the rooftop video it gave 1.58 %, no better than one pass.
         sfm.copy_cameras_to_database(model, db)
-        model, models, rejected = map_and_repair(db, images, work / "models2", names, cfg, stages, "2",
-                                                  calibrate=False)
+        model, models, rejected = map_and_repair(db, images, work / "models2", names, cfg, stages, ordered,
+                                                 "2", calibrate=False)
     n_reg = sum(1 for im in model.images.values() if im.has_pose)
     if n_reg < cfg.min_registered * len(names):
         raise LabelError(f"{source}: structure from motion registered only {n_reg} of {len(names)} frames "
@@ -287,8 +342,18 @@ def build_dataset(source: Path, tmp: Path, cfg: LabelConfig, test_source: Path |
         with stages.stage("register", len(test_names), "image") as bar:
             model = sfm.register_images(db, images, model, test_names, work / "register", o,
                                            progress=bar.update)
-        if cfg.speed_factor > 0:
-            rejected |= sfm.reject_jumps(model, test_names, cfg.speed_factor)
+        if test_source.is_file() and cfg.speed_factor > 0:  # the test video is time-ordered too
+            rejected |= sequence.reject_jumps(model, test_names, cfg.speed_factor)
+    factor = cfg.speed_factor or sequence.STEP_FACTOR
+    steps = []
+    if ordered:
+        steps = sequence.implausible_steps(model, names, factor) + sequence.disagreements_with_chain(
+            model, chains, names)
+    if test_names and test_source.is_file():
+        steps += sequence.implausible_steps(model, test_names, factor)
+    checks["implausible_steps"] = sequence.steps_report(steps)
+    checks["consistent"] = not steps
+    refuse_if_inconsistent(source, steps, cfg)
 
     with stages.stage("write", None, "step") as bar:
         scale, R, t, world = world_transform(sfm.camera_poses(model), cfg)
@@ -322,7 +387,7 @@ def build_dataset(source: Path, tmp: Path, cfg: LabelConfig, test_source: Path |
             "train": len(train), "test": len(test), "split_rule": split_rule,
             "units": units, "world": world, **sfm.reconstruction_stats(model),
             "models_found": [r.num_reg_images() for r in models],
-            "matching": matching, "unregistered": reasons,
+            "matching": matching, "checks": checks, "unregistered": reasons,
             "options": {k: v for k, v in asdict(cfg).items() if k != "sfm"} | {"sfm": asdict(o)},
         }
         if cfg.rrd:
@@ -391,6 +456,21 @@ def format_report(r: dict, out: Path) -> str:
              "  wall time: " + ", ".join(f"{k} {v:.1f}s" for k, v in r["seconds"].items()),
              "  CPU time:  " + ", ".join(f"{k} {v:.1f}s" for k, v in r["cpu_seconds"].items())
              + f"   (load average {' '.join(map(str, r['load_average']))})"]
+    checks = r.get("checks", {})
+    if checks.get("time_ordered"):
+        pairs = checks.get("long_range_pairs", {})
+        steps = checks.get("implausible_steps", [])
+        lines.append(f"  time order ({checks['order']}): of the long-range pairs, {pairs.get('checked', 0)} "
+                     f"checked against the near neighbours and {pairs.get('contradicted', 0)} that contradicted "
+                     f"them removed; {pairs.get('unverifiable_kept', 0)} could not be checked and "
+                     f"{pairs.get('between_pieces_kept', 0)} join pieces of the chain: kept")
+        if "chain_model_used" in checks:
+            lines.append("  the full model folded onto itself: the near neighbours' model (no loop closures) "
+                         "was written instead")
+        lines.append("  every step between consecutive frames is plausible" if not steps else
+                     f"  {len(steps)} implausible step(s) left (--allow-inconsistent)")
+    else:
+        lines.append("  time order: not used (an image folder is not assumed to be a walk)")
     reasons = r["unregistered"]
     if reasons:
         counts: dict[str, int] = {}
@@ -441,8 +521,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-up", dest="align_up", action="store_false",
                    help="keep the SfM orientation instead of turning the estimated up to +z")
     p.add_argument("--speed-factor", type=cli.non_negative_float, default=d.speed_factor,
-                   help="drop frames whose camera centre would move faster than this many times the median "
-                        "speed of the video (teleports of frames registered from far-away points); 0 = off")
+                   help="video: drop frames whose camera would move or turn more than this many times the "
+                        "median step of the video (frames registered from far-away points or from a "
+                        "look-alike place), then grow them back from their neighbours; 0 = off")
+    p.add_argument("--allow-inconsistent", action="store_true",
+                   help="write the dataset even when steps a hand-held camera cannot make are left "
+                        "(default: refuse and name them); label.json lists them")
     p.add_argument("--min-registered", type=cli.unit_interval, default=d.min_registered,
                    help="fail when the largest model has fewer than this fraction of the frames")
     p.add_argument("--threads", type=cli.non_negative_int, default=s.threads)
@@ -470,6 +554,7 @@ def config_from_args(args) -> LabelConfig:
             raise LabelError(f"--known-distance: {dist!r} is not a number") from None
     return LabelConfig(fps=args.fps, max_size=args.max_size, min_registered=args.min_registered,
                        align_up=args.align_up, recalibrate=args.recalibrate, speed_factor=args.speed_factor,
+                       allow_inconsistent=args.allow_inconsistent,
                        scale=args.scale,
                        known_distance=known, units=args.units,
                        keep_database=args.keep_database, overwrite=args.overwrite, verbose=args.verbose,

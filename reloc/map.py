@@ -345,10 +345,12 @@ def build_map_for_model(dataset_path: str | Path, model_path: str | Path, out: s
 
     ckpt = load_checkpoint(model_path)
     dataset = open_dataset(dataset_path, "train")
-    predictor = Predictor.from_checkpoint(ckpt)
-    retrieval = np.stack([p.feature for f in tqdm(dataset.frames, desc="map: retrieval features", disable=quiet,
-                                                  leave=False)
-                          for p in predictor.predict([load_rgb(f.image_path)])])
+    retrieval = ckpt.train_features  # computed at the end of training, in the train split's order
+    if retrieval is None or len(retrieval) != len(dataset.frames):
+        predictor = Predictor.from_checkpoint(ckpt)
+        retrieval = np.stack([p.feature for f in tqdm(dataset.frames, desc="map: retrieval features",
+                                                      disable=quiet, leave=False)
+                              for p in predictor.predict([load_rgb(f.image_path)])])
     the_map = build_map(dataset, retrieval, config, quiet, checkpoint_sha256(model_path))
     return the_map.save(out or map_folder_for(model_path))
 

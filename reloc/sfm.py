@@ -259,6 +259,8 @@ def _shared_options(options, opts: SfmOptions, names: Sequence[str] | None):
 
 def _pipeline_options(opts: SfmOptions, names: Sequence[str] | None):
     options = _shared_options(_pycolmap().IncrementalPipelineOptions(), opts, names)
+    options.mapper.num_threads = opts.threads  # as in _global_options: the stages' own seeds and threads
+    options.mapper.random_seed = options.triangulation.random_seed = opts.seed
     # COLMAP 4's fallback registers frames from 2D-2D geometry alone; on low-parallax video it let
     # badly scaled poses into the model, so every frame here must see triangulated points.
     options.structure_less_registration_fallback = False
@@ -270,6 +272,12 @@ def _pipeline_options(opts: SfmOptions, names: Sequence[str] | None):
 
 def _global_options(opts: SfmOptions, names: Sequence[str] | None):
     options = _shared_options(_pycolmap().GlobalPipelineOptions(), opts, names)
+    # the top-level seed and thread count do not reach the stages' own options (pycolmap 4.2: all -1,
+    # i.e. a random seed and every core); set each so that reruns make the same choices
+    mapper = options.mapper
+    mapper.num_threads = opts.threads
+    for stage in (mapper, mapper.rotation_averaging, mapper.global_positioning, mapper.retriangulation):
+        stage.random_seed = opts.seed
     options.mapper.global_positioning.use_gpu = False  # CPU build: skip the fallback warnings
     options.mapper.bundle_adjustment.ceres.use_gpu = False
     if opts.camera_params:  # known intrinsics stay as given
@@ -443,70 +451,6 @@ def unregistered_reasons(database: Path, names: Sequence[str], model, other_mode
         else:
             reasons[name] = "its pose could not be estimated from the 3D points it sees"
     return reasons
-
-
-# ----------------------------------------------------------------------------- sanity of video poses
-def consistent_chain(centres: np.ndarray, frame_numbers: Sequence[int], max_speed: float,
-                     window: int = 60, max_gap_credit: int = 3) -> list[int]:
-    """Indices of the longest chain of frames, in video order, along which the camera never moves faster
-    than ``max_speed`` (distance per frame number). Dynamic programming over the ``window`` previous
-    frames, so a frame may be skipped; a link over skipped frames is allowed at most ``max_gap_credit``
-    frames' worth of distance, so that a piece of the video placed far away cannot be joined to the rest
-    by skipping the few frames in between (rooftop: the first stairs, 12 units off, joined over 3 frames)."""
-    n = len(centres)
-    length, previous = np.ones(n, int), np.full(n, -1)
-    for j in range(n):
-        for i in range(max(0, j - window), j):
-            gap = frame_numbers[j] - frame_numbers[i]
-            reach = max_speed * min(gap, max_gap_credit)
-            if length[i] + 1 > length[j] and np.linalg.norm(centres[j] - centres[i]) <= reach:
-                length[j], previous[j] = length[i] + 1, i
-    chain, j = [], int(np.argmax(length)) if n else -1
-    while j >= 0:
-        chain.append(j)
-        j = int(previous[j])
-    return chain[::-1]
-
-
-def reject_jumps(rec, names_in_order: Sequence[str], speed_factor: float = 4.0) -> dict[str, str]:
-    """Deregister the frames of one video whose camera centre jumps away from its neighbours in time.
-
-    A hand-held camera moves smoothly, but a frame that sees only far-away points (a pan across a
-    skyline) can be registered with the right rotation and a position that is off by many steps, and
-    the frames registered from it follow. Keeps the longest chain moving at most ``speed_factor`` times
-    the median speed; returns {name: reason} for the frames removed."""
-    by_name = {im.name: im for im in rec.images.values() if im.has_pose}
-    ordered = [(k, n) for k, n in enumerate(names_in_order) if n in by_name]
-    if len(ordered) < 3:
-        return {}
-    centres = np.array([camera_pose(by_name[n]).position for _, n in ordered])
-    numbers = [k for k, _ in ordered]
-    steps = np.linalg.norm(np.diff(centres, axis=0), axis=1) / np.diff(numbers)
-    spread = np.median(np.linalg.norm(centres - np.median(centres, axis=0), axis=1))
-    speed = max(float(np.median(steps)), 1e-3 * float(spread))  # a camera that mostly stands still
-    keep = set(consistent_chain(centres, numbers, speed_factor * speed))
-    keep -= set(off_the_path(centres, numbers, keep, speed))
-    rejected = {}
-    for k, (_, name) in enumerate(ordered):
-        if k not in keep:
-            rec.deregister_frame(by_name[name].frame_id)
-            rejected[name] = ("pose rejected: its camera centre jumps away from the neighbouring frames "
-                              "(registered from far-away points only, so its position is unreliable)")
-    return rejected
-
-
-def off_the_path(centres: np.ndarray, numbers: Sequence[int], keep: set[int], speed: float,
-                 max_offset: float = 2.5) -> list[int]:
-    """Kept frames whose centre lies more than ``max_offset`` median steps from the midpoint of their two
-    direct neighbours: a single misplaced frame, too close for the speed test (a hand-held camera cannot
-    leave its path and come back within two frames; a sharp turn at full speed gives about 0.7 steps)."""
-    out = []
-    for k in range(1, len(centres) - 1):
-        if {k - 1, k, k + 1} <= keep and numbers[k + 1] - numbers[k - 1] == 2:
-            offset = np.linalg.norm(centres[k] - (centres[k - 1] + centres[k + 1]) / 2)
-            if offset > max_offset * speed:
-                out.append(k)
-    return out
 
 
 # ----------------------------------------------------------------------------- world frame

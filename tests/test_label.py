@@ -14,11 +14,16 @@ from reloc.datasets import open_dataset
 from reloc.geometry import Pose, rotation_error_deg, rotvec_to_quat, umeyama_sim3
 from reloc.keyframes import count_distinct, sharpest_per_window, sharpness, thumbnail, video_keyframes
 from reloc.label import LabelConfig, LabelError, block_split, label, main
+from reloc.sequence import (
+    chain_database,
+    consistent_chain,
+    off_the_path,
+    steps_beyond_bounds,
+    verify_long_range_pairs,
+)
 from reloc.sfm import (
     SfmOptions,
     camera_poses,
-    consistent_chain,
-    off_the_path,
     register_missing,
     rotation_taking,
     sequential_pairs,
@@ -82,12 +87,43 @@ def test_up_direction_ignores_a_constant_pitch():
     np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-12)
 
 
+def walk(centres, yaws_deg=None) -> list[Pose]:
+    """Cameras at ``centres`` turned about z by ``yaws_deg``."""
+    yaws = np.zeros(len(centres)) if yaws_deg is None else np.radians(yaws_deg)
+    return [Pose(np.asarray(c, float), rotvec_to_quat([0, 0, y])) for c, y in zip(centres, yaws)]
+
+
 def test_a_piece_of_the_walk_placed_far_away_is_not_joined_over_a_short_gap():
     # 40 frames walking along x at 0.3 a frame; frames 0-9 were placed 12 units off, 10-11 are missing
     numbers = [k for k in range(40) if k not in (10, 11)]
-    centres = np.array([[0.3 * k + (12.0 if k < 10 else 0.0), 0, 0] for k in numbers])
-    chain = consistent_chain(centres, numbers, max_speed=4 * 0.3)
+    poses = walk([[0.3 * k + (12.0 if k < 10 else 0.0), 0, 0] for k in numbers])
+    chain = consistent_chain(poses, numbers, speed=0.3, turn_rate=2.0)
     assert [numbers[i] for i in chain] == list(range(12, 40))
+
+
+def test_a_flipped_piece_of_an_orbit_is_not_joined():
+    # an orbit turning 5 degrees a frame; frames 20-27 came out turned by 150 degrees, in place
+    numbers = list(range(40))
+    yaws = [5.0 * k + (150.0 if 20 <= k < 28 else 0.0) for k in numbers]
+    angles = np.radians([5.0 * k for k in numbers])
+    poses = walk(np.c_[np.cos(angles), np.sin(angles), np.zeros(40)], yaws)
+    chain = consistent_chain(poses, numbers, speed=0.087, turn_rate=5.0)
+    assert [numbers[i] for i in chain] == [k for k in numbers if not 20 <= k < 28]
+    # left in place, the two ends of the flipped piece are the steps named in the report
+    steps = steps_beyond_bounds(list(zip(numbers, map(str, numbers), poses)))
+    turns = [(s.first, s.second) for s in steps if s.turn_words == "turns"]
+    assert turns == [("19", "20"), ("27", "28")]
+    assert all(s.rotation_deg > s.rotation_bound_deg for s in steps)
+    # and the turn changes abruptly on both sides of each end
+    reversals = {(s.first, s.second) for s in steps if s.turn_words == "changes its turn by"}
+    assert reversals == {("19", "20"), ("20", "21"), ("27", "28"), ("28", "29")}
+
+
+def test_a_steady_turn_is_plausible():
+    numbers = list(range(40))
+    angles = np.radians([9.0 * k for k in numbers])  # an orbit at 9 degrees a frame, looking inwards
+    poses = walk(np.c_[np.cos(angles), np.sin(angles), np.zeros(40)], [9.0 * k + 180 for k in numbers])
+    assert steps_beyond_bounds(list(zip(numbers, map(str, numbers), poses))) == []
 
 
 def test_a_single_frame_off_the_path_is_found_but_a_sharp_turn_is_not():
@@ -95,7 +131,7 @@ def test_a_single_frame_off_the_path_is_found_but_a_sharp_turn_is_not():
     path = [[0.3 * k, 0, 0] if k < 15 else [4.2, 0.3 * (k - 14), 0] for k in numbers]  # 90 degree turn
     centres = np.array(path, float)
     centres[22] += [1.0, 0, 0]  # 3.3 steps sideways
-    assert off_the_path(centres, numbers, set(range(30)), speed=0.3) == [22]
+    assert off_the_path(walk(centres), numbers, set(range(30)), speed=0.3) == [22]
 
 
 def test_sharpest_frame_of_each_window_is_kept(rooftop):
@@ -186,6 +222,49 @@ def test_register_missing_grows_frames_back_from_their_neighbours(small_walk):
         assert angle < 1.0
 
 
+def test_a_long_range_pair_that_contradicts_the_chain_is_removed(small_walk, tmp_path):
+    """A wrong long-range pair: the matches of frame a with its neighbour c, stored as matches of a with
+    a frame b far away in time. Placed by them, b turns far from its pose in the chain (the walk's
+    model), so the pair is deleted; the true long-range pairs are checked and stay."""
+    import pycolmap
+
+    out, _ = small_walk
+    database = shutil.copy(out / "database.db", tmp_path / "database.db")
+    chain = pycolmap.Reconstruction(str(out / "sparse" / "0"))
+    order = sorted(n for n in camera_poses(chain) if not n.startswith("test/"))
+    a, c, b = order[2], order[3], order[20]
+    with pycolmap.Database.open(str(database)) as db:
+        ids = {im.name: im.image_id for im in db.read_all_images()}
+        true_pair = db.read_two_view_geometry(ids[a], ids[c])
+        db.delete_two_view_geometry(ids[a], ids[b])
+        fake = pycolmap.TwoViewGeometry()
+        fake.config = true_pair.config
+        fake.inlier_matches = true_pair.inlier_matches
+        db.write_two_view_geometry(ids[a], ids[b], fake)
+    result = verify_long_range_pairs(database, [chain], order, window=6)
+    assert [r["pair"] for r in result["removed_pairs"]] == [[a, b]]
+    assert result["removed_pairs"][0]["rotation_deg"] > 20
+    assert result["checked"] >= 5  # the real pairs more than 6 frames apart were checked and kept
+    with pycolmap.Database.open(str(database)) as db:
+        assert not db.exists_two_view_geometry(ids[a], ids[b])
+        assert db.exists_two_view_geometry(ids[a], ids[c])
+
+
+def test_the_chain_database_keeps_only_neighbours(small_walk, tmp_path):
+    import pycolmap
+
+    out, _ = small_walk
+    order = sorted(f.name for f in open_dataset(out, "train").frames)
+    chain = chain_database(out / "database.db", tmp_path / "chain.db", order, window=3)
+    position = {n: k for k, n in enumerate(order)}
+    with pycolmap.Database.open(str(chain)) as db:
+        names = {im.image_id: im.name for im in db.read_all_images()}
+        pair_ids, _ = db.read_two_view_geometry_num_inliers()
+    gaps = [abs(position[names[i]] - position[names[j]]) for i, j in map(pycolmap.pair_id_to_image_pair, pair_ids)
+            if names[i] in position and names[j] in position]
+    assert gaps and max(gaps) <= 3
+
+
 def test_label_output_is_a_dataset_folder(small_walk):
     out, report = small_walk
     train, test = open_dataset(out, "train"), open_dataset(out, "test")
@@ -246,3 +325,25 @@ def test_existing_output_is_not_overwritten(tmp_path, rooftop):
     out.mkdir()
     with pytest.raises(LabelError, match="already exists"):
         label(rooftop / "images", out)
+
+
+# ----------------------------------------------------------------------------- look-alikes
+def test_an_orbit_of_a_symmetric_object_is_refused_or_labelled_right(tmp_path):
+    """A four-fold symmetric object on a repeated floor (reloc/synth_orbit.py): views 90° apart match
+    better than neighbours, and structure from motion folds the orbit. reloc.label must either refuse,
+    naming the broken stretch and writing nothing, or write poses within 1 % of the extent."""
+    from reloc import synth_orbit
+
+    truth = synth_orbit.write_orbit_video(tmp_path / "orbit.mp4", 240, size=(320, 240))
+    out = tmp_path / "orbit"
+    try:
+        label(tmp_path / "orbit.mp4", out, LabelConfig(sfm=SfmOptions(threads=1)))
+    except LabelError as e:
+        assert "cannot make" in str(e) and ".jpg -> frame_" in str(e) and "--allow-inconsistent" in str(e)
+        assert not out.exists() and not leftovers(tmp_path)
+        return
+    ours = {int(f.name[6:12]): f.pose for f in open_dataset(out, "all").frames}
+    A = np.array([p.position for p in ours.values()])
+    B = np.array([truth[k].position for k in ours])
+    err = np.linalg.norm(umeyama_sim3(A, B).apply_points(A) - B, axis=1)
+    assert err.max() < 0.01 * np.ptp(B, axis=0).max()
