@@ -155,7 +155,6 @@ def main() -> int:
     p.add_argument("--out", type=Path, help="output dataset (default: datasets/rooftop_label for folder, a "
                    "temporary folder for video)")
     p.add_argument("--threads", type=int, default=2)
-    p.add_argument("--mapper", choices=("global", "incremental"), default="global")
     p.add_argument("--known-intrinsics", action="store_true",
                    help="give the capture's calibration (transforms.json, scaled to 480x270) as a user would "
                         "with --camera-model OPENCV --camera-params; default: estimated")
@@ -178,7 +177,7 @@ def main() -> int:
         camera = known_intrinsics() if args.known_intrinsics else {}
         cfg = LabelConfig(fps=VIDEO_FPS if args.mode == "video" else 2.0, overwrite=True,
                           recalibrate=args.recalibrate, allow_inconsistent=args.allow_inconsistent,
-                          sfm=SfmOptions(threads=args.threads, mapper=args.mapper, **camera))
+                          sfm=SfmOptions(threads=args.threads, **camera))
         with tempfile.TemporaryDirectory(prefix="rooftop_label_") as tmp:
             if args.mode == "folder":
                 source, out = REFERENCE / "images", args.out or ROOT / "datasets" / "rooftop_label"
@@ -199,7 +198,7 @@ def main() -> int:
             result = compare(out, args.mode == "video", report["frames"])
             if len(runs) > 1:
                 result["repeatability"] = agreement(runs, args.mode == "video", result["extent"])
-    result.update(mode=args.mode, mapper=args.mapper, known_intrinsics=args.known_intrinsics,
+    result.update(mode=args.mode, known_intrinsics=args.known_intrinsics,
                   load_before=load_before, load_after=load_average(),
                   seconds=report.get("seconds") if report else None,
                   cpu_seconds=report.get("cpu_seconds") if report else None)

@@ -30,7 +30,7 @@ import sys
 import tempfile
 import time
 from contextlib import contextmanager
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import cv2
@@ -280,6 +280,28 @@ def verify_against_chain(db: Path, images: Path, work: Path, names: list[str], c
     return sequence.verify_long_range_pairs(db, chains, names, cfg.chain_window), chains, chain_db
 
 
+def refold(db: Path, images: Path, work: Path, names: list[str], cfg: LabelConfig, stages: Stages, chains,
+           chain_db: Path, checks: dict, folds: list) -> tuple:
+    """The full model folded where the chain, in one piece, did not. Map again with only the long-range
+    pairs the chain confirmed (the unverifiable ones dropped): loop closures that hold keep the chain from
+    drifting. If that folds too, keep the chain model; it has no loop closures and may drift, so its use
+    counts as an inconsistency (the folds are reported). Returns (model, models, rejected, steps left)."""
+    unverifiable = checks["long_range_pairs"]["unverifiable_pairs"]
+    checked_db = sequence.without_pairs(db, work / "checked.db", unverifiable)
+    model, models, rejected = map_and_repair(checked_db, images, work / "models_checked", names, cfg, stages,
+                                             True, "/checked", calibrate=False)
+    again = sequence.disagreements_with_chain(model, chains, names)
+    used = {"folds_in_full_model": sequence.steps_report(folds), "unverifiable_pairs_dropped": len(unverifiable),
+            "checked_pairs_model_folds": sequence.steps_report(again)}
+    if not again and model.num_reg_images() >= chains[0].num_reg_images():
+        checks["checked_pairs_model_used"] = used
+        return model, models, rejected, []
+    checks["chain_model_used"] = used
+    rejected = repair(chain_db, chains[0], names, cfg, stages, True, "/chain")
+    words = "folds every model with loop closures (the neighbours' chain, which may drift, was kept) by"
+    return chains[0], chains, rejected, [replace(f, turn_words=words) for f in folds]
+
+
 def time_order(source: Path, db: Path, names: list[str], cfg: LabelConfig) -> tuple[bool, dict]:
     """A video is time-ordered; an image folder only when its consecutive images match (the frames of a
     walk, or photos taken in order around an object), since a folder is not assumed to be a walk."""
@@ -318,15 +340,16 @@ def build_dataset(source: Path, tmp: Path, cfg: LabelConfig, test_source: Path |
     ordered, checks = time_order(source, db, names, cfg)
     if ordered:
         checks["long_range_pairs"], chains, chain_db = verify_against_chain(db, images, work, names, cfg, stages)
+    fold_steps = []
 
     model, models, rejected = map_and_repair(db, images, work / "models", names, cfg, stages, ordered)
     if (ordered and (folds := sequence.disagreements_with_chain(model, chains, names))
             and chains[0].num_reg_images() >= model.num_reg_images()):
-        # the full model folded where the chain, in one piece, did not: keep the chain (no loop closures)
-        checks["chain_model_used"] = {"folds_in_full_model": sequence.steps_report(folds)}
-        model, models = chains[0], chains
-        rejected = repair(chain_db, model, names, cfg, stages, ordered, "/chain")
-    if cfg.recalibrate and not o.camera_params and o.mapper == "global":
+        model, models, rejected, fold_steps = refold(db, images, work, names, cfg, stages, chains, chain_db,
+                                                     checks, folds)
+    if ordered:
+        del checks["long_range_pairs"]["unverifiable_pairs"]  # used above; too many names for label.json
+    if cfg.recalibrate and not o.camera_params:
         # Second pass from the self-calibrated camera: global mapping is only as good as its focal prior
         # (rooftop: 0.51 % of the extent with the true calibration, 1.22 % estimated). Off by default: on
         # the rooftop video it gave 1.58 %, no better than one pass.
@@ -348,7 +371,7 @@ def build_dataset(source: Path, tmp: Path, cfg: LabelConfig, test_source: Path |
     steps = []
     if ordered:
         steps = sequence.implausible_steps(model, names, factor) + sequence.disagreements_with_chain(
-            model, chains, names)
+            model, chains, names) + fold_steps
     if test_names and test_source.is_file():
         steps += sequence.implausible_steps(model, test_names, factor)
     checks["implausible_steps"] = sequence.steps_report(steps)
@@ -501,9 +524,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--camera-model", default=s.camera_model, help="COLMAP camera model, shared per video")
     p.add_argument("--camera-params", default="", help="known intrinsics in the model's order at the "
                    "written image size, e.g. SIMPLE_RADIAL 'f,cx,cy,k'; kept fixed (default: estimated)")
-    p.add_argument("--mapper", choices=["global", "incremental"], default=s.mapper,
-                   help="global SfM (GLOMAP, default: faster and, on video, more robust) or COLMAP's "
-                        "incremental mapper")
     p.add_argument("--recalibrate", action="store_true",
                    help="estimated intrinsics: map a second time from the self-calibrated camera")
     p.add_argument("--overlap", type=cli.non_negative_int, default=s.overlap,
@@ -544,7 +564,7 @@ def config_from_args(args) -> LabelConfig:
     o = sfm.SfmOptions(threads=args.threads, max_image_size=max(args.max_size, 1),
                        camera_model=args.camera_model, camera_params=args.camera_params, overlap=args.overlap,
                        quadratic_overlap=not args.no_quadratic, loop_candidates=args.loop_candidates,
-                       seed=args.seed, mapper=args.mapper)
+                       seed=args.seed)
     known = None
     if args.known_distance:
         a, b, dist = args.known_distance

@@ -72,6 +72,17 @@ def chain_database(database: Path, path: Path, order: Sequence[str], window: int
     return Path(path)
 
 
+def without_pairs(database: Path, path: Path, pairs: Sequence[tuple[str, str]]) -> Path:
+    """A copy of ``database`` without the two-view geometries of ``pairs`` (image names)."""
+    shutil.copy(database, path)
+    with _pycolmap().Database.open(str(path)) as db:
+        ids = {im.name: im.image_id for im in db.read_all_images()}
+        for a, b in pairs:
+            if db.exists_two_view_geometry(ids[a], ids[b]):
+                db.delete_two_view_geometry(ids[a], ids[b])
+    return Path(path)
+
+
 def _observed_points(image) -> np.ndarray:
     """Per keypoint of a registered image, the id of the 3D point it observes (-1: none)."""
     return np.array([p.point3D_id if p.has_point3D() else -1 for p in image.points2D], dtype=np.int64)
@@ -104,11 +115,12 @@ def verify_long_range_pairs(database: Path, chains: Sequence, order: Sequence[st
     from ``database``. Only the orientation is compared: it is what a look-alike flips, and it stays well
     determined when the matched points are far away (the position then is not: true rooftop pairs
     placed 5-6 median steps off). Pairs the chain cannot place (too few of their matches see chain
-    points) and pairs between pieces (what joins them) are kept. Returns counts and the deleted pairs."""
+    points) and pairs between pieces (what joins them) are kept. Returns counts, the deleted pairs and
+    the unverifiable ones (``unverifiable_pairs``, names)."""
     pycolmap = _pycolmap()
     position = {n: k for k, n in enumerate(order)}
     piece = {im.name: (c, im) for c, chain in enumerate(chains) for im in chain.images.values() if im.has_pose}
-    checked, removed, unverifiable, between = 0, [], 0, 0
+    checked, removed, unverifiable, between = 0, [], [], 0
     with pycolmap.Database.open(str(database)) as db:
         names = {im.image_id: im.name for im in db.read_all_images()}
         pair_ids, geometries = db.read_two_view_geometries()
@@ -136,7 +148,7 @@ def verify_long_range_pairs(database: Path, chains: Sequence, order: Sequence[st
                 diff = (rotation_error_deg(placed, pose), float(np.linalg.norm(placed.position - pose.position)))
                 worst = diff if worst is None or diff[0] > worst[0] else worst
             if worst is None:  # kept: removing them cost the rooftop video 139 of its 302 frames
-                unverifiable += 1
+                unverifiable.append((na, nb))
                 continue
             checked += 1
             if worst[0] > max_rotation_deg:
@@ -144,7 +156,8 @@ def verify_long_range_pairs(database: Path, chains: Sequence, order: Sequence[st
                 removed.append({"pair": [na, nb], "rotation_deg": round(worst[0], 1),
                                 "offset": round(worst[1], 4)})
     return {"window": window, "checked": checked, "contradicted": len(removed),
-            "unverifiable_kept": unverifiable, "between_pieces_kept": between, "removed_pairs": removed,
+            "unverifiable_kept": len(unverifiable), "between_pieces_kept": between, "removed_pairs": removed,
+            "unverifiable_pairs": unverifiable,
             "chain_pieces": [c.num_reg_images() for c in chains]}
 
 

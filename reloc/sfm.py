@@ -1,4 +1,4 @@
-"""pycolmap wrappers: SIFT features, video-friendly pairs, incremental mapping, registering more images.
+"""pycolmap wrappers: SIFT features, video-friendly pairs, global mapping, registering more images.
 
 Data flow (all state lives in one COLMAP database file):
 
@@ -46,11 +46,6 @@ class SfmOptions:
     loop_candidates: int = 10  # ...and is matched with this many most similar far-away frames
     vocabulary_words: int = 1024  # size of the scene's own visual vocabulary
     min_num_matches: int = 15  # verified inliers for a pair to count
-    # Global SfM (GLOMAP: rotation averaging, then all positions at once) instead of COLMAP's incremental
-    # mapper. On the rooftop walk (480x270, repeated lattice railings, far skyline) incremental mapping
-    # let wrong registrations grow into broken models (81 % registered, centre RMSE 29 % of the extent,
-    # 637 s); global mapping registered every frame in 72 s with the error confined to the first stairs.
-    mapper: str = "global"  # or "incremental"
     reregister_min_inliers: int = 15  # PnP inliers to re-register a frame next to registered ones
     seed: int = 0  # fixes RANSAC and the mapper's choices, so reruns give the same model
 
@@ -248,7 +243,7 @@ def num_verified_pairs(database: Path, min_inliers: int) -> int:
 
 # ----------------------------------------------------------------------------- mapping
 def _shared_options(options, opts: SfmOptions, names: Sequence[str] | None):
-    """What the incremental and the global pipeline options have in common."""
+    """What the incremental (registration) and the global (mapping) pipeline options have in common."""
     options.num_threads = opts.threads
     options.random_seed = opts.seed
     options.min_num_matches = opts.min_num_matches
@@ -312,26 +307,20 @@ def copy_cameras_to_database(model, database: Path) -> None:
 def reconstruct(database: Path, image_dir: Path, out_dir: Path, opts: SfmOptions,
                 names: Sequence[str] | None = None, progress: Callable[[int], None] | None = None,
                 calibrate: bool = True):
-    """Map ``names`` (default: every image of the database) with the mapper of ``opts``. Returns
-    ``(largest, models)``: the reconstruction with most registered images and the list of all models
-    found, largest first. ``calibrate``: estimate the focal length from the view graph first (global
-    mapping with unknown intrinsics). Raises SfmError when no model could be started."""
+    """Map ``names`` (default: every image of the database) by global SfM (GLOMAP: rotation averaging,
+    then all positions at once; COLMAP's incremental mapper let wrong registrations grow into broken
+    rooftop models, 81 % registered at 29 % of the extent: docs/experiments.md). Returns ``(largest,
+    models)``: the reconstruction with most registered images and all models found, largest first.
+    ``calibrate``: estimate the focal length from the view graph first (unknown intrinsics). Raises
+    SfmError when no model could be started."""
     pycolmap = _pycolmap()
     out_dir.mkdir(parents=True, exist_ok=True)
-    if opts.mapper == "global":
-        if calibrate and not opts.camera_params:
-            calibrate_focal_lengths(database, opts)
-        models = pycolmap.global_mapping(str(database), str(image_dir), str(out_dir),
-                                         options=_global_options(opts, names))
-        if progress and models:
-            progress(max(r.num_reg_images() for r in models.values()))
-    elif opts.mapper == "incremental":
-        callback = (lambda: progress(1)) if progress else None
-        models = pycolmap.incremental_mapping(str(database), str(image_dir), str(out_dir),
-                                              options=_pipeline_options(opts, names),
-                                              next_image_callback=callback)
-    else:
-        raise SfmError(f"unknown mapper {opts.mapper!r}: choose global or incremental")
+    if calibrate and not opts.camera_params:
+        calibrate_focal_lengths(database, opts)
+    models = pycolmap.global_mapping(str(database), str(image_dir), str(out_dir),
+                                     options=_global_options(opts, names))
+    if progress and models:
+        progress(max(r.num_reg_images() for r in models.values()))
     if not models:
         raise SfmError("no initial image pair could be reconstructed (too little overlap or parallax "
                        "between the frames, or too few features)")

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from reloc.datasets import open_dataset
-from reloc.geometry import Pose, rotation_error_deg, rotvec_to_quat, umeyama_sim3
+from reloc.geometry import Pose, rotation_error_deg, quat_to_rotmat, rotvec_to_quat, umeyama_sim3
 from reloc.keyframes import count_distinct, sharpest_per_window, sharpness, thumbnail, video_keyframes
 from reloc.label import LabelConfig, LabelError, block_split, label, main
 from reloc.sequence import (
@@ -222,32 +222,47 @@ def test_register_missing_grows_frames_back_from_their_neighbours(small_walk):
         assert angle < 1.0
 
 
-def test_a_long_range_pair_that_contradicts_the_chain_is_removed(small_walk, tmp_path):
-    """A wrong long-range pair: the matches of frame a with its neighbour c, stored as matches of a with
-    a frame b far away in time. Placed by them, b turns far from its pose in the chain (the walk's
-    model), so the pair is deleted; the true long-range pairs are checked and stay."""
+def turned_in_place(rec, name: str, degrees: float) -> None:
+    """Turn image ``name`` of a reconstruction about its own centre (about the camera's x axis)."""
+    import pycolmap
+
+    image = next(im for im in rec.images.values() if im.name == name)
+    frame = rec.frames[image.frame_id]
+    m = frame.rig_from_world.matrix()
+    turn = quat_to_rotmat(rotvec_to_quat(np.radians(degrees) * np.array([1.0, 0, 0])))
+    frame.rig_from_world = pycolmap.Rigid3d(pycolmap.Rotation3d(turn @ m[:, :3]), turn @ m[:, 3])
+
+
+def test_long_range_pairs_that_contradict_the_chain_are_removed(small_walk, tmp_path):
+    """The chain (here the walk's own model) says frame b looks 45° away from where its long-range pairs
+    place it, as when look-alikes matched: placed by their matches, b turns 45° from its chain pose, so
+    b's long-range pairs are deleted; every other long-range pair is checked and stays."""
     import pycolmap
 
     out, _ = small_walk
     database = shutil.copy(out / "database.db", tmp_path / "database.db")
     chain = pycolmap.Reconstruction(str(out / "sparse" / "0"))
     order = sorted(n for n in camera_poses(chain) if not n.startswith("test/"))
-    a, c, b = order[2], order[3], order[20]
+    before = verify_long_range_pairs(shutil.copy(database, tmp_path / "copy.db"), [chain], order, window=6)
+    assert before["removed_pairs"] == [] and before["checked"] >= 5  # the true pairs agree with the chain
     with pycolmap.Database.open(str(database)) as db:
         ids = {im.name: im.image_id for im in db.read_all_images()}
-        true_pair = db.read_two_view_geometry(ids[a], ids[c])
-        db.delete_two_view_geometry(ids[a], ids[b])
-        fake = pycolmap.TwoViewGeometry()
-        fake.config = true_pair.config
-        fake.inlier_matches = true_pair.inlier_matches
-        db.write_two_view_geometry(ids[a], ids[b], fake)
+        far = [pycolmap.pair_id_to_image_pair(p) for p in db.read_two_view_geometries()[0]]
+    name = {i: n for n, i in ids.items()}
+    position = {n: k for k, n in enumerate(order)}
+    far = [(name[i], name[j]) for i, j in far if name[i] in position and name[j] in position
+           and abs(position[name[i]] - position[name[j]]) > 6]
+    b = max(order, key=lambda n: sum(n in pair for pair in far))  # the frame with most long-range pairs
+    turned_in_place(chain, b, 45.0)
     result = verify_long_range_pairs(database, [chain], order, window=6)
-    assert [r["pair"] for r in result["removed_pairs"]] == [[a, b]]
-    assert result["removed_pairs"][0]["rotation_deg"] > 20
-    assert result["checked"] >= 5  # the real pairs more than 6 frames apart were checked and kept
+    removed = [r["pair"] for r in result["removed_pairs"]]
+    assert removed and all(b in pair for pair in removed)
+    assert all(r["rotation_deg"] == pytest.approx(45, abs=5) for r in result["removed_pairs"])
     with pycolmap.Database.open(str(database)) as db:
-        assert not db.exists_two_view_geometry(ids[a], ids[b])
-        assert db.exists_two_view_geometry(ids[a], ids[c])
+        for a, c in removed:
+            assert not db.exists_two_view_geometry(ids[a], ids[c])
+        kept = [pair for pair in far if b not in pair]
+        assert kept and all(db.exists_two_view_geometry(ids[a], ids[c]) for a, c in kept)
 
 
 def test_the_chain_database_keeps_only_neighbours(small_walk, tmp_path):
