@@ -27,6 +27,7 @@ from reloc.predict import BACKEND_HELP, BACKENDS, Predictor
 from reloc.recording import RECORD_SIZE, Recorder, Scene
 from reloc.refine import Refiner
 from reloc.stream.loop import StreamLoop, StreamResult
+from reloc.stream.memory import keep_frame_buffers_out_of_the_heap
 from reloc.stream.sources import Source, SourceError, open_source
 from reloc.stream.summary import build_summary, format_summary, write_summary
 from reloc.stream.timing import streaming_threads
@@ -83,6 +84,7 @@ def run(ckpt: Checkpoint, source: Source, opts: RunOptions, model_name: str = ""
     The recording is closed (complete and verifiable) whatever happens during the stream."""
     threads = opts.threads or streaming_threads()
     torch.set_num_threads(threads)  # also for the demo and the benchmarks
+    keep_frame_buffers_out_of_the_heap()  # resident memory stays flat over hours of video
     predictor = Predictor.from_checkpoint(ckpt, opts.bf16, opts.backend, model_name or None, threads,
                                           quiet=opts.quiet)  # as reloc.evaluate builds it
     kalman = opts.filter == "kalman"

@@ -1,7 +1,7 @@
 """Streaming relocalization: frame sources, the per-frame loop and its stage timing, summaries.
 
-source (sources.py, read ahead by prefetch.py) -> StreamLoop (loop.py: preprocess -> model -> filter ->
-Recorder) -> StreamResult -> summary.py (JSON summary, console text) and tum.py (trajectory files).
+source (sources.py) -> reader thread (prefetch.py: decode -> preprocess -> model, one frame ahead) ->
+StreamLoop (loop.py: refine -> filter -> Recorder) -> StreamResult -> summary.py (JSON summary, console text) and tum.py (trajectory files).
 """
 
 from reloc.stream.loop import FrameRecord, StreamLoop, StreamResult

@@ -3,6 +3,10 @@
 Preprocessing and inference are the evaluation's own: each frame is one ``Predictor.predict_center`` call,
 whose ``Prediction`` carries the pose, the feature and the preprocess and model times (tests/test_run.py
 checks that the poses equal reloc.evaluate's), whatever backend runs the model.
+
+Two threads: the reader decodes, preprocesses and runs the model one frame ahead of the main thread,
+which refines, filters and records (ONNX Runtime, torch, PyAV and OpenCV release the GIL, so on two
+cores the model overlaps the refinement). Each frame's result does not depend on that overlap.
 """
 
 from __future__ import annotations
@@ -20,7 +24,7 @@ from tqdm import tqdm
 from reloc.filter import FeatureConfidence, FilterConfig, PoseFilter
 from reloc.filter import posenet_noise as noise_of
 from reloc.geometry import Pose, position_error, rotation_error_deg
-from reloc.predict import Predictor
+from reloc.predict import Prediction, Predictor
 from reloc.recording import Recorder
 from reloc.refine import Refiner
 from reloc.stream.prefetch import Prefetcher
@@ -125,7 +129,8 @@ class StreamLoop:
         other exception propagates once the source is closed (the caller closes the recorder)."""
         result = StreamResult()
         self.predictor.warm_up()
-        frames = Prefetcher(source) if self.prefetch else source
+        predicted = self._predicted(source)
+        frames = Prefetcher(predicted) if self.prefetch else predicted
         bar = tqdm(total=source.length, desc="streaming", unit="frame", disable=not self.progress, leave=False)
         gap_s = self.max_gap_frames * every / source.fps
         previous_time = None
@@ -135,16 +140,16 @@ class StreamLoop:
             with DeferredInterrupt() as interrupt:
                 while not interrupt.requested:
                     t0 = time.perf_counter()
-                    frame = next(iterator, None)
+                    frame, prediction = next(iterator, (None, None))
                     if frame is None:
                         break
                     bar.update(1)
-                    if frame.rgb is None:
+                    if prediction is None:
                         self._skip(frame, result)
                         continue
                     new_segment = previous_time is None or not (0 < frame.time_s - previous_time <= gap_s)
                     previous_time = frame.time_s
-                    self._process(frame, new_segment, source, result, t0)
+                    self._process(frame, prediction, new_segment, source, result, t0)
             result.interrupted = interrupt.requested
         except KeyboardInterrupt:  # a second Ctrl-C, or one outside the main thread
             result.interrupted = True
@@ -156,6 +161,11 @@ class StreamLoop:
             source.close()
         return result
 
+    def _predicted(self, frames: Source):
+        """(frame, PoseNet's prediction), or (frame, None) for a frame that could not be read."""
+        for frame in frames:
+            yield frame, None if frame.rgb is None else self.predictor.predict_center([frame.rgb])[0]
+
     def _skip(self, frame: SourceFrame, result: StreamResult) -> None:
         message = f"skipped frame {frame.index}: {frame.error}"
         result.dropped.append(message)
@@ -166,11 +176,10 @@ class StreamLoop:
         if self.recorder is not None:
             self.recorder.warn(message, frame.index, frame.time_s)
 
-    def _process(self, frame: SourceFrame, new_segment: bool, source: Source, result: StreamResult,
-                 t0: float) -> None:
+    def _process(self, frame: SourceFrame, prediction: Prediction, new_segment: bool, source: Source,
+                 result: StreamResult, t0: float) -> None:
         timer = result.timer
         timer.add("decode", frame.decode_ms)
-        prediction = self.predictor.predict_center([frame.rgb])[0]
         timer.add("preprocess", prediction.timings["preprocess"])
         timer.add("model", prediction.timings["model"])
         raw = prediction.pose

@@ -1,6 +1,7 @@
-"""Read the next frames in a background thread while the current one is processed.
+"""Read the next items of an iterable in a background thread while the current one is processed.
 
-Decoding (PyAV, OpenCV) releases the GIL, so on two cores it overlaps with preprocessing and inference.
+The stream reads its frames and runs the model on them this way: decoding (PyAV, OpenCV) and inference
+(ONNX Runtime, torch) release the GIL, so on two cores they overlap with refinement and recording.
 The queue is short: a slow pipeline makes the reader wait instead of filling memory.
 """
 

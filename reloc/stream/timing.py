@@ -9,8 +9,9 @@ from contextlib import contextmanager
 
 import numpy as np
 
-# The pipeline's stages, in data-flow order. "total" is one frame's wall time in the loop, source wait
-# included; "decode" runs in the prefetch thread, overlapping the others.
+# The pipeline's stages, in data-flow order. "total" is one frame's wall time in the main thread's loop,
+# the wait for the reader included; "decode", "preprocess" and "model" run in the reader thread (one frame
+# ahead), overlapping "refine", "filter" and "record".
 STAGES = ("decode", "preprocess", "model", "refine", "filter", "record", "total")
 
 
