@@ -281,12 +281,11 @@ def verify_against_chain(db: Path, images: Path, work: Path, names: list[str], c
 
 
 def refold(db: Path, images: Path, work: Path, names: list[str], cfg: LabelConfig, stages: Stages, chains,
-           chain_db: Path, checks: dict, folds: list) -> tuple:
+           chain_db: Path, unverifiable: list[tuple[str, str]], checks: dict, folds: list) -> tuple:
     """The full model folded where the chain, in one piece, did not. Map again with only the long-range
     pairs the chain confirmed (the unverifiable ones dropped): loop closures that hold keep the chain from
     drifting. If that folds too, keep the chain model; it has no loop closures and may drift, so its use
     counts as an inconsistency (the folds are reported). Returns (model, models, rejected, steps left)."""
-    unverifiable = checks["long_range_pairs"]["unverifiable_pairs"]
     checked_db = sequence.without_pairs(db, work / "checked.db", unverifiable)
     model, models, rejected = map_and_repair(checked_db, images, work / "models_checked", names, cfg, stages,
                                              True, "/checked", calibrate=False)
@@ -340,15 +339,14 @@ def build_dataset(source: Path, tmp: Path, cfg: LabelConfig, test_source: Path |
     ordered, checks = time_order(source, db, names, cfg)
     if ordered:
         checks["long_range_pairs"], chains, chain_db = verify_against_chain(db, images, work, names, cfg, stages)
+        unverifiable = checks["long_range_pairs"].pop("unverifiable_pairs")  # too many names for label.json
     fold_steps = []
 
     model, models, rejected = map_and_repair(db, images, work / "models", names, cfg, stages, ordered)
     if (ordered and (folds := sequence.disagreements_with_chain(model, chains, names))
             and chains[0].num_reg_images() >= model.num_reg_images()):
         model, models, rejected, fold_steps = refold(db, images, work, names, cfg, stages, chains, chain_db,
-                                                     checks, folds)
-    if ordered:
-        del checks["long_range_pairs"]["unverifiable_pairs"]  # used above; too many names for label.json
+                                                     unverifiable, checks, folds)
     if cfg.recalibrate and not o.camera_params:
         # Second pass from the self-calibrated camera: global mapping is only as good as its focal prior
         # (rooftop: 0.51 % of the extent with the true calibration, 1.22 % estimated). Off by default: on

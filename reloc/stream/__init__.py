@@ -1,7 +1,8 @@
 """Streaming relocalization: frame sources, the per-frame loop and its stage timing, summaries.
 
 source (sources.py) -> reader thread (prefetch.py: decode -> preprocess -> model, one frame ahead) ->
-StreamLoop (loop.py: refine -> filter -> Recorder) -> StreamResult -> summary.py (JSON summary, console text) and tum.py (trajectory files).
+StreamLoop (loop.py: refine -> filter -> Recorder) -> StreamResult -> summary.py (JSON summary, console
+text) and tum.py (trajectory files).
 """
 
 from reloc.stream.loop import FrameRecord, StreamLoop, StreamResult
