@@ -14,14 +14,17 @@ reference centres' bounding box), median / max rotation difference, reprojection
 and the machine load (`uptime`) next to the wall time, since the CPU is shared.
 Pass (issue 15): >= 98 % of the frames registered and within 2 % of the extent of the reference, RMSE
 <= 1 % of the extent, median rotation difference <= 1 degree. ``--repeat 3`` labels three times and
-reports how far the runs' camera centres are apart (aligned to each other, % of the extent).
+reports how far the runs' camera centres are apart (aligned to each other, % of the extent); each run is
+a new process.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import multiprocessing
 import os
+import queue
 import re
 import sys
 import tempfile
@@ -148,6 +151,29 @@ def print_result(mode: str, result: dict, report: dict | None) -> None:
     print("PASS" if result["pass"] else "FAIL")
 
 
+def label_once(source: Path, out: Path, cfg: LabelConfig, errors) -> None:
+    try:
+        label(source, out, cfg, quiet=False)
+    except LabelError as e:
+        errors.put(str(e))
+
+
+def label_in_new_process(source: Path, out: Path, cfg: LabelConfig) -> str | None:
+    """Each run in a process of its own, as a user's runs are: repeats measure what a user sees, not
+    what one process remembers of an earlier call. Returns reloc.label's refusal, or None."""
+    context = multiprocessing.get_context("spawn")
+    errors = context.Queue()
+    process = context.Process(target=label_once, args=(source, out, cfg, errors))
+    process.start()
+    process.join()
+    if process.exitcode != 0:
+        return f"the labelling process exited with code {process.exitcode}"
+    try:
+        return errors.get(timeout=1)
+    except queue.Empty:
+        return None
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("mode", choices=("folder", "video", "check"))
@@ -189,11 +215,11 @@ def main() -> int:
             runs = []
             for k in range(args.repeat):
                 run_out = out if k == 0 else out.with_name(f"{out.name}_run{k + 1}")
-                try:
-                    report = label(source, run_out, cfg, quiet=False)
-                except LabelError as e:
-                    print(f"reloc.label refused: {e}")
+                error = label_in_new_process(source, run_out, cfg)
+                if error:
+                    print(f"reloc.label refused: {error}")
                     return 1
+                report = json.loads((run_out / "label.json").read_text())
                 runs.append(run_out)
             result = compare(out, args.mode == "video", report["frames"])
             if len(runs) > 1:

@@ -437,6 +437,7 @@ def label(source: str | Path, out: str | Path, cfg: LabelConfig | None = None,
         raise LabelError(f"--fps must be positive, got {cfg.fps:g}")
     cv2.setNumThreads(max(1, cfg.sfm.threads))
     sfm.set_colmap_logging(cfg.verbose)
+    sfm.reset_random_state(cfg.sfm.seed)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".partial", dir=out.parent))
     stages = Stages(quiet)

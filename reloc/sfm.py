@@ -72,6 +72,13 @@ def set_colmap_logging(verbose: bool) -> None:
     pycolmap.logging.minloglevel = pycolmap.logging.INFO if verbose else pycolmap.logging.ERROR
 
 
+def reset_random_state(seed: int) -> None:
+    """Seed COLMAP's process-wide random generator (and C's rand). The options' own seeds do not reach
+    every draw: without this, a second label() call in one process continues the first call's random
+    sequence and gives another model (32 rooftop frames: centres 0.088 units apart; reseeded: identical)."""
+    _pycolmap().set_random_seed(seed)
+
+
 def image_ids_by_name(database: Path) -> dict[str, int]:
     pycolmap = _pycolmap()
     with pycolmap.Database.open(str(database)) as db:
@@ -93,33 +100,35 @@ def camera_poses(rec) -> dict[str, Pose]:
 def extract_features(database: Path, image_dir: Path, names: Sequence[str], opts: SfmOptions,
                      progress: Callable[[int], None] | None = None) -> int:
     """SIFT for ``names`` (paths relative to ``image_dir``), all sharing ONE new camera: call it once per
-    video. Runs in chunks so that ``progress(n_done_in_chunk)`` can drive a progress bar.
+    video. The images are entered first, in the given order, so that their ids do not depend on which
+    extraction thread finishes first (with two threads they did, and every later stage gave another
+    model). Runs in chunks so that ``progress(n_done_in_chunk)`` can drive a progress bar.
     Returns the camera id."""
     pycolmap = _pycolmap()
     reader = pycolmap.ImageReaderOptions()
     reader.camera_model = opts.camera_model
     if opts.camera_params:
         reader.camera_params = opts.camera_params
+    pycolmap.Database.open(str(database)).close()  # import_images wants an existing database
+    pycolmap.import_images(str(database), str(image_dir), camera_mode=pycolmap.CameraMode.SINGLE,
+                           image_names=list(names), options=reader)
+    with pycolmap.Database.open(str(database)) as db:
+        images = [db.read_image_with_name(n) for n in names]
+    if unread := [n for n, image in zip(names, images) if image is None]:
+        raise SfmError(f"could not read {image_dir / unread[0]}" + (f" and {len(unread) - 1} more"
+                                                                   if len(unread) > 1 else ""))
     extraction = pycolmap.FeatureExtractionOptions()
     extraction.num_threads = opts.threads
     extraction.max_image_size = opts.max_image_size
     extraction.sift.max_num_features = opts.max_num_features
     extraction.sift.peak_threshold = opts.peak_threshold
-    camera_id = -1
     for chunk in chunks(list(names), 16):
         pycolmap.extract_features(str(database), str(image_dir), image_names=list(chunk),
                                   camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader,
                                   extraction_options=extraction, device=pycolmap.Device.cpu)
-        if camera_id < 0:  # later chunks join the camera that the first chunk created
-            with pycolmap.Database.open(str(database)) as db:
-                image = db.read_image_with_name(chunk[0])
-                if image is None:
-                    raise SfmError(f"feature extraction failed for {image_dir / chunk[0]}")
-                camera_id = image.camera_id
-            reader.existing_camera_id = camera_id
         if progress:
             progress(len(chunk))
-    return camera_id
+    return images[0].camera_id
 
 
 def keypoint_counts(database: Path) -> dict[str, int]:

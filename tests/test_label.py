@@ -165,7 +165,7 @@ def small_walk(rooftop, tmp_path_factory):
         for n in names:
             shutil.copy(rooftop / "images" / n, root / folder / n)
     out = root / "datasets" / "walk"
-    # one thread: multi-threaded bundle adjustment is not repeatable, and the checks below are strict
+    # one thread: bitwise repeatable (two threads repeat to ~1e-9 units), and the checks below are strict
     cfg = LabelConfig(rrd=str(root / "walk.rrd"), sfm=SfmOptions(threads=1, overlap=6, loop_candidates=4))
     report = label(root / "train", out, cfg, test_source=root / "test")
     return out, report
@@ -194,6 +194,26 @@ def test_label_registers_the_walk_and_matches_the_reference(small_walk, rooftop)
                               Pose.from_camera_to_world(np.c_[ref[first].rotation.T @ ref[n].rotation,
                                                               np.zeros(3)])) for n in names[1:]]
     assert np.median(rot) < 1.0, rot
+
+
+def test_labelling_again_in_one_process_overwrites_with_the_same_poses(small_walk, tmp_path):
+    """A second label() call in the same process replaces an existing dataset (--overwrite) and gives
+    exactly the first call's poses: COLMAP's process-wide random generator is reseeded (without it these
+    frames came out up to 0.04 units apart)."""
+    out, _ = small_walk
+    root = out.parents[1]
+    again = tmp_path / "walk"
+    shutil.copytree(out, again)
+    (again / "stale.txt").write_text("from an earlier run")
+    cfg = LabelConfig(overwrite=True, sfm=SfmOptions(threads=1, overlap=6, loop_candidates=4))
+    label(root / "train", again, cfg, test_source=root / "test")
+    assert not (again / "stale.txt").exists() and not leftovers(tmp_path)
+    first = {f.name: f.pose for f in open_dataset(out, "all").frames}
+    second = {f.name: f.pose for f in open_dataset(again, "all").frames}
+    assert sorted(second) == sorted(first)
+    for name, pose in first.items():
+        np.testing.assert_array_equal(second[name].position, pose.position)
+        np.testing.assert_array_equal(second[name].quaternion, pose.quaternion)
 
 
 def test_register_missing_grows_frames_back_from_their_neighbours(small_walk):
