@@ -308,3 +308,15 @@ def random_view_rotation(max_deg: float, rng: np.random.Generator) -> np.ndarray
     it (frames are wider than tall), roll (z) up to a sixth."""
     yaw, pitch, roll = np.radians(max_deg) * rng.uniform(-1, 1, 3) * np.array([1.0, 1 / 3, 1 / 6])
     return rotvec_to_quat(np.array([pitch, yaw, roll]))
+
+
+def rotation_taking(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The smallest rotation taking unit vector ``a`` onto unit vector ``b`` (Rodrigues)."""
+    a, b = a / np.linalg.norm(a), b / np.linalg.norm(b)
+    v, c = np.cross(a, b), float(a @ b)
+    if c < -1 + 1e-9:  # opposite: turn half way around any axis perpendicular to a
+        axis = np.cross(a, [1.0, 0, 0] if abs(a[0]) < 0.9 else [0, 1.0, 0])
+        axis /= np.linalg.norm(axis)
+        return 2 * np.outer(axis, axis) - np.eye(3)
+    K = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
+    return np.eye(3) + K + K @ K / (1 + c)

@@ -37,9 +37,29 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from reloc import cli, sequence, sfm
-from reloc.geometry import Pose
+from reloc import cli, sequence
+from reloc.geometry import Pose, rotation_taking
 from reloc.keyframes import Keyframe, KeyframeError, count_distinct, keyframes, thumbnail
+from reloc.sfm import (
+    SfmError,
+    SfmOptions,
+    camera_poses,
+    reconstruction_stats,
+    reset_random_state,
+    set_colmap_logging,
+)
+from reloc.sfm.extract import extract_features
+from reloc.sfm.mapping import (
+    copy_cameras_to_database,
+    reconstruct,
+    register_images,
+    register_missing,
+    transform_model,
+    unregistered_reasons,
+)
+from reloc.sfm.match import match_pairs, num_verified_pairs
+from reloc.sfm.pairs import sequential_pairs, unique_pairs
+from reloc.sfm.retrieval import build_vocabulary, match_by_retrieval
 
 DEFAULT_FPS = 2.0
 TEST_FOLDER = "test"
@@ -72,7 +92,7 @@ class LabelConfig:
     overwrite: bool = False
     verbose: bool = False  # COLMAP's own log lines
     rrd: str | None = None
-    sfm: sfm.SfmOptions = field(default_factory=sfm.SfmOptions)
+    sfm: SfmOptions = field(default_factory=SfmOptions)
 
 
 # ----------------------------------------------------------------------------- stages
@@ -156,14 +176,28 @@ def block_split(names: list[str], block: int, every: int) -> tuple[list[str], li
 
 
 # ----------------------------------------------------------------------------- world frame
+def up_direction(poses: list[Pose]) -> np.ndarray:
+    """World "up" from camera orientations, assuming a camera held without roll: the camera x axes are
+    then horizontal, so up is the direction most perpendicular to all of them (smallest eigenvector of
+    sum x x^T), signed like the mean camera up (-y in OpenCV axes). Falls back to the mean camera up
+    when the x axes barely vary (a camera that never turns leaves that direction undetermined)."""
+    R = np.array([p.rotation for p in poses])
+    x_axes, up_axes = R[:, :, 0], -R[:, :, 1]
+    mean_up = up_axes.mean(0)
+    values, vectors = np.linalg.eigh(x_axes.T @ x_axes / len(poses))
+    up = vectors[:, 0] if values[1] > 0.05 else mean_up
+    up = up / np.linalg.norm(up)
+    return up if up @ mean_up >= 0 else -up
+
+
 def world_transform(poses: dict[str, Pose], cfg: LabelConfig) -> tuple[float, np.ndarray, np.ndarray, dict]:
     """Sim3 (scale, R, t) applied to the model: up -> +z, camera centroid -> origin, optional scale."""
     centres = np.array([p.position for p in poses.values()])
     R = np.eye(3)
     info = {"up_axis": None}
     if cfg.align_up:
-        up = sfm.up_direction(list(poses.values()))
-        R = sfm.rotation_taking(up, np.array([0.0, 0.0, 1.0]))
+        up = up_direction(list(poses.values()))
+        R = rotation_taking(up, np.array([0.0, 0.0, 1.0]))
         info = {"up_axis": "+z", "estimated_up_in_sfm_frame": up.round(6).tolist()}
     scale = cfg.scale
     if cfg.known_distance:
@@ -172,7 +206,7 @@ def world_transform(poses: dict[str, Pose], cfg: LabelConfig) -> tuple[float, np
         if missing:
             raise LabelError(f"--known-distance: frame {missing[0]} is not registered "
                              f"(registered names look like {next(iter(poses))})")
-        d = sfm.distance(poses[a], poses[b])
+        d = float(np.linalg.norm(poses[a].position - poses[b].position))
         if d < 1e-9:
             raise LabelError(f"--known-distance: frames {a} and {b} have the same camera centre")
         scale = float(metres) / d
@@ -227,19 +261,19 @@ def match_everything(db: Path, work: Path, names: list[str], test_names: list[st
     """Video neighbours within each video, then retrieval: loop closures for every loop_period-th frame,
     and for every test-video frame its most similar frames (which ties the two videos together)."""
     o = cfg.sfm
-    pairs = sfm.unique_pairs(sfm.sequential_pairs(names, o.overlap, o.quadratic_overlap)
-                             + sfm.sequential_pairs(test_names, o.overlap, o.quadratic_overlap))
+    pairs = unique_pairs(sequential_pairs(names, o.overlap, o.quadratic_overlap)
+                             + sequential_pairs(test_names, o.overlap, o.quadratic_overlap))
     with stages.stage("matching", len(pairs), "pair") as bar:
-        sfm.match_pairs(db, pairs, work, o, progress=bar.update)
+        match_pairs(db, pairs, work, o, progress=bar.update)
     queries = names[:: max(1, o.loop_period)] + test_names if o.loop_candidates > 0 else []
     if queries:
         # the nearest neighbours in time come back first; ask for enough to reach past them
         num_images = o.loop_candidates + 2 * o.overlap
         with stages.stage("loops", len(queries), "query") as bar:
-            vocabulary = sfm.build_vocabulary(db, work / "vocabulary.bin", o)
-            sfm.match_by_retrieval(db, vocabulary, queries, num_images, work, o, progress=bar.update)
+            vocabulary = build_vocabulary(db, work / "vocabulary.bin", o)
+            match_by_retrieval(db, vocabulary, queries, num_images, work, o, progress=bar.update)
     return {"sequential_pairs": len(pairs), "retrieval_queries": len(queries),
-            "verified_pairs": sfm.num_verified_pairs(db, o.min_num_matches)}
+            "verified_pairs": num_verified_pairs(db, o.min_num_matches)}
 
 
 def map_and_repair(db: Path, images: Path, out_dir: Path, names: list[str], cfg: LabelConfig,
@@ -248,7 +282,7 @@ def map_and_repair(db: Path, images: Path, out_dir: Path, names: list[str], cfg:
     estimate the focal length first. Returns (largest model, all models, {name: reason} of the frames
     dropped)."""
     with stages.stage(f"mapping{tag}", len(names), "image") as bar:  # SfmError: label() names the source
-        model, models = sfm.reconstruct(db, images, out_dir, cfg.sfm, names, progress=bar.update,
+        model, models = reconstruct(db, images, out_dir, cfg.sfm, names, progress=bar.update,
                                         calibrate=calibrate)
     return model, models, repair(db, model, names, cfg, stages, ordered, tag)
 
@@ -262,7 +296,7 @@ def repair(db: Path, model, names: list[str], cfg: LabelConfig, stages: Stages, 
     missing = sum(1 for n in names if not has_pose(model, n))
     if missing:  # frames left out or rejected: grow them back from their registered neighbours
         with stages.stage(f"reregister{tag}", missing, "image") as bar:
-            sfm.register_missing(db, model, names, cfg.sfm, progress=bar.update)
+            register_missing(db, model, names, cfg.sfm, progress=bar.update)
         if jumps:
             rejected = {n: r for n, r in rejected.items() if not has_pose(model, n)}
             rejected |= sequence.reject_jumps(model, names, cfg.speed_factor)
@@ -276,7 +310,7 @@ def verify_against_chain(db: Path, images: Path, work: Path, names: list[str], c
     pieces, largest first), their database)."""
     with stages.stage("chain", len(names), "image") as bar:
         chain_db = sequence.chain_database(db, work / "chain.db", names, cfg.chain_window)
-        _, chains = sfm.reconstruct(chain_db, images, work / "chain", cfg.sfm, names, progress=bar.update)
+        _, chains = reconstruct(chain_db, images, work / "chain", cfg.sfm, names, progress=bar.update)
     return sequence.verify_long_range_pairs(db, chains, names, cfg.chain_window), chains, chain_db
 
 
@@ -332,9 +366,9 @@ def build_dataset(source: Path, tmp: Path, cfg: LabelConfig, test_source: Path |
     db = work / "database.db"
     o = cfg.sfm
     with stages.stage("features", len(names) + len(test_names), "image") as bar:
-        sfm.extract_features(db, images, names, o, progress=bar.update)
+        extract_features(db, images, names, o, progress=bar.update)
         if test_names:  # one camera per video
-            sfm.extract_features(db, images, test_names, o, progress=bar.update)
+            extract_features(db, images, test_names, o, progress=bar.update)
     matching = match_everything(db, work, names, test_names, cfg, stages)
     ordered, checks = time_order(source, db, names, cfg)
     if ordered:
@@ -351,7 +385,7 @@ def build_dataset(source: Path, tmp: Path, cfg: LabelConfig, test_source: Path |
         # Second pass from the self-calibrated camera: global mapping is only as good as its focal prior
         # (rooftop: 0.51 % of the extent with the true calibration, 1.22 % estimated). Off by default: on
         # the rooftop video it gave 1.58 %, no better than one pass.
-        sfm.copy_cameras_to_database(model, db)
+        copy_cameras_to_database(model, db)
         model, models, rejected = map_and_repair(db, images, work / "models2", names, cfg, stages, ordered,
                                                  "2", calibrate=False)
     n_reg = sum(1 for im in model.images.values() if im.has_pose)
@@ -361,7 +395,7 @@ def build_dataset(source: Path, tmp: Path, cfg: LabelConfig, test_source: Path |
                          "do not overlap enough to reconstruct one scene")
     if test_names:
         with stages.stage("register", len(test_names), "image") as bar:
-            model = sfm.register_images(db, images, model, test_names, work / "register", o,
+            model = register_images(db, images, model, test_names, work / "register", o,
                                            progress=bar.update)
         if test_source.is_file() and cfg.speed_factor > 0:  # the test video is time-ordered too
             rejected |= sequence.reject_jumps(model, test_names, cfg.speed_factor)
@@ -377,9 +411,9 @@ def build_dataset(source: Path, tmp: Path, cfg: LabelConfig, test_source: Path |
     refuse_if_inconsistent(source, steps, cfg)
 
     with stages.stage("write", None, "step") as bar:
-        scale, R, t, world = world_transform(sfm.camera_poses(model), cfg)
-        sfm.transform_model(model, scale, R, t)
-        poses = sfm.camera_poses(model)
+        scale, R, t, world = world_transform(camera_poses(model), cfg)
+        transform_model(model, scale, R, t)
+        poses = camera_poses(model)
         units = units_of(cfg)
         if test_names:
             train, test = [n for n in names if n in poses], [n for n in test_names if n in poses]
@@ -399,14 +433,14 @@ def build_dataset(source: Path, tmp: Path, cfg: LabelConfig, test_source: Path |
         (tmp / "test.txt").write_text("".join(f"{n}\n" for n in test))
         write_pose_list(tmp / "poses.txt", poses, units)
         (tmp / "intrinsics.json").write_text(json.dumps(camera_records(model), indent=1) + "\n")
-        reasons = sfm.unregistered_reasons(db, names + test_names, model, models, o) | rejected
+        reasons = unregistered_reasons(db, names + test_names, model, models, o) | rejected
         report = {
             "source": str(source), "test_source": str(test_source) if test_source else None,
             "fps": cfg.fps, "frames": len(names), "test_frames": len(test_names),
             "registered": sum(n in poses for n in names),
             "test_registered": sum(n in poses for n in test_names),
             "train": len(train), "test": len(test), "split_rule": split_rule,
-            "units": units, "world": world, **sfm.reconstruction_stats(model),
+            "units": units, "world": world, **reconstruction_stats(model),
             "models_found": [r.num_reg_images() for r in models],
             "matching": matching, "checks": checks, "unregistered": reasons,
             "options": {k: v for k, v in asdict(cfg).items() if k != "sfm"} | {"sfm": asdict(o)},
@@ -436,15 +470,15 @@ def label(source: str | Path, out: str | Path, cfg: LabelConfig | None = None,
     if cfg.fps <= 0:
         raise LabelError(f"--fps must be positive, got {cfg.fps:g}")
     cv2.setNumThreads(max(1, cfg.sfm.threads))
-    sfm.set_colmap_logging(cfg.verbose)
-    sfm.reset_random_state(cfg.sfm.seed)
+    set_colmap_logging(cfg.verbose)
+    reset_random_state(cfg.sfm.seed)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".partial", dir=out.parent))
     stages = Stages(quiet)
     try:
         try:
             report = build_dataset(source, tmp, cfg, Path(test_source) if test_source else None, stages)
-        except (sfm.SfmError, RuntimeError) as e:  # pycolmap reports its failures as RuntimeError
+        except (SfmError, RuntimeError) as e:  # pycolmap reports its failures as RuntimeError
             raise LabelError(f"{source}: structure from motion failed: {e}") from None
         report["seconds"] = {k: round(v, 2) for k, v in stages.seconds.items()}
         report["seconds"]["total"] = round(sum(stages.seconds.values()), 2)
@@ -504,7 +538,7 @@ def format_report(r: dict, out: Path) -> str:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    d, s = LabelConfig(), sfm.SfmOptions()
+    d, s = LabelConfig(), SfmOptions()
     p = argparse.ArgumentParser(
         prog="python -m reloc.label", formatter_class=argparse.RawDescriptionHelpFormatter,
         description=__doc__,
@@ -560,7 +594,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def config_from_args(args) -> LabelConfig:
-    o = sfm.SfmOptions(threads=args.threads, max_image_size=max(args.max_size, 1),
+    o = SfmOptions(threads=args.threads, max_image_size=max(args.max_size, 1),
                        camera_model=args.camera_model, camera_params=args.camera_params, overlap=args.overlap,
                        quadratic_overlap=not args.no_quadratic, loop_candidates=args.loop_candidates,
                        seed=args.seed)

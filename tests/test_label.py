@@ -11,9 +11,16 @@ import numpy as np
 import pytest
 
 from reloc.datasets import open_dataset
-from reloc.geometry import Pose, rotation_error_deg, quat_to_rotmat, rotvec_to_quat, umeyama_sim3
+from reloc.geometry import (
+    Pose,
+    quat_to_rotmat,
+    rotation_error_deg,
+    rotation_taking,
+    rotvec_to_quat,
+    umeyama_sim3,
+)
 from reloc.keyframes import count_distinct, sharpest_per_window, sharpness, thumbnail, video_keyframes
-from reloc.label import LabelConfig, LabelError, block_split, label, main
+from reloc.label import LabelConfig, LabelError, block_split, label, main, up_direction
 from reloc.sequence import (
     chain_database,
     consistent_chain,
@@ -21,15 +28,9 @@ from reloc.sequence import (
     steps_beyond_bounds,
     verify_long_range_pairs,
 )
-from reloc.sfm import (
-    SfmOptions,
-    camera_poses,
-    register_missing,
-    rotation_taking,
-    sequential_pairs,
-    unique_pairs,
-    up_direction,
-)
+from reloc.sfm import SfmOptions, camera_poses
+from reloc.sfm.mapping import register_missing
+from reloc.sfm.pairs import sequential_pairs, unique_pairs
 from reloc.stream.sources import SourceFrame
 
 # 32 consecutive frames up the staircase: every fourth is held out as a separate "test walk".

@@ -1,0 +1,94 @@
+"""pycolmap wrappers for labelling, one module a stage (as hloc's): every function takes explicit options
+and a thread count so that ``reloc.label`` stays in control of the CPU; all state lives in one COLMAP
+database file; poses leave as :class:`reloc.geometry.Pose`.
+
+    images ──extract.extract_features──► database (keypoints, descriptors, one camera per sequence)
+           ──pairs.sequential_pairs──► match.match_pairs ──► verified two-view geometries of neighbours
+           ──retrieval.build_vocabulary──► visual words of the scene's own descriptors (no download)
+           ──retrieval.match_by_retrieval──► loop closures, pairs between a second video and the first
+           ──mapping.reconstruct──► largest pycolmap.Reconstruction (global mapping)
+           ──mapping.register_missing / register_images──► the same model with more images
+
+Known-pose triangulation and localisation against a map (the stream's) are ``reloc.map`` and
+``reloc.refine``, on OpenCV features.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+
+from reloc.geometry import Pose, pose_from_world_to_camera
+
+
+class SfmError(RuntimeError):
+    """Structure from motion could not produce a usable model; the message says why."""
+
+
+@dataclass
+class SfmOptions:
+    threads: int = 2
+    max_image_size: int = 1600  # SIFT runs on images downscaled to this longest side
+    max_num_features: int = 8192
+    # SIFT's default DoG threshold (0.0067) keeps too few low-contrast near-field features at video
+    # resolution; with only far-field matches the translations are unobservable and models break up
+    # (rooftop, 480x270: default -> broken model; 0.002 -> correct up to ~1.4 % of the extent).
+    peak_threshold: float = 0.002
+    camera_model: str = "SIMPLE_RADIAL"  # f, cx, cy, k: enough for phone and action cameras at low res
+    camera_params: str = ""  # known intrinsics, e.g. "419,240,135,0" (comma separated, camera_model order)
+    overlap: int = 10  # each frame is matched with the next `overlap` frames of its sequence
+    quadratic_overlap: bool = True  # ...and with the frames 2, 4, 8, ... 2^overlap further on
+    loop_period: int = 5  # every loop_period-th frame looks for loop closures by retrieval...
+    loop_candidates: int = 10  # ...and is matched with this many most similar far-away frames
+    vocabulary_words: int = 1024  # size of the scene's own visual vocabulary
+    min_num_matches: int = 15  # verified inliers for a pair to count
+    reregister_min_inliers: int = 15  # PnP inliers to re-register a frame next to registered ones
+    seed: int = 0  # fixes RANSAC and the mapper's choices, so reruns give the same model
+
+
+def chunks(items: Sequence, size: int) -> Iterable[Sequence]:
+    for i in range(0, len(items), size):
+        yield items[i:i + size]
+
+
+def _pycolmap():
+    # OpenCV must be loaded before pycolmap: pycolmap's wheel carries its own zlib, and when it is loaded
+    # first, cv2.imwrite of a PNG aborts the process (double free in deflateEnd; pycolmap 4.2.1).
+    import cv2  # noqa: F401
+    import pycolmap
+
+    return pycolmap
+
+
+def set_colmap_logging(verbose: bool) -> None:
+    """COLMAP logs every image at INFO level and Ceres warns of every rejected solver step; keep errors
+    only unless ``verbose`` (the report says what registered and why the rest did not)."""
+    pycolmap = _pycolmap()
+    pycolmap.logging.minloglevel = pycolmap.logging.INFO if verbose else pycolmap.logging.ERROR
+
+
+def reset_random_state(seed: int) -> None:
+    """Seed COLMAP's process-wide random generator (and C's rand). The options' own seeds do not reach
+    every draw: without this, a second label() call in one process continues the first call's random
+    sequence and gives another model (32 rooftop frames: centres 0.088 units apart; reseeded: identical)."""
+    _pycolmap().set_random_seed(seed)
+
+
+def camera_pose(image) -> Pose:
+    """A registered pycolmap image -> camera-to-world Pose (OpenCV axes, like COLMAP's)."""
+    m = image.cam_from_world().matrix()
+    return pose_from_world_to_camera(m[:, :3], m[:, 3])
+
+
+def camera_poses(rec) -> dict[str, Pose]:
+    """Name -> Pose of every registered image of a reconstruction."""
+    return {im.name: camera_pose(im) for im in rec.images.values() if im.has_pose}
+
+
+def reconstruction_stats(rec) -> dict:
+    return {
+        "registered_images": rec.num_reg_images(),
+        "points3D": rec.num_points3D(),
+        "mean_reprojection_error_px": float(rec.compute_mean_reprojection_error()),
+        "mean_track_length": float(rec.compute_mean_track_length()),
+    }

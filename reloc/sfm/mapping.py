@@ -1,0 +1,210 @@
+"""Stage 4: global mapping, registering more frames into a model, and why frames stayed out."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import numpy as np
+
+from reloc.sfm import SfmError, SfmOptions, _pycolmap
+from reloc.sfm.extract import keypoint_counts
+from reloc.sfm.match import verified_pair_counts
+
+
+def _shared_options(options, opts: SfmOptions, names: Sequence[str] | None):
+    """What the incremental (registration) and the global (mapping) pipeline options have in common."""
+    options.num_threads = opts.threads
+    options.random_seed = opts.seed
+    options.min_num_matches = opts.min_num_matches
+    if names:
+        options.image_names = list(names)
+    return options
+
+
+def _pipeline_options(opts: SfmOptions, names: Sequence[str] | None):
+    options = _shared_options(_pycolmap().IncrementalPipelineOptions(), opts, names)
+    options.mapper.num_threads = opts.threads  # as in _global_options: the stages' own seeds and threads
+    options.mapper.random_seed = options.triangulation.random_seed = opts.seed
+    # COLMAP 4's fallback registers frames from 2D-2D geometry alone; on low-parallax video it let
+    # badly scaled poses into the model, so every frame here must see triangulated points.
+    options.structure_less_registration_fallback = False
+    if opts.camera_params:  # known intrinsics stay as given
+        options.ba_refine_focal_length = False
+        options.ba_refine_extra_params = False
+    return options
+
+
+def _global_options(opts: SfmOptions, names: Sequence[str] | None):
+    options = _shared_options(_pycolmap().GlobalPipelineOptions(), opts, names)
+    # the top-level seed and thread count do not reach the stages' own options (pycolmap 4.2: all -1,
+    # i.e. a random seed and every core); set each so that reruns make the same choices
+    mapper = options.mapper
+    mapper.num_threads = opts.threads
+    for stage in (mapper, mapper.rotation_averaging, mapper.global_positioning, mapper.retriangulation):
+        stage.random_seed = opts.seed
+    options.mapper.global_positioning.use_gpu = False  # CPU build: skip the fallback warnings
+    options.mapper.bundle_adjustment.ceres.use_gpu = False
+    if opts.camera_params:  # known intrinsics stay as given
+        options.mapper.bundle_adjustment.refine_focal_length = False
+        options.mapper.bundle_adjustment.refine_extra_params = False
+    return options
+
+
+def calibrate_focal_lengths(database: Path, opts: SfmOptions) -> None:
+    """Estimate each camera's focal length from the fundamental matrices of its verified pairs (COLMAP's
+    view-graph calibrator) and upgrade the pairs to calibrated geometry. Global mapping needs a good focal
+    prior; the default guess (1.2 x the image size) broke the rooftop model (RMSE 26 % of the extent),
+    the calibrated one (412 px, true 419) did not."""
+    pycolmap = _pycolmap()
+    options = pycolmap.ViewGraphCalibrationOptions()
+    options.random_seed = opts.seed
+    if not pycolmap.calibrate_view_graph(str(database), options):
+        raise SfmError("the focal length could not be estimated from the frame pairs (too few verified "
+                       "pairs); give the intrinsics with --camera-params")
+
+
+def copy_cameras_to_database(model, database: Path) -> None:
+    """Write the model's (bundle-adjusted) cameras into the database as focal-length priors for a
+    second mapping pass."""
+    pycolmap = _pycolmap()
+    with pycolmap.Database.open(str(database)) as db:
+        for camera in model.cameras.values():
+            camera.has_prior_focal_length = True
+            db.update_camera(camera)
+
+
+def reconstruct(database: Path, image_dir: Path, out_dir: Path, opts: SfmOptions,
+                names: Sequence[str] | None = None, progress: Callable[[int], None] | None = None,
+                calibrate: bool = True):
+    """Map ``names`` (default: every image of the database) by global SfM (GLOMAP: rotation averaging,
+    then all positions at once; COLMAP's incremental mapper let wrong registrations grow into broken
+    rooftop models, 81 % registered at 29 % of the extent: docs/experiments.md). Returns ``(largest,
+    models)``: the reconstruction with most registered images and all models found, largest first.
+    ``calibrate``: estimate the focal length from the view graph first (unknown intrinsics). Raises
+    SfmError when no model could be started."""
+    pycolmap = _pycolmap()
+    out_dir.mkdir(parents=True, exist_ok=True)
+    if calibrate and not opts.camera_params:
+        calibrate_focal_lengths(database, opts)
+    models = pycolmap.global_mapping(str(database), str(image_dir), str(out_dir),
+                                     options=_global_options(opts, names))
+    if progress and models:
+        progress(max(r.num_reg_images() for r in models.values()))
+    if not models:
+        raise SfmError("no initial image pair could be reconstructed (too little overlap or parallax "
+                       "between the frames, or too few features)")
+    ranked = sorted(models.values(), key=lambda r: r.num_reg_images(), reverse=True)
+    return ranked[0], ranked
+
+
+def register_images(database: Path, image_dir: Path, model, new_names: Sequence[str], work_dir: Path,
+                    opts: SfmOptions, progress: Callable[[int], None] | None = None):
+    """Register ``new_names`` (images of the database) into ``model`` with the model's existing poses held
+    fixed, so they stay the ground truth frame of the first sequence. Images that cannot be registered
+    are left out; no other database image is added. Returns the extended reconstruction."""
+    pycolmap = _pycolmap()
+    input_dir, out_dir = Path(work_dir) / "register_in", Path(work_dir) / "register_out"
+    input_dir.mkdir(parents=True, exist_ok=True)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    model.write(str(input_dir))
+    registered = [im.name for im in model.images.values() if im.has_pose]
+    options = _pipeline_options(opts, registered + list(new_names))
+    options.fix_existing_frames = True
+    options.multiple_models = False  # grow the given model only
+    callback = (lambda: progress(1)) if progress else None
+    models = pycolmap.incremental_mapping(str(database), str(image_dir), str(out_dir), options=options,
+                                          input_path=str(input_dir), next_image_callback=callback)
+    if not models:
+        return model
+    return max(models.values(), key=lambda r: r.num_reg_images())
+
+
+def register_missing(database: Path, model, names_in_order: Sequence[str], opts: SfmOptions,
+                     progress: Callable[[int], None] | None = None, reach: int = 2,
+                     max_sweeps: int = 3) -> list[str]:
+    """Register the frames of one video that ``model`` lacks, growing from their registered neighbours
+    (at most ``reach`` frames away) backwards and forwards by PnP on the model's points, triangulating
+    each new frame's points for the next; then retriangulate and bundle-adjust everything. This recovers
+    frames that global mapping left out or that :func:`reject_jumps` removed (rooftop: the first 18
+    stairs frames see too few 3D points until their neighbours' points are triangulated). Modifies
+    ``model`` in place; returns the names added."""
+    pycolmap = _pycolmap()
+    ids = {im.name: im.image_id for im in model.images.values()}
+    order = [n for n in names_in_order if n in ids]
+    position = {n: k for k, n in enumerate(order)}
+    missing = [n for n in order if not model.images[ids[n]].has_pose]
+    if not missing:
+        return []
+    with pycolmap.Database.open(str(database)) as db:
+        cache_options = pycolmap.DatabaseCacheOptions()
+        cache_options.min_num_matches = opts.min_num_matches
+        cache = pycolmap.DatabaseCache.create(db, cache_options)
+    mapper = pycolmap.IncrementalMapper(cache)
+    mapper.begin_reconstruction(model)
+    options = pycolmap.IncrementalMapperOptions()
+    options.num_threads, options.random_seed = opts.threads, opts.seed
+    options.abs_pose_min_num_inliers = opts.reregister_min_inliers
+    known = bool(opts.camera_params)
+    options.abs_pose_refine_focal_length = options.abs_pose_refine_extra_params = not known
+    triangulation = pycolmap.IncrementalTriangulatorOptions()
+    for image in list(model.images.values()):  # more points for the missing frames to see
+        if image.has_pose:
+            mapper.triangulate_image(triangulation, image.image_id)
+
+    def registered(k: int) -> bool:
+        return 0 <= k < len(order) and model.images[ids[order[k]]].has_pose
+
+    added: list[str] = []
+    for _ in range(max_sweeps):
+        before = len(added)
+        for name in list(reversed(missing)) + missing:  # backwards from later frames, then forwards
+            k = position[name]
+            if registered(k) or not any(registered(k + d) for d in range(-reach, reach + 1) if d):
+                continue
+            if mapper.register_next_image(options, ids[name]):
+                mapper.triangulate_image(triangulation, ids[name])
+                added.append(name)
+                if progress:
+                    progress(1)
+        if len(added) == before:
+            break
+    if added:
+        bundle = pycolmap.BundleAdjustmentOptions()
+        bundle.refine_principal_point = False
+        bundle.refine_focal_length = bundle.refine_extra_params = not known
+        mapper.complete_and_merge_tracks(triangulation)
+        mapper.retriangulate(triangulation)
+        mapper.iterative_global_refinement(5, 0.0005, options, bundle, triangulation, False)
+    mapper.end_reconstruction(False)
+    return added
+
+
+def unregistered_reasons(database: Path, names: Sequence[str], model, other_models: Sequence,
+                         opts: SfmOptions, min_features: int = 100) -> dict[str, str]:
+    """Why each of ``names`` is not in ``model``: the first cause that applies, in pipeline order."""
+    registered = {im.name for im in model.images.values() if im.has_pose}
+    elsewhere = {im.name: len(r.images) for r in other_models if r is not model
+                 for im in r.images.values() if im.has_pose}
+    features, pairs = keypoint_counts(database), verified_pair_counts(database, opts.min_num_matches)
+    reasons = {}
+    for name in names:
+        if name in registered:
+            continue
+        if features.get(name, 0) < min_features:
+            reasons[name] = f"too few SIFT features ({features.get(name, 0)}): blurred, dark or textureless"
+        elif pairs.get(name, 0) == 0:
+            reasons[name] = "no verified match with any other frame"
+        elif name in elsewhere:
+            reasons[name] = (f"in a separate, smaller model ({elsewhere[name]} frames) not connected to "
+                             "the largest")
+        else:
+            reasons[name] = "its pose could not be estimated from the 3D points it sees"
+    return reasons
+
+
+def transform_model(rec, scale: float, rotation: np.ndarray, translation: np.ndarray) -> None:
+    """Apply x -> scale * R x + t to a reconstruction in place (points and camera poses)."""
+    pycolmap = _pycolmap()
+    rec.transform(pycolmap.Sim3d(float(scale), pycolmap.Rotation3d(np.asarray(rotation, float)),
+                                 np.asarray(translation, float)))
