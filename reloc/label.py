@@ -316,14 +316,14 @@ def verify_against_chain(db: Path, images: Path, work: Path, names: list[str], c
 
 def refold(db: Path, images: Path, work: Path, names: list[str], cfg: LabelConfig, stages: Stages, chains,
            chain_db: Path, unverifiable: list[tuple[str, str]], checks: dict, folds: list) -> tuple:
-    """The full model folded where the chain, in one piece, did not. Map again with only the long-range
-    pairs the chain confirmed (the unverifiable ones dropped): loop closures that hold keep the chain from
-    drifting. If that folds too, keep the chain model; it has no loop closures and may drift, so its use
+    """The full model folded: consecutive frames turn against the rotation their own matches give. Map
+    again with only the long-range pairs the chain confirmed (the unverifiable ones dropped): loop
+    closures that hold keep the chain from drifting. If that folds too, keep the chain model; it has no loop closures and may drift, so its use
     counts as an inconsistency (the folds are reported). Returns (model, models, rejected, steps left)."""
     checked_db = sequence.without_pairs(db, work / "checked.db", unverifiable)
     model, models, rejected = map_and_repair(checked_db, images, work / "models_checked", names, cfg, stages,
                                              True, "/checked", calibrate=False)
-    again = sequence.disagreements_with_chain(model, chains, names)
+    again = sequence.disagreements_with_neighbours(db, model, names, cfg.sfm.min_num_matches)
     used = {"folds_in_full_model": sequence.steps_report(folds), "unverifiable_pairs_dropped": len(unverifiable),
             "checked_pairs_model_folds": sequence.steps_report(again)}
     if not again and model.num_reg_images() >= chains[0].num_reg_images():
@@ -377,7 +377,7 @@ def build_dataset(source: Path, tmp: Path, cfg: LabelConfig, test_source: Path |
     fold_steps = []
 
     model, models, rejected = map_and_repair(db, images, work / "models", names, cfg, stages, ordered)
-    if (ordered and (folds := sequence.disagreements_with_chain(model, chains, names))
+    if (ordered and (folds := sequence.disagreements_with_neighbours(db, model, names, o.min_num_matches))
             and chains[0].num_reg_images() >= model.num_reg_images()):
         model, models, rejected, fold_steps = refold(db, images, work, names, cfg, stages, chains, chain_db,
                                                      unverifiable, checks, folds)
@@ -402,8 +402,8 @@ def build_dataset(source: Path, tmp: Path, cfg: LabelConfig, test_source: Path |
     factor = cfg.speed_factor or sequence.STEP_FACTOR
     steps = []
     if ordered:
-        steps = sequence.implausible_steps(model, names, factor) + sequence.disagreements_with_chain(
-            model, chains, names) + fold_steps
+        steps = sequence.implausible_steps(model, names, factor) + sequence.disagreements_with_neighbours(
+            db, model, names, o.min_num_matches) + fold_steps
     if test_names and test_source.is_file():
         steps += sequence.implausible_steps(model, test_names, factor)
     checks["implausible_steps"] = sequence.steps_report(steps)

@@ -4,13 +4,15 @@ orientation. ``reloc.label`` uses it three ways on time-ordered input:
     chain model (pairs of frames <= window apart) ──verify_long_range_pairs──► loop closures and other
         long-range pairs whose relative pose contradicts the chain are removed from the database
     mapped model ──reject_jumps──► frames that jump away from their neighbours are deregistered
-        (then grown back from their neighbours by ``sfm.register_missing``)
+        (then grown back from their neighbours by ``reloc.sfm.mapping.register_missing``)
+    mapped model ──disagreements_with_neighbours──► consecutive frames whose relative rotation
+        contradicts the one their own matches give: a fold (then mapped again, see ``reloc.label``)
     final model ──implausible_steps──► every consecutive step still too large: reported, and the
         dataset is refused unless the user allows it
 
 Repetitive texture and symmetric objects make two far-apart frames look alike; a wrong long-range match
 then wins against the correct neighbours and flips a piece of the trajectory. Neighbours in time rarely
-lie, so the chain is the referee.
+lie, so they are the referee.
 """
 
 from __future__ import annotations
@@ -184,29 +186,50 @@ def consecutive_overlap(database: Path, order: Sequence[str], min_inliers: int) 
     return sum((a, b) in pairs for a, b in pairwise(order)) / (len(order) - 1)
 
 
-def disagreements_with_chain(rec, chains: Sequence, order: Sequence[str],
-                             max_rotation_deg: float = 20.0) -> list[Step]:
-    """Consecutive frames whose relative rotation in ``rec`` differs from a chain model's by more than
-    ``max_rotation_deg``: where a look-alike folded the trajectory onto itself. Every step of a complete
-    fold can have a plausible size (a 70° turn where the truth has 19°), but not the chain's rotation."""
-    ours = {n: p for _, n, p in _ordered_poses(rec, order)}
-    out = []
-    for chain in chains:
-        out += _disagreements(ours, {n: p for _, n, p in _ordered_poses(chain, order)}, order, max_rotation_deg)
+def neighbour_rotations(database: Path, rec, order: Sequence[str], min_inliers: int) -> dict:
+    """(a, b) -> rotation from camera a to camera b (cam_b_from_cam_a) of every two consecutive
+    registered frames of ``order``, from their own verified matches alone (essential matrix, or the
+    homography where the pair is planar or a pure rotation) with the model's calibrated cameras."""
+    pycolmap = _pycolmap()
+    ordered = [(n, rec.find_image_with_name(n)) for n in order]
+    ordered = [(n, im) for n, im in ordered if im is not None and im.has_pose]
+    out = {}
+    with pycolmap.Database.open(str(database)) as db:
+        ids = {im.name: im.image_id for im in db.read_all_images()}
+        for (a, image_a), (b, image_b) in pairwise(ordered):
+            if not db.exists_two_view_geometry(ids[a], ids[b]):
+                continue
+            matches = db.read_two_view_geometry(ids[a], ids[b]).inlier_matches
+            if matches is None or len(matches) < min_inliers:
+                continue
+            points = [np.ascontiguousarray(db.read_keypoints(ids[n])[:, :2], dtype=np.float64) for n in (a, b)]
+            cameras = [rec.cameras[image.camera_id] for image in (image_a, image_b)]
+            geometry = pycolmap.estimate_calibrated_two_view_geometry(
+                cameras[0], points[0], cameras[1], points[1], np.ascontiguousarray(matches, dtype=np.uint32))
+            if (pycolmap.estimate_two_view_geometry_pose(cameras[0], points[0], cameras[1], points[1], geometry)
+                    and geometry.cam2_from_cam1 is not None):
+                out[(a, b)] = geometry.cam2_from_cam1.rotation.matrix()
     return out
 
 
-def _disagreements(ours: dict, theirs: dict, order: Sequence[str], max_rotation_deg: float) -> list[Step]:
-    both = [(k, n) for k, n in enumerate(order) if n in ours and n in theirs]
+def disagreements_with_neighbours(database: Path, rec, order: Sequence[str], min_inliers: int,
+                                  max_rotation_deg: float = 20.0) -> list[Step]:
+    """Consecutive frames whose relative rotation in ``rec`` differs from the one their own matches give
+    by more than ``max_rotation_deg``: where a look-alike folded the trajectory onto itself. Every step of
+    a complete fold can have a plausible size (a 70° turn where the truth has 19°), but not the
+    neighbours' own rotation, which a pair of frames fixes even without parallax. (A chain model mapped
+    from the neighbours alone was the referee before; on the rooftop walk it drifted by up to 20° and
+    raised false alarms: docs/experiments.md.)"""
+    poses = {n: p for _, n, p in _ordered_poses(rec, order)}
+    position = {n: k for k, n in enumerate(order)}
     out = []
-    for (ka, a), (kb, b) in pairwise(both):
-        turn_ours = ours[a].rotation.T @ ours[b].rotation
-        turn_chain = theirs[a].rotation.T @ theirs[b].rotation
-        cos = (np.trace(turn_ours.T @ turn_chain) - 1) / 2
+    for (a, b), measured in neighbour_rotations(database, rec, order, min_inliers).items():
+        ours = poses[b].rotation.T @ poses[a].rotation  # cam_b_from_cam_a of the model
+        cos = (np.trace(ours.T @ measured) - 1) / 2
         diff = float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
         if diff > max_rotation_deg:
-            out.append(Step(a, b, kb - ka, diff, 0.0, max_rotation_deg, float("inf"), "differs from the "
-                            "video's neighbours by"))
+            out.append(Step(a, b, position[b] - position[a], diff, 0.0, max_rotation_deg, float("inf"),
+                            "differs from the rotation its own matches give by"))
     return out
 
 

@@ -24,6 +24,7 @@ from reloc.label import LabelConfig, LabelError, block_split, label, main, up_di
 from reloc.sequence import (
     chain_database,
     consistent_chain,
+    disagreements_with_neighbours,
     off_the_path,
     steps_beyond_bounds,
     verify_long_range_pairs,
@@ -284,6 +285,24 @@ def test_long_range_pairs_that_contradict_the_chain_are_removed(small_walk, tmp_
             assert not db.exists_two_view_geometry(ids[a], ids[c])
         kept = [pair for pair in far if b not in pair]
         assert kept and all(db.exists_two_view_geometry(ids[a], ids[c]) for a, c in kept)
+
+
+def test_a_frame_turned_against_its_neighbours_own_matches_is_named(small_walk):
+    """The walk's model agrees with the rotation each pair of consecutive frames gives by itself; a frame
+    turned 30° in place (a fold's step) contradicts both of its neighbours, and nothing else does."""
+    import pycolmap
+
+    out, _ = small_walk
+    model = pycolmap.Reconstruction(str(out / "sparse" / "0"))
+    order = sorted(n for n in camera_poses(model) if not n.startswith("test/"))
+    assert disagreements_with_neighbours(out / "database.db", model, order, min_inliers=15) == []
+    b = order[len(order) // 2]
+    turned_in_place(model, b, 30.0)
+    steps = disagreements_with_neighbours(out / "database.db", model, order, min_inliers=15)
+    k = order.index(b)
+    assert {(s.first, s.second) for s in steps} == {(order[k - 1], b), (b, order[k + 1])}
+    assert all(s.rotation_deg == pytest.approx(30, abs=3) for s in steps)
+    assert "its own matches" in steps[0].describe()
 
 
 def test_the_chain_database_keeps_only_neighbours(small_walk, tmp_path):
