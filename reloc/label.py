@@ -262,7 +262,7 @@ def match_everything(db: Path, work: Path, names: list[str], test_names: list[st
     and for every test-video frame its most similar frames (which ties the two videos together)."""
     o = cfg.sfm
     pairs = unique_pairs(sequential_pairs(names, o.overlap, o.quadratic_overlap)
-                             + sequential_pairs(test_names, o.overlap, o.quadratic_overlap))
+                         + sequential_pairs(test_names, o.overlap, o.quadratic_overlap))
     with stages.stage("matching", len(pairs), "pair") as bar:
         match_pairs(db, pairs, work, o, progress=bar.update)
     queries = names[:: max(1, o.loop_period)] + test_names if o.loop_candidates > 0 else []
@@ -283,7 +283,7 @@ def map_and_repair(db: Path, images: Path, out_dir: Path, names: list[str], cfg:
     dropped)."""
     with stages.stage(f"mapping{tag}", len(names), "image") as bar:  # SfmError: label() names the source
         model, models = reconstruct(db, images, out_dir, cfg.sfm, names, progress=bar.update,
-                                        calibrate=calibrate)
+                                    calibrate=calibrate)
     return model, models, repair(db, model, names, cfg, stages, ordered, tag)
 
 
@@ -318,8 +318,8 @@ def refold(db: Path, images: Path, work: Path, names: list[str], cfg: LabelConfi
            chain_db: Path, unverifiable: list[tuple[str, str]], checks: dict, folds: list) -> tuple:
     """The full model folded: consecutive frames turn against the rotation their own matches give. Map
     again with only the long-range pairs the chain confirmed (the unverifiable ones dropped): loop
-    closures that hold keep the chain from drifting. If that folds too, keep the chain model; it has no loop closures and may drift, so its use
-    counts as an inconsistency (the folds are reported). Returns (model, models, rejected, steps left)."""
+    closures that hold keep the chain from drifting. If that folds too, keep the chain model; it has no
+    loop closures and may drift, so its use counts as an inconsistency (the folds are reported). Returns (model, models, rejected, steps left)."""
     checked_db = sequence.without_pairs(db, work / "checked.db", unverifiable)
     model, models, rejected = map_and_repair(checked_db, images, work / "models_checked", names, cfg, stages,
                                              True, "/checked", calibrate=False)
@@ -396,7 +396,7 @@ def build_dataset(source: Path, tmp: Path, cfg: LabelConfig, test_source: Path |
     if test_names:
         with stages.stage("register", len(test_names), "image") as bar:
             model = register_images(db, images, model, test_names, work / "register", o,
-                                           progress=bar.update)
+                                    progress=bar.update)
         if test_source.is_file() and cfg.speed_factor > 0:  # the test video is time-ordered too
             rejected |= sequence.reject_jumps(model, test_names, cfg.speed_factor)
     factor = cfg.speed_factor or sequence.STEP_FACTOR
@@ -595,9 +595,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def config_from_args(args) -> LabelConfig:
     o = SfmOptions(threads=args.threads, max_image_size=max(args.max_size, 1),
-                       camera_model=args.camera_model, camera_params=args.camera_params, overlap=args.overlap,
-                       quadratic_overlap=not args.no_quadratic, loop_candidates=args.loop_candidates,
-                       seed=args.seed)
+                   camera_model=args.camera_model, camera_params=args.camera_params, overlap=args.overlap,
+                   quadratic_overlap=not args.no_quadratic, loop_candidates=args.loop_candidates,
+                   seed=args.seed)
     known = None
     if args.known_distance:
         a, b, dist = args.known_distance

@@ -202,11 +202,12 @@ def neighbour_rotations(database: Path, rec, order: Sequence[str], min_inliers: 
             matches = db.read_two_view_geometry(ids[a], ids[b]).inlier_matches
             if matches is None or len(matches) < min_inliers:
                 continue
-            points = [np.ascontiguousarray(db.read_keypoints(ids[n])[:, :2], dtype=np.float64) for n in (a, b)]
-            cameras = [rec.cameras[image.camera_id] for image in (image_a, image_b)]
+            xy_a, xy_b = (np.ascontiguousarray(db.read_keypoints(ids[n])[:, :2], dtype=np.float64)
+                          for n in (a, b))
+            camera_a, camera_b = rec.cameras[image_a.camera_id], rec.cameras[image_b.camera_id]
             geometry = pycolmap.estimate_calibrated_two_view_geometry(
-                cameras[0], points[0], cameras[1], points[1], np.ascontiguousarray(matches, dtype=np.uint32))
-            if (pycolmap.estimate_two_view_geometry_pose(cameras[0], points[0], cameras[1], points[1], geometry)
+                camera_a, xy_a, camera_b, xy_b, np.ascontiguousarray(matches, dtype=np.uint32))
+            if (pycolmap.estimate_two_view_geometry_pose(camera_a, xy_a, camera_b, xy_b, geometry)
                     and geometry.cam2_from_cam1 is not None):
                 out[(a, b)] = geometry.cam2_from_cam1.rotation.matrix()
     return out
