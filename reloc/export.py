@@ -26,6 +26,9 @@ import reloc
 from reloc.checkpoint import CheckpointError, file_sha256, load_checkpoint
 
 FORMAT = "reloc-onnx"
+# 2: the "same" padding folded into each Conv (1.8x faster in ONNX Runtime); a graph of another version is
+# re-exported by cached_onnx like a stale one
+GRAPH_VERSION = "2"
 OUTPUTS = ("position", "quaternion", "feature", "anchor_logits")
 OPSET = 17
 
@@ -78,7 +81,7 @@ def export_model(model: nn.Module, crop_size: int, out: str | Path, metadata: di
     except Exception as e:  # any exporter failure is one clear message
         raise ExportError(f"cannot export this model to ONNX: {type(e).__name__}: {str(e).splitlines()[0]}") from e
     graph = onnx.load_from_string(buffer.getvalue())
-    for key, value in {"format": FORMAT, **metadata}.items():
+    for key, value in {"format": FORMAT, "graph_version": GRAPH_VERSION, **metadata}.items():
         graph.metadata_props.add(key=key, value=value)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -118,7 +121,8 @@ def onnx_matches(path: Path, sha256: str) -> bool:
         meta = read_metadata(path)
     except Exception:  # noqa: BLE001  (unreadable, truncated, not ONNX: not a match)
         return False
-    return meta.get("format") == FORMAT and meta.get("checkpoint_sha256") == sha256
+    return (meta.get("format") == FORMAT and meta.get("graph_version") == GRAPH_VERSION
+            and meta.get("checkpoint_sha256") == sha256)
 
 
 def cached_onnx(checkpoint: str | Path, ckpt=None, quiet: bool = False) -> Path:
@@ -129,7 +133,8 @@ def cached_onnx(checkpoint: str | Path, ckpt=None, quiet: bool = False) -> Path:
     if path.exists() and onnx_matches(path, file_sha256(checkpoint)):
         return path
     if not quiet:
-        why = "is not this checkpoint's graph" if path.exists() else "does not exist yet"
+        why = ("is not this checkpoint's graph of this reloc version" if path.exists()
+               else "does not exist yet")
         print(f"exporting {checkpoint} to {path} ({path.name} {why})", file=sys.stderr)
     return export_checkpoint(checkpoint, path, ckpt)
 

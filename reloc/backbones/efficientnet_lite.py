@@ -30,18 +30,39 @@ FEATURE_DIM = 1280
 NUM_BLOCKS = sum(s[5] for s in STAGES)  # 16
 
 
+class _PaddedConv(torch.autograd.Function):
+    """Zero padding then convolution, exported as one ONNX Conv with asymmetric ``pads``: torch exports
+    the padding as ops that compute it at run time, which ONNX Runtime fuses with nothing (a third of the
+    model's time on a 2-core Xeon: docs/experiments.md). Flat int arguments: the tracer takes no tuples."""
+
+    @staticmethod
+    def forward(ctx, x, weight, stride, groups, top, left, bottom, right):
+        return F.conv2d(F.pad(x, [left, right, top, bottom]), weight, None, stride, 0, 1, groups)
+
+    @staticmethod
+    def symbolic(g, x, weight, stride, groups, top, left, bottom, right):
+        kernel = weight.type().sizes()[-2:]
+        return g.op("Conv", x, weight, pads_i=[top, left, bottom, right], strides_i=[stride, stride],
+                    group_i=groups, kernel_shape_i=list(kernel), dilations_i=[1, 1])
+
+
 class SameConv2d(nn.Conv2d):
-    """Conv2d with TensorFlow "same" padding computed from the input size."""
+    """Conv2d with TensorFlow "same" padding computed from the input size (no bias, no dilation)."""
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        ih, iw = x.shape[-2:]
-        kh, kw = self.weight.shape[-2:]
+        ih, iw = (int(n) for n in x.shape[-2:])
+        kh, kw = self.kernel_size
         sh, sw = self.stride
         ph = max((math.ceil(ih / sh) - 1) * sh + kh - ih, 0)
         pw = max((math.ceil(iw / sw) - 1) * sw + kw - iw, 0)
-        if ph or pw:
-            x = F.pad(x, [pw // 2, pw - pw // 2, ph // 2, ph - ph // 2])
-        return F.conv2d(x, self.weight, self.bias, self.stride, 0, self.dilation, self.groups)
+        top, left = ph // 2, pw // 2
+        if ph % 2 == 0 and pw % 2 == 0:  # symmetric: the convolution's own padding
+            return F.conv2d(x, self.weight, None, self.stride, (top, left), 1, self.groups)
+        # stride 2 on an even size: one more row and column after than before
+        if torch.onnx.is_in_onnx_export():
+            return _PaddedConv.apply(x, self.weight, sh, self.groups, top, left, ph - top, pw - left)
+        return F.conv2d(F.pad(x, [left, pw - left, top, ph - top]), self.weight, None, self.stride, 0, 1,
+                        self.groups)
 
 
 def _bn(c: int) -> nn.BatchNorm2d:
