@@ -76,6 +76,18 @@ def test_graph_names_its_outputs_and_carries_the_checkpoints_metadata(anchor_mod
     assert backend.output_names == ["position", "quaternion", "feature", "anchor_logits"]
 
 
+def test_same_padding_is_exported_inside_the_convolutions(anchor_model, tmp_path):
+    """No Pad nodes and no padding computed from shapes: ONNX Runtime fuses neither (1.8x slower model)."""
+    import onnx
+
+    graph = onnx.load(str(export.export_checkpoint(copy_of(anchor_model, tmp_path), tmp_path / "m.onnx")))
+    ops = {node.op_type for node in graph.graph.node}
+    assert "Conv" in ops and not ops & {"Pad", "ConstantOfShape"}
+    asymmetric = [node for node in graph.graph.node if node.op_type == "Conv" and any(
+        a.name == "pads" and list(a.ints[:2]) != list(a.ints[2:]) for a in node.attribute)]
+    assert asymmetric  # stride 2 on an even size (56: the stem and three of the depthwise convolutions)
+
+
 def test_a_stale_or_foreign_graph_is_rebuilt(anchor_model, affine_model, tmp_path):
     path = copy_of(anchor_model, tmp_path / "a")
     graph = export.cached_onnx(path, quiet=True)
@@ -93,6 +105,16 @@ def test_a_stale_or_foreign_graph_is_rebuilt(anchor_model, affine_model, tmp_pat
     assert not export.onnx_matches(graph, file_sha256(path))
     predictor = Predictor.from_checkpoint(ckpt, backend="onnxruntime", path=path, quiet=True)
     assert "anchor_logits" in predictor.infer(torch.zeros(1, 3, 56, 56))
+
+    import onnx
+
+    old = onnx.load(str(graph))  # the same checkpoint's graph from an older exporter: rebuilt
+    for prop in old.metadata_props:
+        if prop.key == "graph_version":
+            prop.value = "1"
+    onnx.save(old, str(graph))
+    assert not export.onnx_matches(graph, file_sha256(path))
+    assert export.onnx_matches(export.cached_onnx(path, quiet=True), file_sha256(path))
 
     graph.write_bytes(b"not onnx")  # truncated or foreign file
     assert export.onnx_matches(export.cached_onnx(path, quiet=True), file_sha256(path))
