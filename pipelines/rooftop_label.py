@@ -184,7 +184,6 @@ def main() -> int:
     p.add_argument("--known-intrinsics", action="store_true",
                    help="give the capture's calibration (transforms.json, scaled to 480x270) as a user would "
                         "with --camera-model OPENCV --camera-params; default: estimated")
-    p.add_argument("--recalibrate", action="store_true", help="reloc.label --recalibrate")
     p.add_argument("--allow-inconsistent", action="store_true", help="reloc.label --allow-inconsistent")
     p.add_argument("--repeat", type=int, default=1, help="label this many times and compare the runs")
     p.add_argument("--json", type=Path, help="write the numbers here")
@@ -202,7 +201,7 @@ def main() -> int:
     else:
         camera = known_intrinsics() if args.known_intrinsics else {}
         cfg = LabelConfig(fps=VIDEO_FPS if args.mode == "video" else 2.0, overwrite=True,
-                          recalibrate=args.recalibrate, allow_inconsistent=args.allow_inconsistent,
+                          allow_inconsistent=args.allow_inconsistent,
                           sfm=SfmOptions(threads=args.threads, **camera))
         with tempfile.TemporaryDirectory(prefix="rooftop_label_") as tmp:
             if args.mode == "folder":

@@ -77,20 +77,6 @@ def int_range(low: int, high: int) -> Callable[[str], int]:
     return in_range
 
 
-def existing_file(text: str) -> str:
-    if not Path(text).is_file():
-        raise argparse.ArgumentTypeError(f"file not found: {text}" if not Path(text).exists()
-                                         else f"not a file: {text}")
-    return text
-
-
-def existing_folder(text: str) -> str:
-    if not Path(text).is_dir():
-        raise argparse.ArgumentTypeError(f"folder not found: {text}" if not Path(text).exists()
-                                         else f"not a folder: {text}")
-    return text
-
-
 # ----------------------------------------------------------------------------- the main wrapper
 def describe(error: BaseException) -> str:
     """One line for an expected error; OSErrors as 'what: path' instead of '[Errno 13] ...'."""

@@ -23,9 +23,6 @@ class LocalFeatures:
     def __len__(self) -> int:
         return len(self.xy)
 
-    def subset(self, rows: np.ndarray) -> LocalFeatures:
-        return LocalFeatures(self.xy[rows], self.descriptors[rows])
-
 
 def grey(rgb: np.ndarray) -> np.ndarray:
     return rgb if rgb.ndim == 2 else cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)

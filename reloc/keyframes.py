@@ -106,10 +106,6 @@ def video_keyframes(path: Path, fps: float) -> tuple[Iterator[Keyframe], int | N
     return frames(), expected
 
 
-def is_video(path: Path) -> bool:
-    return Path(path).is_file()
-
-
 def keyframes(path: Path, fps: float) -> tuple[Iterator[Keyframe], int | None]:
     """Frames of a video (sampled at ``fps``) or of an image folder (all of them), with a count hint."""
     path = Path(path)

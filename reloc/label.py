@@ -50,7 +50,6 @@ from reloc.sfm import (
 )
 from reloc.sfm.extract import extract_features
 from reloc.sfm.mapping import (
-    copy_cameras_to_database,
     reconstruct,
     register_images,
     register_missing,
@@ -77,7 +76,6 @@ class LabelConfig:
     test_block: int = 10  # without a test video: blocks of test_block frames...
     test_every: int = 4  # ...of which every test_every-th (the 4th, 8th, ...) is test
     align_up: bool = True
-    recalibrate: bool = False  # with estimated intrinsics: map again from the self-calibrated camera
     speed_factor: float = sequence.STEP_FACTOR  # video: a step may move/turn this x the median (0 = off)
     allow_inconsistent: bool = False  # write the dataset even when implausible steps are left
     # the chain model maps pairs at most this many frames apart: near enough that no look-alike is among
@@ -381,13 +379,6 @@ def build_dataset(source: Path, tmp: Path, cfg: LabelConfig, test_source: Path |
             and chains[0].num_reg_images() >= model.num_reg_images()):
         model, models, rejected, fold_steps = refold(db, images, work, names, cfg, stages, chains, chain_db,
                                                      unverifiable, checks, folds)
-    if cfg.recalibrate and not o.camera_params:
-        # Second pass from the self-calibrated camera: global mapping is only as good as its focal prior
-        # (rooftop: 0.51 % of the extent with the true calibration, 1.22 % estimated). Off by default: on
-        # the rooftop video it gave 1.58 %, no better than one pass.
-        copy_cameras_to_database(model, db)
-        model, models, rejected = map_and_repair(db, images, work / "models2", names, cfg, stages, ordered,
-                                                 "2", calibrate=False)
     n_reg = sum(1 for im in model.images.values() if im.has_pose)
     if n_reg < cfg.min_registered * len(names):
         raise LabelError(f"{source}: structure from motion registered only {n_reg} of {len(names)} frames "
@@ -557,8 +548,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--camera-model", default=s.camera_model, help="COLMAP camera model, shared per video")
     p.add_argument("--camera-params", default="", help="known intrinsics in the model's order at the "
                    "written image size, e.g. SIMPLE_RADIAL 'f,cx,cy,k'; kept fixed (default: estimated)")
-    p.add_argument("--recalibrate", action="store_true",
-                   help="estimated intrinsics: map a second time from the self-calibrated camera")
     p.add_argument("--overlap", type=cli.non_negative_int, default=s.overlap,
                    help="video neighbours matched per frame")
     p.add_argument("--no-quadratic", action="store_true", help="do not also match frames 2^k apart")
@@ -606,7 +595,7 @@ def config_from_args(args) -> LabelConfig:
         except ValueError:
             raise LabelError(f"--known-distance: {dist!r} is not a number") from None
     return LabelConfig(fps=args.fps, max_size=args.max_size, min_registered=args.min_registered,
-                       align_up=args.align_up, recalibrate=args.recalibrate, speed_factor=args.speed_factor,
+                       align_up=args.align_up, speed_factor=args.speed_factor,
                        allow_inconsistent=args.allow_inconsistent,
                        scale=args.scale,
                        known_distance=known, units=args.units,

@@ -113,35 +113,13 @@ class EfficientNetLite0(nn.Module):
         self._fc = nn.Linear(FEATURE_DIM, num_classes)
         self.n_frozen = 0  # MBConv blocks frozen by freeze_first (the stem too when > 0)
 
-    def _stem(self, x: torch.Tensor) -> torch.Tensor:
-        return F.relu6(self._bn0(self._conv_stem(x)))
-
-    def _frozen_layers(self) -> int:
-        """How many of [stem, block 0, ..., block 15] are frozen."""
-        return self.n_frozen + 1 if self.n_frozen else 0
-
-    def feature_map(self, x: torch.Tensor) -> torch.Tensor:
-        """(N, 1280, H/32, W/32) map before global pooling."""
-        return self.top_feature_map(self.frozen_part(x))
-
-    def frozen_part(self, x: torch.Tensor) -> torch.Tensor:
-        """The stem and the blocks frozen by ``freeze_first`` (the input itself when nothing is frozen):
-        its output never changes during training, so training can compute it once per view."""
-        for layer in [self._stem, *self._blocks][:self._frozen_layers()]:
-            x = layer(x)
-        return x
-
-    def top_feature_map(self, x: torch.Tensor) -> torch.Tensor:
-        """The rest of ``feature_map`` after ``frozen_part``."""
-        for layer in [self._stem, *self._blocks][self._frozen_layers():]:
-            x = layer(x)
-        return F.relu6(self._bn1(self._conv_head(x)))
-
-    def features_from_frozen(self, x: torch.Tensor) -> torch.Tensor:
-        return torch.flatten(F.adaptive_avg_pool2d(self.top_feature_map(x), 1), 1)
-
     def features(self, x: torch.Tensor) -> torch.Tensor:
-        return self.features_from_frozen(self.frozen_part(x))
+        """The pooled 1280-d feature."""
+        x = F.relu6(self._bn0(self._conv_stem(x)))
+        for block in self._blocks:
+            x = block(x)
+        x = F.relu6(self._bn1(self._conv_head(x)))
+        return torch.flatten(F.adaptive_avg_pool2d(x, 1), 1)
 
     def classify(self, x: torch.Tensor) -> torch.Tensor:
         """ImageNet logits (used to check that the pretrained weights really loaded)."""

@@ -64,16 +64,6 @@ def calibrate_focal_lengths(database: Path, opts: SfmOptions) -> None:
                        "pairs); give the intrinsics with --camera-params")
 
 
-def copy_cameras_to_database(model, database: Path) -> None:
-    """Write the model's (bundle-adjusted) cameras into the database as focal-length priors for a
-    second mapping pass."""
-    pycolmap = _pycolmap()
-    with pycolmap.Database.open(str(database)) as db:
-        for camera in model.cameras.values():
-            camera.has_prior_focal_length = True
-            db.update_camera(camera)
-
-
 def reconstruct(database: Path, image_dir: Path, out_dir: Path, opts: SfmOptions,
                 names: Sequence[str] | None = None, progress: Callable[[int], None] | None = None,
                 calibrate: bool = True):
