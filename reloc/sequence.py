@@ -108,8 +108,14 @@ def _pose_from_pair(chain, source, target_camera, keypoints: np.ndarray, matches
     return pose_from_world_to_camera(m[:, :3], m[:, 3])
 
 
+# a long-range pair contradicts the chain when it turns a frame more than this from the chain's pose: above
+# the chain's own drift (up to 20° on the rooftop walk, where 181 of 186 pairs removed at a 20° bound lay
+# between 20 and 45°), below the look-alikes of a symmetric object (a quarter turn apart on the orbit)
+CHAIN_CONTRADICTION_DEG = 45.0
+
+
 def verify_long_range_pairs(database: Path, chains: Sequence, order: Sequence[str], window: int,
-                            max_rotation_deg: float = 20.0, min_inliers: int = 15) -> dict:
+                            max_rotation_deg: float = CHAIN_CONTRADICTION_DEG, min_inliers: int = 15) -> dict:
     """Check every verified pair of frames more than ``window`` apart in ``order`` against the chain
     models (the pieces the near neighbours alone hold together): where both frames lie in one piece, the
     pair's matches place each frame by PnP on the chain points the other frame sees; a placement turned

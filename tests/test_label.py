@@ -256,9 +256,10 @@ def turned_in_place(rec, name: str, degrees: float) -> None:
 
 
 def test_long_range_pairs_that_contradict_the_chain_are_removed(small_walk, tmp_path):
-    """The chain (here the walk's own model) says frame b looks 45° away from where its long-range pairs
-    place it, as when look-alikes matched: placed by their matches, b turns 45° from its chain pose, so
-    b's long-range pairs are deleted; every other long-range pair is checked and stays."""
+    """The chain (here the walk's own model) says frame b looks a quarter turn away from where its
+    long-range pairs place it, as when the look-alikes of a four-fold symmetric object matched: placed by
+    their matches, b turns 90° from its chain pose, so b's long-range pairs are deleted; every other
+    long-range pair is checked and stays."""
     import pycolmap
 
     out, _ = small_walk
@@ -275,11 +276,11 @@ def test_long_range_pairs_that_contradict_the_chain_are_removed(small_walk, tmp_
     far = [(name[i], name[j]) for i, j in far if name[i] in position and name[j] in position
            and abs(position[name[i]] - position[name[j]]) > 6]
     b = max(order, key=lambda n: sum(n in pair for pair in far))  # the frame with most long-range pairs
-    turned_in_place(chain, b, 45.0)
+    turned_in_place(chain, b, 90.0)
     result = verify_long_range_pairs(database, [chain], order, window=6)
     removed = [r["pair"] for r in result["removed_pairs"]]
     assert removed and all(b in pair for pair in removed)
-    assert all(r["rotation_deg"] == pytest.approx(45, abs=5) for r in result["removed_pairs"])
+    assert all(r["rotation_deg"] == pytest.approx(90, abs=5) for r in result["removed_pairs"])
     with pycolmap.Database.open(str(database)) as db:
         for a, c in removed:
             assert not db.exists_two_view_geometry(ids[a], ids[c])
