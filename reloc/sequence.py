@@ -199,7 +199,7 @@ def neighbour_rotations(database: Path, rec, order: Sequence[str], min_inliers: 
     pycolmap = _pycolmap()
     ordered = [(n, rec.find_image_with_name(n)) for n in order]
     ordered = [(n, im) for n, im in ordered if im is not None and im.has_pose]
-    out = {}
+    out, last = {}, {}  # last: the keypoints of the previous pair's second frame, this pair's first
     with pycolmap.Database.open(str(database)) as db:
         ids = {im.name: im.image_id for im in db.read_all_images()}
         for (a, image_a), (b, image_b) in pairwise(ordered):
@@ -208,8 +208,10 @@ def neighbour_rotations(database: Path, rec, order: Sequence[str], min_inliers: 
             matches = db.read_two_view_geometry(ids[a], ids[b]).inlier_matches
             if matches is None or len(matches) < min_inliers:
                 continue
-            xy_a, xy_b = (np.ascontiguousarray(db.read_keypoints(ids[n])[:, :2], dtype=np.float64)
+            xy_a, xy_b = (last[n] if n in last else
+                          np.ascontiguousarray(db.read_keypoints(ids[n])[:, :2], dtype=np.float64)
                           for n in (a, b))
+            last = {b: xy_b}
             camera_a, camera_b = rec.cameras[image_a.camera_id], rec.cameras[image_b.camera_id]
             geometry = pycolmap.estimate_calibrated_two_view_geometry(
                 camera_a, xy_a, camera_b, xy_b, np.ascontiguousarray(matches, dtype=np.uint32))
