@@ -4,7 +4,8 @@ Per frame (:class:`Refiner.step`), given PoseNet's prediction:
   * map localisation (the first frame of a segment, when tracking is lost or too thin, when the tracked
     pose and PoseNet disagree beyond a gate, and every ``keyframe_every`` frames): the ``retrieve`` map
     images nearest by the model's feature, their descriptors matched with the frame's local features,
-    then PnP + RANSAC and Levenberg-Marquardt refinement on the 2D-3D matches;
+    then PnP + RANSAC and Levenberg-Marquardt refinement on the 2D-3D matches (and the focal length
+    estimated with the pose where that explains clearly more matches: a zoomed or unknown camera);
   * tracking (the other frames): the last inlier keypoints followed by pyramidal Lucas-Kanade, with a
     forward-backward check, and PnP on the tracked 2D-3D pairs, started from the last pose.
 Every result says its source (``map``, ``tracked`` or ``posenet``), its inliers and the covariance of its
@@ -15,7 +16,7 @@ keeps PoseNet's pose: no frame is dropped.
 from __future__ import annotations
 
 from concurrent.futures import Future, ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -26,6 +27,7 @@ from reloc.features import FeatureExtractor, grey, match
 from reloc.filter import MeasurementNoise
 from reloc.geometry import Pose, pose_from_world_to_camera, position_error, quat_to_rotmat, rotation_error_deg
 from reloc.map import Camera, Map, resized, working_size
+from reloc.sfm import _pycolmap
 
 SOURCES = ("map", "tracked", "posenet")
 MIN_POSITION_STD = 1e-3  # scene units: the map's own points are not better than this
@@ -52,6 +54,8 @@ class RefineConfig:
     max_off_map: float = 0.25  # a map pose farther than this fraction of the map's extent from every map
     #                            camera is refused (wrong intrinsics or wrong matches put it far outside)
     covariance_inflation: float = 3.0  # the linearised PnP covariance is optimistic (map and match errors)
+    lens_gain: float = 1.25  # a pose with the focal length estimated (P4Pf) replaces the map lens's when it
+    #                          explains this many times the matches (a zoomed or unknown camera)
 
 
 @dataclass
@@ -82,6 +86,7 @@ class PnPSolution:
     rotation_std_deg: float
     rvec: np.ndarray
     tvec: np.ndarray
+    camera: Camera | None = None  # the lens the pose was solved with, when not the one it was given
 
 
 def solve_pnp(xy: np.ndarray, xyz: np.ndarray, camera: Camera, config: RefineConfig,
@@ -122,6 +127,36 @@ def refine_pnp(obj: np.ndarray, img: np.ndarray, camera: Camera, config: RefineC
     position_cov, rotation_std = pnp_covariance(obj[inliers], img[inliers], rvec, tvec, K, dist)
     inflation = config.covariance_inflation
     return PnPSolution(pose, inliers, position_cov * inflation**2, rotation_std * inflation, rvec, tvec)
+
+
+def with_estimated_focal(xy: np.ndarray, xyz: np.ndarray, camera: Camera, config: RefineConfig,
+                         fixed: PnPSolution | None) -> PnPSolution | None:
+    """The pose and focal length together (COLMAP's P4Pf in LO-RANSAC, then refinement), when they
+    explain ``lens_gain`` times the matches that ``camera``'s focal length does (``fixed``): a camera
+    zoomed, or not the map's. The principal point and distortion stay the camera's. None otherwise."""
+    pycolmap = _pycolmap()
+    k = camera.intrinsics
+    dist = np.zeros(4) if len(camera.distortion) == 0 else np.asarray(camera.distortion, float)[:4]
+    lens = pycolmap.Camera(model="OPENCV", width=k.width, height=k.height, params=[k.fx, k.fy, k.cx, k.cy, *dist])
+    estimation = pycolmap.AbsolutePoseEstimationOptions()
+    estimation.estimate_focal_length = True
+    estimation.ransac.max_error = config.ransac_px
+    estimation.ransac.random_seed = 0
+    estimation.ransac.max_num_trials = config.ransac_iterations
+    refinement = pycolmap.AbsolutePoseRefinementOptions()
+    refinement.refine_focal_length = True
+    found = pycolmap.estimate_and_refine_absolute_pose(np.asarray(xy, float), np.asarray(xyz, float), lens,
+                                                       estimation, refinement)
+    fixed_inliers = 0 if fixed is None else len(fixed.inliers)
+    if found is None or int(np.sum(found["inlier_mask"])) < max(config.min_inliers, config.lens_gain * fixed_inliers):
+        return None
+    scale = float(np.mean(lens.params[:2])) / float(np.mean([k.fx, k.fy]))
+    zoomed = Camera(replace(k, fx=k.fx * scale, fy=k.fy * scale), camera.distortion)
+    m = found["cam_from_world"].matrix()
+    rvec, tvec = cv2.Rodrigues(m[:, :3])[0], m[:, 3:].copy()
+    obj, img = np.ascontiguousarray(xyz, np.float64), np.ascontiguousarray(xy, np.float64)
+    solution = refine_pnp(obj, img, zoomed, config, rvec, tvec, np.flatnonzero(found["inlier_mask"]))
+    return None if solution is None else replace(solution, camera=zoomed)
 
 
 def reprojection(obj: np.ndarray, rvec, tvec, K, dist) -> np.ndarray:
@@ -200,6 +235,9 @@ class MapLocalizer:
         _, first = np.unique(points, return_index=True)
         xy, xyz = query.xy[m[first, 0]], self.map.points3D[points[first]]
         solution = solve_pnp(xy, xyz, camera, self.config)
+        other_lens = with_estimated_focal(xy, xyz, camera, self.config, solution)
+        if other_lens is not None:
+            solution, camera = other_lens, other_lens.camera
         if solution is None:
             return NOT_LOCALISED
         guided = self.guided(query, rows, camera, solution)
@@ -240,7 +278,7 @@ class MapLocalizer:
         refined = refine_pnp(xyz, xy, camera, self.config, solution.rvec, solution.tvec)
         if refined is None or len(refined.inliers) < len(solution.inliers):
             return None
-        return refined, xy[refined.inliers], xyz[refined.inliers]
+        return replace(refined, camera=solution.camera), xy[refined.inliers], xyz[refined.inliers]
 
 
 class Tracker:
@@ -310,6 +348,7 @@ class Refiner:
         self.job: MapJob | None = None
         self.since_map = 0
         self.last_pose: Pose | None = None  # the last geometric pose of this segment (a retrieval prior)
+        self.lens: Camera | None = None  # the focal length map localisation found, when not the frame's
 
     def close(self) -> None:
         if self.worker is not None:
@@ -321,7 +360,10 @@ class Refiner:
         self.last_pose = None
 
     def frame_camera(self, intrinsics: Intrinsics | None) -> Camera:
-        """The frame's camera: its own intrinsics with the map's distortion, or the map's lens."""
+        """The lens map localisation found, else the frame's own intrinsics with the map's distortion, else
+        the map's lens."""
+        if self.lens is not None:
+            return self.lens
         cam = self.localizer.map.camera
         return cam if intrinsics is None else Camera(intrinsics, cam.distortion)
 
@@ -367,6 +409,8 @@ class Refiner:
         solution, xy, xyz = job.result.result()
         if solution is None:
             return None
+        if solution.camera is not None:  # a zoomed or unknown camera: track with its lens from now on
+            self.lens = camera = solution.camera
         self.tracker.start(job.images[0], xy, xyz, solution)
         for later in job.images[1:]:
             solution = self.tracker.track(later, camera)

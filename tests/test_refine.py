@@ -14,7 +14,7 @@ from reloc.datasets import Dataset, Frame, Intrinsics
 from reloc.features import FeatureExtractor, match, nearest_by_cosine
 from reloc.geometry import Pose, position_error, rotation_error_deg, rotmat_to_quat
 from reloc.map import Camera, Map, MapConfig, MapError, build_map
-from reloc.refine import RefineConfig, Refiner, Tracker, solve_pnp
+from reloc.refine import RefineConfig, Refiner, Tracker, solve_pnp, with_estimated_focal
 
 W, H = 320, 240
 K = Intrinsics(260.0, 260.0, 160.0, 120.0, W, H)
@@ -138,6 +138,29 @@ def test_pnp_recovers_a_known_pose_from_noisy_correspondences_with_outliers():
     assert rotation_error_deg(solution.pose, truth) < 0.2
     assert np.sum(solution.inliers < 40) <= 1  # a random outlier may land within the threshold by chance
     assert np.all(np.linalg.eigvalsh(solution.position_cov) > 0)
+
+
+def test_a_zoomed_camera_is_localised_with_its_own_focal_length():
+    """Points seen through a lens 1.4x longer than the map's: PnP with the map's focal length explains few
+    of them; estimating the focal length too recovers the lens and the pose. With the right lens it is not
+    taken (no gain)."""
+    rng = np.random.default_rng(1)
+    truth = camera_pose(0.3, -0.2, 10.0)
+    xyz = np.c_[rng.uniform(-2, 2, (300, 2)), rng.uniform(4, 9, 300)]
+    R, t = truth.world_to_camera()
+    zoomed = Intrinsics(K.fx * 1.4, K.fy * 1.4, K.cx, K.cy, W, H)
+    xy = cv2.projectPoints(xyz, cv2.Rodrigues(R)[0], t, zoomed.matrix(), None)[0].reshape(-1, 2)
+    xy += rng.normal(0, 0.5, xy.shape)
+    xy[:60] = rng.uniform(0, W, (60, 2))  # 20 % outliers
+    config = RefineConfig()
+    fixed = solve_pnp(xy, xyz, Camera(K), config)
+    found = with_estimated_focal(xy, xyz, Camera(K), config, fixed)
+    assert found is not None and found.camera.intrinsics.fx == pytest.approx(zoomed.fx, rel=0.02)
+    assert found.camera.intrinsics.cx == K.cx  # only the focal length is estimated
+    assert position_error(found.pose, truth) < 0.05 and rotation_error_deg(found.pose, truth) < 0.3
+    assert fixed is None or len(found.inliers) >= config.lens_gain * len(fixed.inliers)
+    right = solve_pnp(xy, xyz, Camera(zoomed), config)
+    assert with_estimated_focal(xy, xyz, Camera(zoomed), config, right) is None
 
 
 def test_tracking_keeps_the_pose_through_shifted_frames(plane_map):
