@@ -1,5 +1,6 @@
-"""Training augmentation: synthetic camera turns (exact homographies), random crops and photometric
-jitter, each batch labelled with the pose of the camera that would have seen it. Flips or free
+"""Training augmentation: synthetic camera turns (exact homographies), random crops, photometric
+jitter and appearance changes (blur, exposure, colour cast, noise, compression), each batch labelled with
+the pose of the camera that would have seen it. Flips or free
 rotations of the image are not used: they change the pose in ways a label cannot follow."""
 
 from __future__ import annotations
@@ -27,6 +28,38 @@ def photometric_jitter(crop: np.ndarray, strength: float, rng: np.random.Generat
     x = x.mean() + (x - x.mean()) * rng.uniform(1 - strength, 1 + strength)  # contrast
     x = x * rng.uniform(1 - strength, 1 + strength)  # brightness
     return np.clip(x, 0, 255).astype(np.uint8)
+
+
+def appearance(crop: np.ndarray, probability: float, rng: np.random.Generator) -> np.ndarray:
+    """What a camera does to a view it revisits: each of blur (defocus or motion), exposure, colour cast,
+    sensor noise and JPEG compression applied with ``probability``, at random strengths. PoseNet is the
+    stream's answer where matching fails (blur, dark frames), so it should not fail there as well. The
+    ranges are the camera's, not the robustness benchmark's corruption levels (reloc.robust)."""
+    if probability <= 0:
+        return crop
+    x = crop
+    if rng.random() < probability:  # blur: half defocus (Gaussian), half linear motion
+        if rng.random() < 0.5:
+            x = cv2.GaussianBlur(x, (0, 0), rng.uniform(0.5, 2.5))
+        else:
+            length = int(rng.integers(3, 12))
+            kernel = np.zeros((length, length), np.float32)
+            kernel[length // 2] = 1.0 / length
+            turn = cv2.getRotationMatrix2D(((length - 1) / 2, (length - 1) / 2), rng.uniform(0, 180), 1.0)
+            kernel = cv2.warpAffine(kernel, turn, (length, length))
+            x = cv2.filter2D(x, -1, kernel / max(kernel.sum(), 1e-6))
+    f = x.astype(np.float32) / 255
+    if rng.random() < probability:  # exposure: a gamma and a gain, from dim to bright
+        f = rng.uniform(0.5, 1.3) * f ** rng.uniform(0.7, 1.8)
+    if rng.random() < probability:  # colour cast (white balance)
+        f = f * rng.uniform(0.8, 1.2, size=3).astype(np.float32)
+    if rng.random() < probability:  # sensor noise
+        f = f + rng.normal(0, rng.uniform(0.01, 0.05), size=f.shape).astype(np.float32)
+    x = (np.clip(f, 0, 1) * 255 + 0.5).astype(np.uint8)
+    if rng.random() < probability:
+        _, buf = cv2.imencode(".jpg", x, [cv2.IMWRITE_JPEG_QUALITY, int(rng.integers(15, 80))])
+        x = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED)
+    return x
 
 
 def rotate_view(rgb: np.ndarray, R_orig_virtual: np.ndarray, fx: float, fy: float, cx: float, cy: float,
@@ -85,7 +118,7 @@ def random_offset(shape: tuple[int, ...], crop: int, rng: np.random.Generator) -
 
 def augmented_batch(images: list[np.ndarray], positions: np.ndarray, quaternions: np.ndarray, idx,
                     rng: np.random.Generator, preprocessor: Preprocessor, jitter: float = 0.0,
-                    view_rotation: ViewRotation | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+                    view_rotation: ViewRotation | None = None, appearance_probability: float = 0.0) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """One training batch of the resized ``images`` at ``idx``: (normalised random crops, positions,
     quaternions), the orientation labels turned with the view when ``view_rotation`` is set."""
     c = preprocessor.config.crop_size
@@ -97,6 +130,7 @@ def augmented_batch(images: list[np.ndarray], positions: np.ndarray, quaternions
             q = quat_multiply(q, turn)
         y, x = random_offset(img.shape, c, rng)
         crop = photometric_jitter(img[y:y + c, x:x + c], jitter, rng)
+        crop = appearance(crop, appearance_probability, rng)
         crops.append(preprocessor.normalize(crop[None], img.shape, [(y, x)]))
         quats.append(q)
     pos = torch.tensor(np.asarray(positions)[np.asarray(idx)], dtype=torch.float32)

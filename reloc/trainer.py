@@ -78,6 +78,11 @@ class TrainConfig:
         type=unit_interval)
     jitter: float = option(0.2, "brightness/contrast/saturation jitter strength (0 = off)",
         type=non_negative_float)
+    appearance: float = option(0.0, metavar="P", help=(
+        "blur, exposure, colour cast, noise and JPEG compression, each applied to a crop with probability P; "
+        "0 = off. Rooftop, P 0.3: PoseNet alone fails less under blur and at night (defocus 4: 0 -> 24 %% "
+        "within 1 u, 10 deg; night 1: 1 -> 19 %%), but its feature retrieves worse and the refined stream is "
+        "less precise (0.018 -> 0.064 u): for PoseNet-only use in bad light or motion"), type=unit_interval)
     view_rotation: float = option(20.0, metavar="DEG", help=(
         "train also on synthetic views of each camera turned by up to DEG degrees (exact homography; uses "
         "the dataset's intrinsics, or a 60 degree field of view); 0 = off"), type=non_negative_float)
@@ -233,7 +238,7 @@ class Trainer:
         self.preprocessor = Preprocessor(cfg.preprocess_config(), mean_img)
         self.val_images = load_images(self.val_set, self.preprocessor, "loading val images") if self.val_set else None
         self.draw = partial(augmented_batch, self.images, train_set.positions, train_set.quaternions,
-                            preprocessor=self.preprocessor, jitter=cfg.jitter,
+                            preprocessor=self.preprocessor, jitter=cfg.jitter, appearance_probability=cfg.appearance,
                             view_rotation=ViewRotation.for_dataset(train_set, self.images[0].shape, cfg.view_rotation))
 
         beta = default_beta(cfg, stats["extent"])

@@ -9,7 +9,7 @@ import torch
 
 from reloc import evaluate as evaluate_mod
 from reloc import train as train_mod
-from reloc.augment import ViewRotation, augmented_batch, rotate_view
+from reloc.augment import ViewRotation, appearance, augmented_batch, rotate_view
 from reloc.checkpoint import CheckpointError, load_checkpoint, read_payload, save_checkpoint
 from reloc.datasets import open_dataset
 from reloc.geometry import Pose, quat_to_rotmat, random_view_rotation, rotation_error_deg
@@ -167,6 +167,22 @@ def test_view_rotation_labels_the_batch_with_the_turned_cameras(rooftop_frames):
     assert 0 < max(angles) <= 20.0 * np.sqrt(1 + 1 / 9 + 1 / 36) + 1e-3
     _, _, plain = augmented_batch(images, data.positions, data.quaternions, idx, np.random.default_rng(0), pre)
     np.testing.assert_allclose(plain.numpy(), data.quaternions[idx], rtol=1e-6)
+
+
+def test_appearance_changes_the_pixels_not_the_labels(rooftop_frames):
+    data, images, pre = rooftop_frames
+    crop = images[0][:56, :56]
+    rng = np.random.default_rng(0)
+    assert appearance(crop, 0.0, rng) is crop  # off: untouched
+    changed = [appearance(crop, 1.0, rng) for _ in range(8)]
+    assert all(c.shape == crop.shape and c.dtype == np.uint8 for c in changed)
+    assert min(np.abs(c.astype(int) - crop).mean() for c in changed) > 2  # every effect on: visibly changed
+    idx = np.arange(4)
+    batch, pos, quat = augmented_batch(images, data.positions, data.quaternions, idx, np.random.default_rng(0), pre,
+                                       appearance_probability=1.0)
+    _, _, plain = augmented_batch(images, data.positions, data.quaternions, idx, np.random.default_rng(0), pre)
+    np.testing.assert_allclose(quat.numpy(), plain.numpy())  # appearance does not move or turn the camera
+    np.testing.assert_allclose(pos.numpy(), data.positions[idx], rtol=1e-6)
 
 
 def test_affine_head_trains_and_predicts_without_anchors(sevenscenes, tmp_path):

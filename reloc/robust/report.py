@@ -111,8 +111,9 @@ def markdown(result: dict) -> str:
             f"SIFT peer: each frame alone against the model's map ({s['map_points3D']} points), the "
             f"{s['retrieve']} map images nearest by PoseNet's feature, PnP + RANSAC; PoseNet + map: the "
             f"peer's pose where it registers, PoseNet's where not; run on {s['n_queries']} of "
-            f"{result['n_frames']} frames (`--peer-every {cfg['peer_every']}`). Under `zoom` both assume the "
-            "map's camera (the new intrinsics are unknown to them, as to PoseNet)."
+            f"{result['n_frames']} frames (`--peer-every {cfg['peer_every']}`). Under `zoom` both start from the "
+            "map's camera (the new intrinsics are unknown to them, as to PoseNet) and estimate the focal "
+            "length with the pose where that explains 1.25x the matches."
         )
     if "posenet_kalman" in result["results"]:
         lines.append(
