@@ -275,21 +275,28 @@ def match_everything(db: Path, work: Path, names: list[str], test_names: list[st
 
 
 def map_and_repair(db: Path, images: Path, out_dir: Path, names: list[str], cfg: LabelConfig,
-                   stages: Stages, ordered: bool, tag: str = "", calibrate: bool = True) -> tuple:
+                   stages: Stages, ordered: bool, checks: dict, tag: str = "", calibrate: bool = True) -> tuple:
     """Map, then :func:`repair`. ``tag`` suffixes the stage names of a second pass; ``calibrate``:
     estimate the focal length first. Returns (largest model, all models, {name: reason} of the frames
     dropped)."""
     with stages.stage(f"mapping{tag}", len(names), "image") as bar:  # SfmError: label() names the source
         model, models = reconstruct(db, images, out_dir, cfg.sfm, names, progress=bar.update,
                                     calibrate=calibrate)
-    return model, models, repair(db, model, names, cfg, stages, ordered, tag)
+    return model, models, repair(db, model, names, cfg, stages, ordered, checks, tag)
 
 
 def repair(db: Path, model, names: list[str], cfg: LabelConfig, stages: Stages, ordered: bool,
-           tag: str = "") -> dict[str, str]:
-    """On time-ordered input drop the frames that jump away from their neighbours; grow every missing
-    frame back from its registered neighbours; drop those that still jump. Returns {name: reason}."""
+           checks: dict, tag: str = "") -> dict[str, str]:
+    """On time-ordered input drop the stretched runs and the frames that jump away from their neighbours;
+    grow every missing frame back from its registered neighbours; drop those that still jump. Returns
+    {name: reason}; ``checks`` gets the stretched runs."""
     jumps = ordered and cfg.speed_factor > 0
+    if ordered:
+        stretched = sequence.stretched_runs(model, names)
+        checks[f"stretched_runs_regrown{tag}"] = [{"frames": [run[0], run[-1]], "count": len(run),
+                                                   "speed_ratio": round(ratio, 2)} for run, ratio in stretched]
+        for run, _ in stretched:
+            sequence.deregister(model, run)
     rejected = sequence.reject_jumps(model, names, cfg.speed_factor) if jumps else {}
     missing = sum(1 for n in names if not has_pose(model, n))
     if missing:  # frames left out or rejected: grow them back from their registered neighbours
@@ -320,7 +327,7 @@ def refold(db: Path, images: Path, work: Path, names: list[str], cfg: LabelConfi
     loop closures and may drift, so its use counts as an inconsistency (the folds are reported). Returns (model, models, rejected, steps left)."""
     checked_db = sequence.without_pairs(db, work / "checked.db", unverifiable)
     model, models, rejected = map_and_repair(checked_db, images, work / "models_checked", names, cfg, stages,
-                                             True, "/checked", calibrate=False)
+                                             True, checks, "/checked", calibrate=False)
     again = sequence.disagreements_with_neighbours(db, model, names, cfg.sfm.min_num_matches)
     used = {"folds_in_full_model": sequence.steps_report(folds), "unverifiable_pairs_dropped": len(unverifiable),
             "checked_pairs_model_folds": sequence.steps_report(again)}
@@ -328,7 +335,7 @@ def refold(db: Path, images: Path, work: Path, names: list[str], cfg: LabelConfi
         checks["checked_pairs_model_used"] = used
         return model, models, rejected, []
     checks["chain_model_used"] = used
-    rejected = repair(chain_db, chains[0], names, cfg, stages, True, "/chain")
+    rejected = repair(chain_db, chains[0], names, cfg, stages, True, checks, "/chain")
     words = "folds every model with loop closures (the neighbours' chain, which may drift, was kept) by"
     return chains[0], chains, rejected, [replace(f, turn_words=words) for f in folds]
 
@@ -374,7 +381,7 @@ def build_dataset(source: Path, tmp: Path, cfg: LabelConfig, test_source: Path |
         unverifiable = checks["long_range_pairs"].pop("unverifiable_pairs")  # too many names for label.json
     fold_steps = []
 
-    model, models, rejected = map_and_repair(db, images, work / "models", names, cfg, stages, ordered)
+    model, models, rejected = map_and_repair(db, images, work / "models", names, cfg, stages, ordered, checks)
     if (ordered and (folds := sequence.disagreements_with_neighbours(db, model, names, o.min_num_matches))
             and chains[0].num_reg_images() >= model.num_reg_images()):
         model, models, rejected, fold_steps = refold(db, images, work, names, cfg, stages, chains, chain_db,

@@ -5,6 +5,8 @@ orientation. ``reloc.label`` uses it three ways on time-ordered input:
         long-range pairs whose relative pose contradicts the chain are removed from the database
     mapped model ──reject_jumps──► frames that jump away from their neighbours are deregistered
         (then grown back from their neighbours by ``reloc.sfm.mapping.register_missing``)
+    mapped model ──stretched_runs──► a long run of frames moving uniformly faster than the walk: a
+        stretch of forward motion that global mapping scaled on its own; deregistered and grown back
     mapped model ──disagreements_with_neighbours──► consecutive frames whose relative rotation
         contradicts the one their own matches give: a fold (then mapped again, see ``reloc.label``)
     final model ──implausible_steps──► every consecutive step still too large: reported, and the
@@ -358,14 +360,53 @@ def reject_jumps(rec, order: Sequence[str], factor: float = STEP_FACTOR) -> dict
     speed, turn = typical_motion(poses, numbers)
     keep = set(consistent_chain(poses, numbers, speed, turn, factor))
     keep -= set(off_the_path(poses, numbers, keep, speed))
-    by_name = {im.name: im for im in rec.images.values() if im.has_pose}
-    rejected = {}
-    for k, name in enumerate(names):
-        if k not in keep:
-            rec.deregister_frame(by_name[name].frame_id)
-            rejected[name] = ("pose rejected: it jumps or turns away from the neighbouring frames "
-                              "(registered from far-away points or from a look-alike place)")
+    rejected = {name: ("pose rejected: it jumps or turns away from the neighbouring frames (registered "
+                       "from far-away points or from a look-alike place)")
+                for k, name in enumerate(names) if k not in keep}
+    deregister(rec, list(rejected))
     return rejected
+
+
+STRETCH_SPEED = 1.5  # a run moving this many times the sequence's median speed (smoothed over 5 steps) ...
+STRETCH_MIN_STEPS = 10  # ... for this many steps is a stretch; the rooftop walk's real fast runs last <= 5
+
+
+def stretched_runs(rec, order: Sequence[str], speed: float = STRETCH_SPEED,
+                   min_steps: int = STRETCH_MIN_STEPS) -> list[tuple[list[str], float]]:
+    """Runs of consecutive registered frames of one video whose steps (running median over 5) are all at
+    least ``speed`` times the sequence's median step, for ``min_steps`` steps or more: (names, the run's
+    median speed ratio). Translation averaging fixes the scale of collinear forward motion only through the
+    points it shares with the rest; rooftop's first stairs came out 1.7-4.5x too long for 3 seeds of 3
+    (12-82 % of the extent off) with a reprojection error as low as the right model's
+    (docs/experiments.md)."""
+    return runs_faster_than_the_walk(_ordered_poses(rec, order), speed, min_steps)
+
+
+def runs_faster_than_the_walk(ordered: Sequence[tuple[int, str, Pose]], speed: float = STRETCH_SPEED,
+                              min_steps: int = STRETCH_MIN_STEPS) -> list[tuple[list[str], float]]:
+    """:func:`stretched_runs` of (frame number, name, pose) in time order."""
+    if len(ordered) < min_steps + 2:
+        return []
+    numbers, names, poses = zip(*ordered)
+    steps = np.array([np.linalg.norm(b.position - a.position) for a, b in pairwise(poses)]) / np.diff(numbers)
+    ratio = steps / max(float(np.median(steps)), 1e-12)
+    smooth = np.median(np.lib.stride_tricks.sliding_window_view(np.pad(ratio, 2, mode="edge"), 5), axis=1)
+    runs, start = [], None
+    for k, fast in enumerate(list(smooth >= speed) + [False]):
+        if fast and start is None:
+            start = k
+        elif not fast and start is not None:
+            if k - start >= min_steps:  # steps start..k-1 join frames start..k
+                runs.append((list(names[start:k + 1]), float(np.median(ratio[start:k]))))
+            start = None
+    return runs
+
+
+def deregister(rec, names: Sequence[str]) -> None:
+    by_name = {im.name: im for im in rec.images.values() if im.has_pose}
+    for name in names:
+        if name in by_name:
+            rec.deregister_frame(by_name[name].frame_id)
 
 
 def steps_report(steps: Sequence[Step]) -> list[dict]:

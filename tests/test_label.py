@@ -24,9 +24,12 @@ from reloc.label import LabelConfig, LabelError, block_split, label, main, up_di
 from reloc.sequence import (
     chain_database,
     consistent_chain,
+    deregister,
     disagreements_with_neighbours,
     off_the_path,
+    runs_faster_than_the_walk,
     steps_beyond_bounds,
+    stretched_runs,
     verify_long_range_pairs,
 )
 from reloc.sfm import SfmOptions, camera_poses
@@ -242,6 +245,53 @@ def test_register_missing_grows_frames_back_from_their_neighbours(small_walk):
         turn_after = after[anchor].rotation.T @ after[name].rotation
         angle = np.degrees(np.arccos(np.clip((np.trace(turn_before.T @ turn_after) - 1) / 2, -1, 1)))
         assert angle < 1.0
+
+
+def moved_to(rec, name: str, centre: np.ndarray) -> None:
+    """Move image ``name`` of a reconstruction to camera centre ``centre``, keeping its orientation."""
+    import pycolmap
+
+    frame = rec.frames[rec.find_image_with_name(name).frame_id]
+    R = frame.rig_from_world.matrix()[:, :3]
+    frame.rig_from_world = pycolmap.Rigid3d(pycolmap.Rotation3d(R), -R @ centre)
+
+
+def test_a_long_run_faster_than_the_walk_is_found_but_a_short_spurt_is_not():
+    # 80 frames along x at 0.3 a frame, faster for 3 steps at 30-33 (a real spurt); frames 0-14 placed 3x
+    # farther apart (global mapping stretched them)
+    steps = np.full(79, 0.3)
+    steps[30:33] = 0.6
+    steps[:14] *= 3.0
+    numbers = list(range(80))
+    poses = walk(np.c_[np.r_[0.0, np.cumsum(steps)], np.zeros(80), np.zeros(80)])
+    runs = runs_faster_than_the_walk(list(zip(numbers, map(str, numbers), poses)))
+    assert [run for run, _ in runs] == [[str(k) for k in range(15)]]
+    assert runs[0][1] == pytest.approx(3.0)
+
+
+def test_a_stretched_run_grows_back_to_scale(small_walk):
+    """The first 12 frames placed 2.5x farther apart (as global mapping did to rooftop's first stairs),
+    deregistered and grown back from the rest: back at their places."""
+    import pycolmap
+
+    out, report = small_walk
+    assert report["checks"]["stretched_runs_regrown"] == []
+    model = pycolmap.Reconstruction(str(out / "sparse" / "0"))
+    before = camera_poses(model)
+    names = sorted(n for n in before if not n.startswith("test/"))
+    assert stretched_runs(model, names) == []
+    anchor = before[names[11]].position
+    for name in names[:11]:
+        moved_to(model, name, anchor + 2.5 * (before[name].position - anchor))
+    deregister(model, names[:11])
+    assert sorted(register_missing(out / "database.db", model, names, SfmOptions(threads=1))) == names[:11]
+    after = camera_poses(model)
+    kept = names[11:]
+    sim = umeyama_sim3(np.array([after[n].position for n in kept]), np.array([before[n].position for n in kept]))
+    extent = np.ptp([p.position for p in before.values()], axis=0).max()
+    stretched = np.linalg.norm(1.5 * (before[names[0]].position - anchor))
+    errors = [np.linalg.norm(sim.apply_points(after[n].position[None])[0] - before[n].position) for n in names[:11]]
+    assert max(errors) < 0.03 * extent < 0.2 * stretched  # grown 11 frames from one side: a little drift
 
 
 def turned_in_place(rec, name: str, degrees: float) -> None:
