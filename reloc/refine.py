@@ -134,6 +134,10 @@ def with_estimated_focal(xy: np.ndarray, xyz: np.ndarray, camera: Camera, config
     """The pose and focal length together (COLMAP's P4Pf in LO-RANSAC, then refinement), when they
     explain ``lens_gain`` times the matches that ``camera``'s focal length does (``fixed``): a camera
     zoomed, or not the map's. The principal point and distortion stay the camera's. None otherwise."""
+    fixed_inliers = 0 if fixed is None else len(fixed.inliers)
+    needed = max(config.min_inliers, config.lens_gain * fixed_inliers)
+    if len(xy) < needed:  # no focal length can explain enough more matches: skip the RANSAC
+        return None
     pycolmap = _pycolmap()
     k = camera.intrinsics
     dist = np.zeros(4) if len(camera.distortion) == 0 else np.asarray(camera.distortion, float)[:4]
@@ -147,8 +151,7 @@ def with_estimated_focal(xy: np.ndarray, xyz: np.ndarray, camera: Camera, config
     refinement.refine_focal_length = True
     found = pycolmap.estimate_and_refine_absolute_pose(np.asarray(xy, float), np.asarray(xyz, float), lens,
                                                        estimation, refinement)
-    fixed_inliers = 0 if fixed is None else len(fixed.inliers)
-    if found is None or int(np.sum(found["inlier_mask"])) < max(config.min_inliers, config.lens_gain * fixed_inliers):
+    if found is None or int(np.sum(found["inlier_mask"])) < needed:
         return None
     scale = float(np.mean(lens.params[:2])) / float(np.mean([k.fx, k.fy]))
     zoomed = Camera(replace(k, fx=k.fx * scale, fy=k.fy * scale), camera.distortion)

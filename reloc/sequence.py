@@ -250,12 +250,16 @@ def _ordered_poses(rec, order: Sequence[str]) -> list[tuple[int, str, Pose]]:
     return [(k, n, camera_pose(by_name[n])) for k, n in enumerate(order) if n in by_name]
 
 
+def steps_per_frame(poses: Sequence[Pose], numbers: Sequence[int]) -> np.ndarray:
+    """The distance between consecutive poses, per frame of the gap between their numbers."""
+    return np.array([np.linalg.norm(b.position - a.position) for a, b in pairwise(poses)]) / np.diff(numbers)
+
+
 def typical_motion(poses: Sequence[Pose], numbers: Sequence[int]) -> tuple[float, float]:
     """Median distance and rotation (degrees) per frame of the sequence; the distance floored so that a
     camera that mostly stands still still gets a bound."""
-    gaps = np.diff(numbers)
-    d = np.array([np.linalg.norm(b.position - a.position) for a, b in pairwise(poses)]) / gaps
-    r = np.array([rotation_error_deg(a, b) for a, b in pairwise(poses)]) / gaps
+    d = steps_per_frame(poses, numbers)
+    r = np.array([rotation_error_deg(a, b) for a, b in pairwise(poses)]) / np.diff(numbers)
     centres = np.array([p.position for p in poses])
     spread = np.median(np.linalg.norm(centres - np.median(centres, axis=0), axis=1))
     return max(float(np.median(d)), 1e-3 * float(spread)), float(np.median(r))
@@ -388,7 +392,7 @@ def runs_faster_than_the_walk(ordered: Sequence[tuple[int, str, Pose]], speed: f
     if len(ordered) < min_steps + 2:
         return []
     numbers, names, poses = zip(*ordered)
-    steps = np.array([np.linalg.norm(b.position - a.position) for a, b in pairwise(poses)]) / np.diff(numbers)
+    steps = steps_per_frame(poses, numbers)
     ratio = steps / max(float(np.median(steps)), 1e-12)
     smooth = np.median(np.lib.stride_tricks.sliding_window_view(np.pad(ratio, 2, mode="edge"), 5), axis=1)
     runs, start = [], None

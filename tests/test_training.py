@@ -180,8 +180,10 @@ def test_appearance_changes_the_pixels_not_the_labels(rooftop_frames):
     idx = np.arange(4)
     batch, pos, quat = augmented_batch(images, data.positions, data.quaternions, idx, np.random.default_rng(0), pre,
                                        appearance_probability=1.0)
-    _, _, plain = augmented_batch(images, data.positions, data.quaternions, idx, np.random.default_rng(0), pre)
-    np.testing.assert_allclose(quat.numpy(), plain.numpy())  # appearance does not move or turn the camera
+    plain_batch, _, plain = augmented_batch(images, data.positions, data.quaternions, idx, np.random.default_rng(0),
+                                            pre)
+    assert not torch.allclose(batch, plain_batch)  # the pixels changed ...
+    np.testing.assert_allclose(quat.numpy(), plain.numpy())  # ... not the camera's pose
     np.testing.assert_allclose(pos.numpy(), data.positions[idx], rtol=1e-6)
 
 
