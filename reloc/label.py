@@ -6,7 +6,8 @@ poses become a dataset folder that ``reloc.train`` and ``reloc.evaluate`` open d
     VIDEO or image folder ─► sharpest frame per 1/fps window ─► SIFT ─► pairs (video neighbours +
     loop closures by retrieval) ─► matching ─► focal length from the view graph ─► global mapping
     (largest model kept) ─► drop frames that jump away from their neighbours ─► grow the missing
-    frames back from their neighbours (PnP) ─► bundle adjustment
+    frames back from their neighbours (PnP) ─► bundle adjustment ─► the lens (OPENCV: k1, k2, p1, p2)
+    refined in a last bundle adjustment
     [--test-video ─► its frames registered into the same model, train poses fixed]
     ─► world frame (up = +z, optional metric scale) ─► OUT/ (COLMAP model, images, poses, split)
 
@@ -51,8 +52,10 @@ from reloc.sfm import (
 from reloc.sfm.extract import extract_features
 from reloc.sfm.mapping import (
     reconstruct,
+    refine_lens,
     register_images,
     register_missing,
+    store_cameras,
     transform_model,
     unregistered_reasons,
 )
@@ -391,6 +394,10 @@ def build_dataset(source: Path, tmp: Path, cfg: LabelConfig, test_source: Path |
         raise LabelError(f"{source}: structure from motion registered only {n_reg} of {len(names)} frames "
                          f"in its largest model (below --min-registered {cfg.min_registered:g}); the frames "
                          "do not overlap enough to reconstruct one scene")
+    if not o.camera_params:  # the final model's lens: k1, k2, p1, p2 where mapping had one term
+        with stages.stage("lens", None, "step") as bar:
+            refine_lens(model, o)
+            bar.update(1)
     if test_names:
         with stages.stage("register", len(test_names), "image") as bar:
             model = register_images(db, images, model, test_names, work / "register", o,
@@ -449,6 +456,7 @@ def build_dataset(source: Path, tmp: Path, cfg: LabelConfig, test_source: Path |
             record_reconstruction(model, poses, cfg.rrd, set(test_names))
         bar.update(1)
     if cfg.keep_database:
+        store_cameras(db, model)  # the lenses the model was refined with, for COLMAP tools that join the two
         shutil.move(str(db), str(tmp / "database.db"))
     shutil.rmtree(work)
     return report

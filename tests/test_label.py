@@ -33,7 +33,7 @@ from reloc.sequence import (
     verify_long_range_pairs,
 )
 from reloc.sfm import SfmOptions, camera_poses
-from reloc.sfm.mapping import register_missing
+from reloc.sfm.mapping import refine_lens, register_missing
 from reloc.sfm.pairs import sequential_pairs, unique_pairs
 from reloc.stream.sources import SourceFrame
 
@@ -245,6 +245,29 @@ def test_register_missing_grows_frames_back_from_their_neighbours(small_walk):
         turn_after = after[anchor].rotation.T @ after[name].rotation
         angle = np.degrees(np.arccos(np.clip((np.trace(turn_before.T @ turn_after) - 1) / 2, -1, 1)))
         assert angle < 1.0
+
+
+def test_the_lens_pass_recovers_a_phone_lens_that_mapping_modelled_with_one_term():
+    """A model seen through rooftop's lens (k1 0.088, k2 -0.181) but mapped with SIMPLE_RADIAL (the
+    mapping's f and k): the OPENCV bundle adjustment finds both distortion terms and the focal length."""
+    import pycolmap
+
+    pycolmap.set_random_seed(0)
+    o = pycolmap.SyntheticDatasetOptions()
+    o.num_rigs, o.num_frames_per_rig, o.num_points3D = 1, 12, 400
+    o.camera_width, o.camera_height = 480, 270
+    o.camera_model_id = pycolmap.CameraModelId.OPENCV
+    o.camera_params = [419.0, 419.0, 240.0, 135.0, 0.088, -0.181, 0.0, 0.0]
+    model = pycolmap.synthesize_dataset(o)
+    camera = next(iter(model.cameras.values()))
+    camera.model, camera.params = pycolmap.CameraModelId.SIMPLE_RADIAL, [421.0, 240.0, 135.0, 0.02]
+    model.cameras[camera.camera_id] = camera
+    refine_lens(model, SfmOptions(threads=1))
+    camera = next(iter(model.cameras.values()))
+    assert camera.model.name == "OPENCV"
+    fx, fy, cx, cy, k1, k2, p1, p2 = camera.params
+    assert abs(fx - 419) < 1 and abs(fy - 419) < 1 and (cx, cy) == (240, 135)
+    assert abs(k1 - 0.088) < 0.005 and abs(k2 + 0.181) < 0.01 and max(abs(p1), abs(p2)) < 1e-3
 
 
 def moved_to(rec, name: str, centre: np.ndarray) -> None:

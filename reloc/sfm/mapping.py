@@ -88,6 +88,47 @@ def reconstruct(database: Path, image_dir: Path, out_dir: Path, opts: SfmOptions
     return ranked[0], ranked
 
 
+# a mapping camera model's parameters -> OPENCV's (fx, fy, cx, cy, k1, k2, p1, p2)
+TO_OPENCV = {
+    "SIMPLE_PINHOLE": lambda f, cx, cy: [f, f, cx, cy, 0, 0, 0, 0],
+    "PINHOLE": lambda fx, fy, cx, cy: [fx, fy, cx, cy, 0, 0, 0, 0],
+    "SIMPLE_RADIAL": lambda f, cx, cy, k: [f, f, cx, cy, k, 0, 0, 0],
+    "RADIAL": lambda f, cx, cy, k1, k2: [f, f, cx, cy, k1, k2, 0, 0],
+}
+
+
+def refine_lens(model, opts: SfmOptions) -> None:
+    """Give each camera of ``model`` the OPENCV lens (two focal lengths, k1, k2, p1, p2; the principal
+    point stays at the centre) and bundle-adjust the model with it, in place. Global mapping is steadier
+    with SIMPLE_RADIAL's one distortion term, but one term cannot take up a phone lens: on rooftop
+    (true k1 0.088, k2 -0.181) the estimated-intrinsics models kept k 0.02 and were bent by ~1.1 % of the
+    extent; this pass recovers the lens (k1 0.089, k2 -0.187) and straightens them to 0.74 / 0.68 %
+    (folder / video, docs/experiments.md)."""
+    pycolmap = _pycolmap()
+    for camera in model.cameras.values():
+        convert = TO_OPENCV.get(camera.model.name)
+        if convert is None:  # already a richer model (chosen with --camera-model)
+            continue
+        params = convert(*camera.params)
+        camera.model = pycolmap.CameraModelId.OPENCV
+        camera.params = params
+        model.cameras[camera.camera_id] = camera
+    options = pycolmap.BundleAdjustmentOptions()
+    options.refine_focal_length = options.refine_extra_params = True
+    options.refine_principal_point = False
+    options.print_summary = False
+    options.ceres.solver_options.num_threads = opts.threads
+    pycolmap.bundle_adjustment(model, options)
+
+
+def store_cameras(database: Path, model) -> None:
+    """Write ``model``'s cameras (their lens models and parameters) into the database, so that COLMAP's
+    mappers, which require the two to agree, can grow the model."""
+    with _pycolmap().Database.open(str(database)) as db:
+        for camera in model.cameras.values():
+            db.update_camera(camera)
+
+
 def register_images(database: Path, image_dir: Path, model, new_names: Sequence[str], work_dir: Path,
                     opts: SfmOptions, progress: Callable[[int], None] | None = None):
     """Register ``new_names`` (images of the database) into ``model`` with the model's existing poses held
@@ -98,6 +139,7 @@ def register_images(database: Path, image_dir: Path, model, new_names: Sequence[
     input_dir.mkdir(parents=True, exist_ok=True)
     out_dir.mkdir(parents=True, exist_ok=True)
     model.write(str(input_dir))
+    store_cameras(database, model)
     registered = [im.name for im in model.images.values() if im.has_pose]
     options = _pipeline_options(opts, registered + list(new_names))
     options.fix_existing_frames = True
