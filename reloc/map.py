@@ -161,14 +161,42 @@ class Map:
 
 # ----------------------------------------------------------------------------- building
 def dataset_camera(dataset: Dataset) -> Camera:
-    """The training camera: the dataset's intrinsics and, for nerfstudio, its OPENCV distortion."""
+    """The training camera: the dataset's intrinsics and, for nerfstudio and COLMAP datasets (what
+    ``reloc.label`` writes), their lens distortion."""
     if dataset.intrinsics is None:
         raise MapError(f"{dataset.root}: a map needs camera intrinsics and this dataset has none")
     distortion = np.zeros(4)
     if dataset.format == "nerfstudio":
         meta = json.loads((dataset.root / "transforms.json").read_text())
         distortion = np.array([float(meta.get(k, 0.0)) for k in ("k1", "k2", "p1", "p2")])
+    elif dataset.format == "colmap":
+        distortion = colmap_distortion(dataset.root)
     return Camera(dataset.intrinsics, distortion)
+
+
+# COLMAP camera model -> OpenCV's (k1, k2, p1, p2) from its parameters
+COLMAP_DISTORTION = {
+    "SIMPLE_PINHOLE": lambda p: [0, 0, 0, 0],
+    "PINHOLE": lambda p: [0, 0, 0, 0],
+    "SIMPLE_RADIAL": lambda p: [p[3], 0, 0, 0],
+    "RADIAL": lambda p: [p[3], p[4], 0, 0],
+    "OPENCV": lambda p: p[4:8],
+}
+
+
+def colmap_distortion(root: Path) -> np.ndarray:
+    """The distortion of a COLMAP dataset's first camera (its datasets hold one camera per video)."""
+    import pycolmap
+
+    from reloc.datasets.readers import find_colmap_model
+
+    rec = pycolmap.Reconstruction(str(find_colmap_model(root)))
+    camera = rec.cameras[min(rec.cameras)]
+    to_opencv = COLMAP_DISTORTION.get(camera.model.name)
+    if to_opencv is None:
+        raise MapError(f"{root}: a map needs a lens of the pinhole family ({', '.join(COLMAP_DISTORTION)}); "
+                       f"this dataset's camera is {camera.model.name}")
+    return np.array(to_opencv(list(camera.params)), dtype=float)
 
 
 def working_size(width: int, height: int, max_width: int) -> tuple[int, int]:

@@ -111,26 +111,30 @@ def test_cambridge_missing_image(cambridge_scene):
         open_dataset(root, "train")
 
 
-def test_colmap_reader_with_pycolmap_fixture(tmp_path):
+def _colmap_dataset(root, poses, model="PINHOLE", params=(50.0, 51.0, 32.0, 24.0)) -> None:
+    """A COLMAP dataset folder: images im0.png... at ``poses``, one camera, train im0/im2, test im1."""
     import pycolmap
 
-    poses = _poses(3, seed=4)
-    names = [f"im{i}.png" for i in range(3)]
+    names = [f"im{i}.png" for i in range(len(poses))]
     for i, n in enumerate(names):
-        _write_image(tmp_path / "images" / n, i)
+        _write_image(root / "images" / n, i)
     rec = pycolmap.Reconstruction()
-    cam = pycolmap.Camera(model="PINHOLE", width=64, height=48, params=[50.0, 51.0, 32.0, 24.0], camera_id=1)
+    cam = pycolmap.Camera(model=model, width=64, height=48, params=list(params), camera_id=1)
     rec.add_camera_with_trivial_rig(cam)
     for i, (name, pose) in enumerate(zip(names, poses), start=1):
         q, t = pose_to_colmap(pose)
         cam_from_world = pycolmap.Rigid3d(pycolmap.Rotation3d(quat_to_rotmat(q)), t)
         image = pycolmap.Image(name=name, camera_id=1, image_id=i)
         rec.add_image_with_trivial_frame(image, cam_from_world)
-    (tmp_path / "sparse").mkdir()
-    rec.write_text(str(tmp_path / "sparse"))
-    (tmp_path / "train.txt").write_text("im0.png\nim2.png\n")
-    (tmp_path / "test.txt").write_text("im1.png\n")
+    (root / "sparse").mkdir()
+    rec.write_text(str(root / "sparse"))
+    (root / "train.txt").write_text("im0.png\nim2.png\n")
+    (root / "test.txt").write_text("im1.png\n")
 
+
+def test_colmap_reader_with_pycolmap_fixture(tmp_path):
+    poses = _poses(3, seed=4)
+    _colmap_dataset(tmp_path, poses)
     assert detect_format(tmp_path) == "colmap"
     train = open_dataset(tmp_path, "train")
     assert [f.name for f in train.frames] == ["im0.png", "im2.png"]
@@ -142,6 +146,18 @@ def test_colmap_reader_with_pycolmap_fixture(tmp_path):
     (tmp_path / "sparse" / "images.txt").write_text("# broken\n1 nonsense\n")
     with pytest.raises(DatasetError, match="cannot read COLMAP model"):
         open_dataset(tmp_path, "train")
+
+
+def test_the_map_sees_a_colmap_datasets_lens(tmp_path):
+    """reloc.label writes an OPENCV lens; the map triangulates and localises with its distortion."""
+    from reloc.map import MapError, dataset_camera
+
+    lens = (50.0, 51.0, 32.0, 24.0, 0.09, -0.19, 0.002, -0.001)
+    _colmap_dataset(tmp_path / "opencv", _poses(3, seed=4), "OPENCV", lens)
+    np.testing.assert_allclose(dataset_camera(open_dataset(tmp_path / "opencv", "train")).distortion, lens[4:])
+    _colmap_dataset(tmp_path / "fisheye", _poses(3, seed=4), "OPENCV_FISHEYE", lens)
+    with pytest.raises(MapError, match="OPENCV_FISHEYE"):
+        dataset_camera(open_dataset(tmp_path / "fisheye", "train"))
 
 
 def test_sevenscenes_bad_split_line_and_missing_sequence(sevenscenes, tmp_path):
