@@ -447,6 +447,7 @@ def build_dataset(source: Path, tmp: Path, cfg: LabelConfig, test_source: Path |
             "train": len(train), "test": len(test), "split_rule": split_rule,
             "units": units, "world": world, **reconstruction_stats(model),
             "models_found": [r.num_reg_images() for r in models],
+            "cameras": camera_records(model), "intrinsics": "given" if o.camera_params else "estimated",
             "matching": matching, "checks": checks, "unregistered": reasons,
             "options": {k: v for k, v in asdict(cfg).items() if k != "sfm"} | {"sfm": asdict(o)},
         }
@@ -515,6 +516,8 @@ def format_report(r: dict, out: Path) -> str:
               f"{r['mean_reprojection_error_px']:.3f} px   mean track length: {r['mean_track_length']:.2f}"),
              (f"  units: {r['units']}   up: {r['world']['up_axis'] or 'as reconstructed'}"
               f"   models found: {r['models_found']}"),
+             *(f"  lens ({r['intrinsics']}, camera {c['camera_id']}): {c['model']} {c['params_info']} = "
+               + ", ".join(f"{v:.4g}" for v in c["params"]) for c in r["cameras"]),
              "  wall time: " + ", ".join(f"{k} {v:.1f}s" for k, v in r["seconds"].items()),
              "  CPU time:  " + ", ".join(f"{k} {v:.1f}s" for k, v in r["cpu_seconds"].items())
              + f"   (load average {' '.join(map(str, r['load_average']))})"]

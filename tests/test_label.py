@@ -270,6 +270,33 @@ def test_the_lens_pass_recovers_a_phone_lens_that_mapping_modelled_with_one_term
     assert abs(k1 - 0.088) < 0.005 and abs(k2 + 0.181) < 0.01 and max(abs(p1), abs(p2)) < 1e-3
 
 
+def test_frames_whose_points_are_gone_grow_back_from_low_parallax_points(small_walk):
+    """The first six frames taken out with every 3D point they saw: no point is left for them, and new
+    ones between the kept frames must be triangulated. Under a 60° minimum none is (nothing grows back);
+    the second try at 0.5° triangulates them and all six grow back, near where they were."""
+    import pycolmap
+
+    out, _ = small_walk
+    for angles, grows_back in (((60.0,), False), ((60.0, 0.5), True)):
+        model = pycolmap.Reconstruction(str(out / "sparse" / "0"))
+        before = camera_poses(model)
+        names = sorted(n for n in before if not n.startswith("test/"))
+        dropped = names[:6]
+        seen = {p.point3D_id for n in dropped for p in model.find_image_with_name(n).points2D if p.has_point3D()}
+        for point in seen:
+            model.delete_point3D(point)
+        for name in dropped:
+            model.deregister_frame(model.find_image_with_name(name).frame_id)
+        added = register_missing(out / "database.db", model, names, SfmOptions(threads=1), angles_deg=angles)
+        assert sorted(added) == (dropped if grows_back else [])
+    after = camera_poses(model)
+    kept = [n for n in names if n not in dropped]
+    sim = umeyama_sim3(np.array([after[n].position for n in kept]), np.array([before[n].position for n in kept]))
+    extent = np.ptp([p.position for p in before.values()], axis=0).max()
+    for name in dropped:
+        assert np.linalg.norm(sim.apply_points(after[name].position[None])[0] - before[name].position) < 0.02 * extent
+
+
 def moved_to(rec, name: str, centre: np.ndarray) -> None:
     """Move image ``name`` of a reconstruction to camera centre ``centre``, keeping its orientation."""
     import pycolmap

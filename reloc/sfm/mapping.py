@@ -152,15 +152,22 @@ def register_images(database: Path, image_dir: Path, model, new_names: Sequence[
     return max(models.values(), key=lambda r: r.num_reg_images())
 
 
+# the smallest angle a new point is triangulated under: COLMAP's default, then a second try for the frames
+# still missing (walking straight ahead, consecutive frames see the scene under less than 1.5°)
+TRIANGULATION_ANGLES_DEG = (1.5, 0.5)
+
+
 def register_missing(database: Path, model, names_in_order: Sequence[str], opts: SfmOptions,
                      progress: Callable[[int], None] | None = None, reach: int = 2,
-                     max_sweeps: int = 3) -> list[str]:
+                     max_sweeps: int = 3, angles_deg: Sequence[float] = TRIANGULATION_ANGLES_DEG) -> list[str]:
     """Register the frames of one video that ``model`` lacks, growing from their registered neighbours
     (at most ``reach`` frames away) backwards and forwards by PnP on the model's points, triangulating
     each new frame's points for the next; then retriangulate and bundle-adjust everything. This recovers
     frames that global mapping left out or that :func:`reject_jumps` removed (rooftop: the first 18
-    stairs frames see too few 3D points until their neighbours' points are triangulated). Modifies
-    ``model`` in place; returns the names added."""
+    stairs frames see too few 3D points until their neighbours' points are triangulated). Frames still
+    missing get another try for each further angle of ``angles_deg``, with points triangulated under
+    angles down to it (the rooftop video's first 18 frames grew back only at 0.5°). Modifies ``model`` in
+    place; returns the names added."""
     pycolmap = _pycolmap()
     ids = {im.name: im.image_id for im in model.images.values()}
     order = [n for n in names_in_order if n in ids]
@@ -179,32 +186,42 @@ def register_missing(database: Path, model, names_in_order: Sequence[str], opts:
     options.abs_pose_min_num_inliers = opts.reregister_min_inliers
     known = bool(opts.camera_params)
     options.abs_pose_refine_focal_length = options.abs_pose_refine_extra_params = not known
-    triangulation = pycolmap.IncrementalTriangulatorOptions()
-    for image in list(model.images.values()):  # more points for the missing frames to see
-        if image.has_pose:
-            mapper.triangulate_image(triangulation, image.image_id)
 
     def registered(k: int) -> bool:
         return 0 <= k < len(order) and model.images[ids[order[k]]].has_pose
 
+    def grow(triangulation) -> list[str]:
+        for image in list(model.images.values()):  # more points for the missing frames to see
+            if image.has_pose:
+                mapper.triangulate_image(triangulation, image.image_id)
+        added: list[str] = []
+        for _ in range(max_sweeps):
+            before = len(added)
+            for name in list(reversed(missing)) + missing:  # backwards from later frames, then forwards
+                k = position[name]
+                if registered(k) or not any(registered(k + d) for d in range(-reach, reach + 1) if d):
+                    continue
+                if mapper.register_next_image(options, ids[name]):
+                    mapper.triangulate_image(triangulation, ids[name])
+                    added.append(name)
+                    if progress:
+                        progress(1)
+            if len(added) == before:
+                break
+        return added
+
     added: list[str] = []
-    for _ in range(max_sweeps):
-        before = len(added)
-        for name in list(reversed(missing)) + missing:  # backwards from later frames, then forwards
-            k = position[name]
-            if registered(k) or not any(registered(k + d) for d in range(-reach, reach + 1) if d):
-                continue
-            if mapper.register_next_image(options, ids[name]):
-                mapper.triangulate_image(triangulation, ids[name])
-                added.append(name)
-                if progress:
-                    progress(1)
-        if len(added) == before:
+    for angle in angles_deg:
+        if len(added) == len(missing):
             break
+        triangulation = pycolmap.IncrementalTriangulatorOptions()
+        triangulation.min_angle = angle
+        added += grow(triangulation)
     if added:
         bundle = pycolmap.BundleAdjustmentOptions()
         bundle.refine_principal_point = False
         bundle.refine_focal_length = bundle.refine_extra_params = not known
+        triangulation = pycolmap.IncrementalTriangulatorOptions()  # COLMAP's defaults for the whole model
         mapper.complete_and_merge_tracks(triangulation)
         mapper.retriangulate(triangulation)
         mapper.iterative_global_refinement(5, 0.0005, options, bundle, triangulation, False)
