@@ -174,29 +174,20 @@ def dataset_camera(dataset: Dataset) -> Camera:
     return Camera(dataset.intrinsics, distortion)
 
 
-# COLMAP camera model -> OpenCV's (k1, k2, p1, p2) from its parameters
-COLMAP_DISTORTION = {
-    "SIMPLE_PINHOLE": lambda p: [0, 0, 0, 0],
-    "PINHOLE": lambda p: [0, 0, 0, 0],
-    "SIMPLE_RADIAL": lambda p: [p[3], 0, 0, 0],
-    "RADIAL": lambda p: [p[3], p[4], 0, 0],
-    "OPENCV": lambda p: p[4:8],
-}
-
-
 def colmap_distortion(root: Path) -> np.ndarray:
     """The distortion of a COLMAP dataset's first camera (its datasets hold one camera per video)."""
     import pycolmap
 
     from reloc.datasets.readers import find_colmap_model
+    from reloc.sfm import TO_OPENCV
 
     rec = pycolmap.Reconstruction(str(find_colmap_model(root)))
     camera = rec.cameras[min(rec.cameras)]
-    to_opencv = COLMAP_DISTORTION.get(camera.model.name)
+    to_opencv = TO_OPENCV.get(camera.model.name)
     if to_opencv is None:
-        raise MapError(f"{root}: a map needs a lens of the pinhole family ({', '.join(COLMAP_DISTORTION)}); "
+        raise MapError(f"{root}: a map needs a lens of the pinhole family ({', '.join(TO_OPENCV)}); "
                        f"this dataset's camera is {camera.model.name}")
-    return np.array(to_opencv(list(camera.params)), dtype=float)
+    return np.array(to_opencv(*camera.params)[4:8], dtype=float)
 
 
 def working_size(width: int, height: int, max_width: int) -> tuple[int, int]:

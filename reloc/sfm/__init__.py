@@ -20,6 +20,15 @@ from dataclasses import dataclass
 
 from reloc.geometry import Pose, pose_from_world_to_camera
 
+# a COLMAP pinhole-family camera's parameters -> OPENCV's (fx, fy, cx, cy, k1, k2, p1, p2)
+TO_OPENCV = {
+    "SIMPLE_PINHOLE": lambda f, cx, cy: [f, f, cx, cy, 0, 0, 0, 0],
+    "PINHOLE": lambda fx, fy, cx, cy: [fx, fy, cx, cy, 0, 0, 0, 0],
+    "SIMPLE_RADIAL": lambda f, cx, cy, k: [f, f, cx, cy, k, 0, 0, 0],
+    "RADIAL": lambda f, cx, cy, k1, k2: [f, f, cx, cy, k1, k2, 0, 0],
+    "OPENCV": lambda *params: list(params),
+}
+
 
 class SfmError(RuntimeError):
     """Structure from motion could not produce a usable model; the message says why."""

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from reloc.sfm import SfmError, SfmOptions, _pycolmap
+from reloc.sfm import TO_OPENCV, SfmError, SfmOptions, _pycolmap
 from reloc.sfm.extract import keypoint_counts
 from reloc.sfm.match import verified_pair_counts
 
@@ -88,15 +88,6 @@ def reconstruct(database: Path, image_dir: Path, out_dir: Path, opts: SfmOptions
     return ranked[0], ranked
 
 
-# a mapping camera model's parameters -> OPENCV's (fx, fy, cx, cy, k1, k2, p1, p2)
-TO_OPENCV = {
-    "SIMPLE_PINHOLE": lambda f, cx, cy: [f, f, cx, cy, 0, 0, 0, 0],
-    "PINHOLE": lambda fx, fy, cx, cy: [fx, fy, cx, cy, 0, 0, 0, 0],
-    "SIMPLE_RADIAL": lambda f, cx, cy, k: [f, f, cx, cy, k, 0, 0, 0],
-    "RADIAL": lambda f, cx, cy, k1, k2: [f, f, cx, cy, k1, k2, 0, 0],
-}
-
-
 def refine_lens(model, opts: SfmOptions) -> None:
     """Give each camera of ``model`` the OPENCV lens (two focal lengths, k1, k2, p1, p2; the principal
     point stays at the centre) and bundle-adjust the model with it, in place. Global mapping is steadier
@@ -107,7 +98,7 @@ def refine_lens(model, opts: SfmOptions) -> None:
     pycolmap = _pycolmap()
     for camera in model.cameras.values():
         convert = TO_OPENCV.get(camera.model.name)
-        if convert is None:  # already a richer model (chosen with --camera-model)
+        if convert is None:  # a lens family of its own (chosen with --camera-model)
             continue
         params = convert(*camera.params)
         camera.model = pycolmap.CameraModelId.OPENCV
