@@ -40,15 +40,15 @@ def cache_dir() -> Path:
     return Path(base) / "reloc"
 
 
-def demo_dir(root: Path | None = None) -> Path:
-    return (root or cache_dir()) / f"demo-v{synth.VERSION}"
+def demo_dir() -> Path:
+    return cache_dir() / f"demo-v{synth.VERSION}"
 
 
-def prepare(root: Path | None = None, config: TrainConfig = DEMO_TRAIN, quiet: bool = False,
-            scene_step: int = 1, scene_size: tuple[int, int] = (synth.WIDTH, synth.HEIGHT)) -> tuple[Path, Path]:
+def prepare(config: TrainConfig = DEMO_TRAIN, quiet: bool = False, scene_step: int = 1,
+            scene_size: tuple[int, int] = (synth.WIDTH, synth.HEIGHT)) -> tuple[Path, Path]:
     """The demo's dataset folder and model, made (once) under the cache directory
-    (``scene_step`` / ``scene_size`` make a smaller scene, for tests)."""
-    folder = demo_dir(root)
+    (``config``, ``scene_step`` / ``scene_size``: a smaller model and scene, for tests)."""
+    folder = demo_dir()
     scene, model = folder / "scene", folder / "model" / "model.pt"
     if not (scene / "transforms.json").is_file() or not (scene / "test_groundtruth.txt").is_file():
         say(quiet, f"rendering the synthetic scene into {scene} ...")
@@ -80,16 +80,15 @@ def say(quiet: bool, message: str) -> None:
         print(message, flush=True)
 
 
-def run_demo(out: Path = DEMO_RECORDING, root: Path | None = None, config: TrainConfig = DEMO_TRAIN,
-             quiet: bool = False) -> int:
+def run_demo() -> int:
     from reloc.run import RunOptions, load_map, report
 
-    scene, model = prepare(root, config, quiet)
+    scene, model = prepare()
     source = WithGroundTruth(VideoSource(scene / "test.mp4"), *read_tum(scene / "test_groundtruth.txt"))
-    say(quiet, f"streaming {scene / 'test.mp4'} through {model} ...")
-    options = RunOptions(out=out, quiet=quiet, map=load_map(str(model), None, None))
+    print(f"streaming {scene / 'test.mp4'} through {model} ...", flush=True)
+    options = RunOptions(out=DEMO_RECORDING, map=load_map(str(model), None, None))
     code = report(load_checkpoint(model), source, options, str(model))
-    if code == 0 and not quiet:
-        print(f"(demo inputs cached in {demo_dir(root)}; try also: python -m reloc.run {scene}:test "
+    if code == 0:
+        print(f"(demo inputs cached in {demo_dir()}; try also: python -m reloc.run {scene}:test "
               f"--model {model} --filter none)", file=sys.stderr)
     return code

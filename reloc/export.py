@@ -24,12 +24,12 @@ from torch import nn
 
 import reloc
 from reloc.checkpoint import CheckpointError, file_sha256, load_checkpoint
+from reloc.predict import OUTPUTS
 
 FORMAT = "reloc-onnx"
 # 2: the "same" padding folded into each Conv (1.8x faster in ONNX Runtime); a graph of another version is
 # re-exported by cached_onnx like a stale one
 GRAPH_VERSION = "2"
-OUTPUTS = ("position", "quaternion", "feature", "anchor_logits")
 OPSET = 17
 
 

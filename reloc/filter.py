@@ -132,21 +132,15 @@ def _restart(kf: KalmanFilter, value: np.ndarray, value_cov: np.ndarray, rate_st
     kf.P = np.block([[value_cov, np.zeros((3, 3))], [np.zeros((3, 3)), np.eye(3) * rate_std**2]])
 
 
-def _mahalanobis_sq(kf: KalmanFilter, z: np.ndarray, R: np.ndarray) -> float:
+def _gated_update(kf: KalmanFilter, z: np.ndarray, gate: float, R: np.ndarray) -> bool:
+    """Kalman update with measurement covariance ``R``; beyond the gate (squared Mahalanobis distance d² of
+    the innovation) the noise is further inflated by d²/gate for this update only (a Huber-like robust
+    update). Returns whether it passed the gate."""
     y = z - (kf.H @ kf.x).ravel()
-    S = kf.H @ kf.P @ kf.H.T + R
-    return float(y @ np.linalg.solve(S, y))
-
-
-def _gated_update(kf: KalmanFilter, z: np.ndarray, gate: float, R: np.ndarray) -> tuple[float, bool]:
-    """Kalman update with measurement covariance ``R``; beyond the gate the noise is further inflated by
-    d²/gate for this update only (a Huber-like robust update). Returns d², passed the gate."""
-    d2 = _mahalanobis_sq(kf, z, R)
-    if d2 <= gate:
-        kf.update(z, R=R)
-        return d2, True
-    kf.update(z, R=R * (d2 / gate))
-    return d2, False
+    d2 = float(y @ np.linalg.solve(kf.H @ kf.P @ kf.H.T + R, y))
+    ok = d2 <= gate
+    kf.update(z, R=R if ok else R * (d2 / gate))
+    return ok
 
 
 @dataclass(frozen=True)
@@ -164,8 +158,6 @@ class MeasurementNoise:
 class FilterStep:
     pose: Pose
     status: str  # "start", "update", "damped" (both parts beyond the gate), "partial" (one part damped)
-    position_mahalanobis_sq: float = 0.0
-    rotation_mahalanobis_sq: float = 0.0
 
 
 class PoseFilter:
@@ -182,14 +174,6 @@ class PoseFilter:
         self._pos_rejections = 0
         self._rot_rejections = 0
 
-    @property
-    def started(self) -> bool:
-        return self._q_nominal is not None
-
-    def reset(self) -> None:
-        self._q_nominal = None
-        self._last_time = None
-
     def step(self, measured: Pose, time_s: float, noise: MeasurementNoise | None = None) -> FilterStep:
         """The measurement's uncertainty is ``noise`` (a PnP solution's covariance, PoseNet's confidence:
         see :func:`posenet_noise`), or the configured levels."""
@@ -198,13 +182,13 @@ class PoseFilter:
             return self._start(measured, time_s, noise)
         self._predict(time_s - self._last_time)
         self._last_time = time_s
-        pos_d2, pos_ok = self._update_position(measured.position, noise.position_cov)
-        rot_d2, rot_ok = self._update_rotation(measured.quaternion, np.radians(noise.rotation_std_deg))
+        pos_ok = self._update_position(measured.position, noise.position_cov)
+        rot_ok = self._update_rotation(measured.quaternion, np.radians(noise.rotation_std_deg))
         lost = self._pos_rejections > self.config.max_rejections or self._rot_rejections > self.config.max_rejections
         if lost or (noise.trusted and not (pos_ok and rot_ok)):
             return self._start(measured, time_s, noise)
         status = "update" if pos_ok and rot_ok else "damped" if not (pos_ok or rot_ok) else "partial"
-        return FilterStep(self.pose(), status, pos_d2, rot_d2)
+        return FilterStep(self.pose(), status)
 
     def pose(self) -> Pose:
         return Pose(self._pos.x[:3, 0], self._q_nominal)
@@ -216,7 +200,7 @@ class PoseFilter:
 
     # ------------------------------------------------------------------ internals
     def _needs_restart(self, time_s: float) -> bool:
-        if not self.started:
+        if self._q_nominal is None:  # not started
             return True
         dt = time_s - self._last_time
         return not (0 < dt <= self.config.max_gap_frames * self.config.frame_interval_s)
@@ -239,18 +223,18 @@ class PoseFilter:
         self._rot.predict()
         self._fold_rotation_error()
 
-    def _update_position(self, z: np.ndarray, cov: np.ndarray) -> tuple[float, bool]:
-        d2, ok = _gated_update(self._pos, z, self.config.gate, cov)
+    def _update_position(self, z: np.ndarray, cov: np.ndarray) -> bool:
+        ok = _gated_update(self._pos, z, self.config.gate, cov)
         self._pos_rejections = 0 if ok else self._pos_rejections + 1
-        return d2, ok
+        return ok
 
-    def _update_rotation(self, q_measured: np.ndarray, std_rad: float) -> tuple[float, bool]:
+    def _update_rotation(self, q_measured: np.ndarray, std_rad: float) -> bool:
         # The measurement in the error state: rotation from the nominal orientation to the measured one.
         z = quat_to_rotvec(quat_multiply(quat_conjugate(self._q_nominal), q_measured))
-        d2, ok = _gated_update(self._rot, z, self.config.gate, np.eye(3) * std_rad**2)
+        ok = _gated_update(self._rot, z, self.config.gate, np.eye(3) * std_rad**2)
         self._fold_rotation_error()
         self._rot_rejections = 0 if ok else self._rot_rejections + 1
-        return d2, ok
+        return ok
 
     def _fold_rotation_error(self) -> None:
         """q̂ ← q̂ ⊗ exp(δθ), δθ ← 0 (its covariance is kept: the reset Jacobian is ~identity for small δθ)."""
@@ -267,9 +251,7 @@ class FeatureConfidence:
     map as training frames are to each other gets the nominal noise, one ten times farther ten times more."""
 
     def __init__(self, train_features: np.ndarray, bounds: tuple[float, float] = (0.1, 20.0)):
-        f = np.asarray(train_features, dtype=np.float32)
-        if len(f) < 2:
-            raise ValueError("FeatureConfidence needs at least two training features")
+        f = np.asarray(train_features, dtype=np.float32)  # at least two (run.make_confidence)
         self.train = f / np.maximum(np.linalg.norm(f, axis=1, keepdims=True), 1e-12)
         nearest = []
         for start in range(0, len(f), 1024):  # in blocks: N x N similarities of a big map would not fit
@@ -279,12 +261,10 @@ class FeatureConfidence:
         self.reference = max(float(np.median(np.concatenate(nearest))), 1e-6)
         self.bounds = bounds
 
-    def distance(self, feature: np.ndarray) -> float:
-        f = np.asarray(feature, dtype=np.float32)
-        return float(1.0 - np.max(self.train @ (f / max(float(np.linalg.norm(f)), 1e-12))))
-
     def noise_scale(self, feature: np.ndarray) -> float:
-        return float(np.clip(self.distance(feature) / self.reference, *self.bounds))
+        f = np.asarray(feature, dtype=np.float32)
+        distance = float(1.0 - np.max(self.train @ (f / max(float(np.linalg.norm(f)), 1e-12))))
+        return float(np.clip(distance / self.reference, *self.bounds))
 
 
 def anchor_noise_scale(top_probability: float, reference: float = 0.5,

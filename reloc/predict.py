@@ -66,11 +66,6 @@ def dense_position(out: dict[str, np.ndarray]) -> np.ndarray:
     return out["position"][voters].mean(0)
 
 
-def confidence_of(out: dict[str, np.ndarray]) -> np.ndarray | None:
-    """Per crop (or, for a dense set, see ``predict_dense``) the top anchor's probability; None without anchors."""
-    return None if "anchor_logits" not in out else softmax(out["anchor_logits"]).max(1)
-
-
 # ----------------------------------------------------------------------------- backends
 class TorchBackend:
     name = "torch"
@@ -168,25 +163,26 @@ class Predictor:
         c = self.preprocessor.config.crop_size
         self.infer(torch.zeros(1, 3, c, c))
 
-    def predict_center(self, images: list[np.ndarray]) -> list[Prediction]:
-        """One centre crop per image, all images in one batch (the timings are the batch's)."""
+    def _timed_infer(self, make_batch) -> tuple[dict[str, np.ndarray], dict[str, float]]:
+        """The outputs for the batch ``make_batch()`` builds, and the ms of both steps."""
         t0 = time.perf_counter()
-        batch = torch.cat([self.preprocess(img) for img in images])
+        batch = make_batch()
         t1 = time.perf_counter()
         out = self.infer(batch)
-        timings = {"preprocess": 1000 * (t1 - t0), "model": 1000 * (time.perf_counter() - t1)}
-        conf = confidence_of(out)
+        return out, {"preprocess": 1000 * (t1 - t0), "model": 1000 * (time.perf_counter() - t1)}
+
+    def predict_center(self, images: list[np.ndarray]) -> list[Prediction]:
+        """One centre crop per image, all images in one batch (the timings are the batch's); confidence = the
+        top anchor's probability (None without anchors)."""
+        out, timings = self._timed_infer(lambda: torch.cat([self.preprocess(img) for img in images]))
+        conf = None if "anchor_logits" not in out else softmax(out["anchor_logits"]).max(1)
         return [Prediction(Pose(p, q), f, None if conf is None else float(conf[i]), timings)
                 for i, (p, q, f) in enumerate(zip(out["position"], out["quaternion"], out["feature"]))]
 
     def predict_dense(self, image: np.ndarray, n_crops: int = 128) -> Prediction:
         """Pose from ~n_crops uniformly spaced crops in one batch: the voted anchor (or mean position) and the
         sign-invariant mean quaternion; confidence = the voted anchor's mean probability."""
-        t0 = time.perf_counter()
-        batch = self.preprocessor.dense(image, n_crops)
-        t1 = time.perf_counter()
-        out = self.infer(batch)
-        timings = {"preprocess": 1000 * (t1 - t0), "model": 1000 * (time.perf_counter() - t1)}
+        out, timings = self._timed_infer(lambda: self.preprocessor.dense(image, n_crops))
         conf = None if "anchor_logits" not in out else float(softmax(out["anchor_logits"]).mean(0).max())
         pose = Pose(dense_position(out), average_quaternions(out["quaternion"]))
         return Prediction(pose, out["feature"].mean(0), conf, timings)

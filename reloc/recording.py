@@ -69,18 +69,6 @@ class Scene:
     units: str = "units"
 
 
-def trajectory_path(kind: str) -> str:
-    return f"{TRAJECTORY}/{kind}"
-
-
-def error_path(quantity: str, kind: str) -> str:
-    return f"{ERRORS}/{quantity}/{kind}"
-
-
-def latency_path(stage: str) -> str:
-    return f"{LATENCY}/{stage}"
-
-
 # ----------------------------------------------------------------------------- layout
 def up_direction(train_quaternions: np.ndarray | None) -> tuple[int, float] | None:
     """(axis, sign) of the world axis closest to the mean 'up' (-y in OpenCV camera axes) of the training
@@ -97,11 +85,7 @@ def up_axis(train_quaternions: np.ndarray | None) -> rr.ViewCoordinates:
     if direction is None:
         return rr.ViewCoordinates.RIGHT_HAND_Y_DOWN  # an OpenCV-style world
     axis, sign = direction
-    return {
-        (0, 1.0): rr.ViewCoordinates.RIGHT_HAND_X_UP, (0, -1.0): rr.ViewCoordinates.RIGHT_HAND_X_DOWN,
-        (1, 1.0): rr.ViewCoordinates.RIGHT_HAND_Y_UP, (1, -1.0): rr.ViewCoordinates.RIGHT_HAND_Y_DOWN,
-        (2, 1.0): rr.ViewCoordinates.RIGHT_HAND_Z_UP, (2, -1.0): rr.ViewCoordinates.RIGHT_HAND_Z_DOWN,
-    }[(axis, sign)]
+    return getattr(rr.ViewCoordinates, f"RIGHT_HAND_{'XYZ'[axis]}_{'UP' if sign > 0 else 'DOWN'}")
 
 
 def overview_eye(scene: Scene) -> rrb.EyeControls3D | None:
@@ -129,7 +113,7 @@ def blueprint(scene: Scene, has_truth: bool, fps: float = 30.0, refine: bool = F
                                eye_controls=overview_eye(scene))
     plots = [rrb.TimeSeriesView(name="latency per stage (ms)", origin=LATENCY)]
     if refine:
-        plots = [rrb.TimeSeriesView(name="PnP inliers by pose source", origin="refine/inliers")] + plots
+        plots = [rrb.TimeSeriesView(name="PnP inliers by pose source", origin=INLIERS)] + plots
     if has_truth:
         plots = [rrb.TimeSeriesView(name=f"position error ({scene.units})", origin=f"{ERRORS}/position"),
                  rrb.TimeSeriesView(name="rotation error (°)", origin=f"{ERRORS}/rotation")] + plots
@@ -196,7 +180,6 @@ class Recorder:
         self.scene = scene
         self.jpeg_quality = jpeg_quality
         self.record_size = record_size
-        self.frames_logged = 0
         self._last: dict[str, np.ndarray] = {}
         self._pinhole_size: tuple[int, int] | None = None
         self._partial = None if self.path is None else self.path.with_name(self.path.name + ".partial")
@@ -223,11 +206,11 @@ class Recorder:
                 static=True)
         for kind in KINDS:
             # static style only: static strips would hide the per-frame segments logged on the timeline
-            log(trajectory_path(kind), rr.LineStrips3D.from_fields(colors=COLORS[kind], radii=0.0015 * s.extent),
-                static=True)
+            log(f"{TRAJECTORY}/{kind}",
+                rr.LineStrips3D.from_fields(colors=COLORS[kind], radii=0.0015 * s.extent), static=True)
         for quantity in ("position", "rotation") if has_truth else ():
             for kind in ("raw", "refined", "filtered"):
-                log(error_path(quantity, kind), rr.SeriesLines(colors=COLORS[kind], names=kind), static=True)
+                log(f"{ERRORS}/{quantity}/{kind}", rr.SeriesLines(colors=COLORS[kind], names=kind), static=True)
         for source, color in SOURCE_COLORS.items():
             log(f"{INLIERS}/{source}", rr.SeriesPoints(colors=color, names=source, marker_sizes=2.0), static=True)
 
@@ -251,15 +234,13 @@ class Recorder:
             self._pinhole_size = (w, h)
         log(CAMERA, transform(filtered or raw))
         log(IMAGE, rr.EncodedImage(contents=jpeg(image, self.jpeg_quality), media_type="image/jpeg"))
-        poses = {"raw": raw, "filtered": filtered, "ground_truth": truth}
-        for kind, pose in poses.items():
+        for kind, pose in {"raw": raw, "filtered": filtered, "ground_truth": truth}.items():
             if pose is not None:
                 self._segment(kind, pose.position)
         if truth is not None:
             log(TRUTH_CAMERA, transform(truth))
         for key, value in errors.items():  # e.g. "position/raw"
             log(f"{ERRORS}/{key}", rr.Scalars(value))
-        self.frames_logged += 1
 
     def log_refinement(self, frame_index: int, time_s: float, refined, frame_shape: tuple[int, ...]) -> None:
         """The refined pose's trajectory segment, its inlier count (one series per source) and its inlier
@@ -275,7 +256,7 @@ class Recorder:
     def _segment(self, kind: str, position: np.ndarray) -> None:
         previous = self._last.get(kind)
         if previous is not None:
-            self.rec.log(trajectory_path(kind), rr.LineStrips3D([[previous, position]]))
+            self.rec.log(f"{TRAJECTORY}/{kind}", rr.LineStrips3D([[previous, position]]))
         self._last[kind] = position
 
     def break_trajectories(self) -> None:
@@ -285,11 +266,10 @@ class Recorder:
     def log_latency(self, frame_index: int, time_s: float, latency_ms: dict[str, float]) -> None:
         self._set_time(frame_index, time_s)
         for stage, ms in latency_ms.items():
-            self.rec.log(latency_path(stage), rr.Scalars(ms))
+            self.rec.log(f"{LATENCY}/{stage}", rr.Scalars(ms))
 
-    def warn(self, message: str, frame_index: int | None = None, time_s: float = 0.0) -> None:
-        if frame_index is not None:
-            self._set_time(frame_index, time_s)
+    def warn(self, message: str, frame_index: int, time_s: float) -> None:
+        self._set_time(frame_index, time_s)
         self.rec.log(LOG, rr.TextLog(message, level=rr.TextLogLevel.WARN))
 
     def info(self, message: str) -> None:
@@ -302,12 +282,6 @@ class Recorder:
         if self._partial is not None and self._partial.exists():
             self._partial.replace(self.path)
         return self.path
-
-    def discard(self) -> None:
-        """Close without keeping the file (the stream failed before any frame)."""
-        self.rec.disconnect()
-        if self._partial is not None:
-            self._partial.unlink(missing_ok=True)
 
 
 # ----------------------------------------------------------------------------- reloc.label's reconstruction

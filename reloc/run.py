@@ -59,10 +59,9 @@ def scene_of(ckpt: Checkpoint) -> Scene:
 
 def make_filter(ckpt: Checkpoint, source: Source, every: int, overrides: dict | None) -> PoseFilter:
     """Noise levels from the scene's extent and the rate at which frames reach the filter."""
-    scene = scene_of(ckpt)
-    fps = source.fps / every
-    motion = typical_motion(ckpt.train_positions, ckpt.train_quaternions, scene.extent, source.fps)
-    return PoseFilter(FilterConfig.for_scene(scene.extent, fps, motion, **(overrides or {})))
+    extent = scene_of(ckpt).extent
+    motion = typical_motion(ckpt.train_positions, ckpt.train_quaternions, extent, source.fps)
+    return PoseFilter(FilterConfig.for_scene(extent, source.fps / every, motion, **(overrides or {})))
 
 
 def make_confidence(ckpt: Checkpoint) -> FeatureConfidence | None:
@@ -87,13 +86,14 @@ def run(ckpt: Checkpoint, source: Source, opts: RunOptions, model_name: str = ""
     keep_frame_buffers_out_of_the_heap()  # resident memory stays flat over hours of video
     predictor = Predictor.from_checkpoint(ckpt, opts.bf16, opts.backend, model_name or None, threads,
                                           quiet=opts.quiet)  # as reloc.evaluate builds it
+    scene = scene_of(ckpt)
     kalman = opts.filter == "kalman"
     pose_filter = make_filter(ckpt, source, opts.every, opts.filter_overrides) if kalman else None
-    refiner = None if opts.map is None else Refiner(opts.map, scene_of(ckpt).extent)
+    refiner = None if opts.map is None else Refiner(opts.map, scene.extent)
     posenet_filter = make_filter(ckpt, source, opts.every, opts.filter_overrides) if kalman and refiner else None
     recorder = None
     if opts.out is not None or opts.spawn:
-        recorder = Recorder(opts.out, scene_of(ckpt), source.has_truth, spawn=opts.spawn,
+        recorder = Recorder(opts.out, scene, source.has_truth, spawn=opts.spawn,
                             jpeg_quality=opts.jpeg_quality, name=source.description, fps=source.fps / opts.every,
                             record_size=opts.record_size, refine=refiner is not None)
     confidence = make_confidence(ckpt) if pose_filter is not None else None
@@ -113,7 +113,7 @@ def run(ckpt: Checkpoint, source: Source, opts: RunOptions, model_name: str = ""
     if opts.trajectory is not None:
         poses = [r.filtered or r.refined or r.raw for r in result.records]
         trajectory = write_tum(opts.trajectory, [r.time_s for r in result.records], poses)
-    summary = build_summary(result, source.description, model_name, scene_of(ckpt).units, opts.filter,
+    summary = build_summary(result, source.description, model_name, scene.units, opts.filter,
                             opts.out, trajectory, refine="none" if refiner is None else "map")
     if opts.summary is not None:
         write_summary(opts.summary, summary)
@@ -228,11 +228,7 @@ def report(ckpt: Checkpoint, source: Source, opts: RunOptions, model_name: str) 
     return code
 
 
-def cli_main() -> int:
-    """Ctrl-C during start-up (model loading, opening the source) ends quietly too; during the stream it
-    is handled by the loop, which closes the recording. Unexpected errors: one line, traceback in a log."""
-    return run_main(main)
-
-
 if __name__ == "__main__":
-    sys.exit(cli_main())
+    # Ctrl-C during start-up (model loading, opening the source) ends quietly too; during the stream it is
+    # handled by the loop, which closes the recording. Unexpected errors: one line, traceback in a log.
+    sys.exit(run_main(main))

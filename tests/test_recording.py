@@ -125,9 +125,3 @@ def test_without_ground_truth_no_error_entities(tmp_path):
     frames = read_back(tmp_path / "r.rrd")
     assert not any(e.startswith("/errors") for e in frames)
     assert not [f for f in frames.get("/world/trajectory/ground_truth", []) if f >= 0]
-
-
-def test_discard_leaves_no_file(tmp_path):
-    rec = Recorder(tmp_path / "r.rrd", scene(), has_truth=False)
-    rec.discard()
-    assert list(tmp_path.iterdir()) == []

@@ -109,8 +109,7 @@ def frame_errors(truth: Pose | None, **poses: Pose | None) -> dict[str, float]:
 
 class StreamLoop:
     def __init__(self, predictor: Predictor, pose_filter: PoseFilter | None = None, recorder: Recorder | None = None,
-                 progress: bool = True, prefetch: bool = True, max_gap_frames: float = FilterConfig.max_gap_frames,
-                 confidence: FeatureConfidence | None = None, refiner: Refiner | None = None,
+                 progress: bool = True, confidence: FeatureConfidence | None = None, refiner: Refiner | None = None,
                  posenet_filter: PoseFilter | None = None):
         """``refiner``: map localisation and tracking after the model; ``posenet_filter``: with it, a second
         filter that sees PoseNet alone, so one run reports the fused and the PoseNet-only output."""
@@ -121,18 +120,15 @@ class StreamLoop:
         self.confidence = confidence  # scales the filter's measurement noise per frame
         self.recorder = recorder
         self.progress = progress
-        self.prefetch = prefetch
-        self.max_gap_frames = max_gap_frames
 
     def run(self, source: Source, every: int = 1) -> StreamResult:
         """Process every frame of ``source``. Ctrl-C ends the stream early (``result.interrupted``); any
         other exception propagates once the source is closed (the caller closes the recorder)."""
         result = StreamResult()
         self.predictor.warm_up()
-        predicted = self._predicted(source)
-        frames = Prefetcher(predicted) if self.prefetch else predicted
+        frames = Prefetcher(self._predicted(source))
         bar = tqdm(total=source.length, desc="streaming", unit="frame", disable=not self.progress, leave=False)
-        gap_s = self.max_gap_frames * every / source.fps
+        gap_s = FilterConfig.max_gap_frames * every / source.fps
         previous_time = None
         start = time.perf_counter()
         try:
@@ -145,7 +141,8 @@ class StreamLoop:
                         break
                     bar.update(1)
                     if prediction is None:
-                        self._skip(frame, result)
+                        result.dropped.append(f"skipped frame {frame.index}: {frame.error}")
+                        self._warn(result.dropped[-1], frame)
                         continue
                     new_segment = previous_time is None or not (0 < frame.time_s - previous_time <= gap_s)
                     previous_time = frame.time_s
@@ -156,8 +153,7 @@ class StreamLoop:
         finally:
             result.wall_s = time.perf_counter() - start
             bar.close()
-            if isinstance(frames, Prefetcher):
-                frames.close()
+            frames.close()
             source.close()
         return result
 
@@ -165,11 +161,6 @@ class StreamLoop:
         """(frame, PoseNet's prediction), or (frame, None) for a frame that could not be read."""
         for frame in frames:
             yield frame, None if frame.rgb is None else self.predictor.predict_center([frame.rgb])[0]
-
-    def _skip(self, frame: SourceFrame, result: StreamResult) -> None:
-        message = f"skipped frame {frame.index}: {frame.error}"
-        result.dropped.append(message)
-        self._warn(message, frame)
 
     def _warn(self, message: str, frame: SourceFrame) -> None:
         tqdm.write(f"warning: {message}", file=sys.stderr)
@@ -187,24 +178,25 @@ class StreamLoop:
         if self.refiner is not None:
             with timer.stage("refine"):
                 refined = self.refiner.step(frame.rgb, raw, prediction.feature, new_segment, source.intrinsics)
+        refined_pose = None if refined is None else refined.pose
+        from_posenet = refined is None or refined.source == "posenet"
         filtered, status, posenet_filtered = None, None, None
         if self.pose_filter is not None:
             with timer.stage("filter"):
                 posenet_noise = noise_of(self.pose_filter, prediction.confidence, prediction.feature, self.confidence)
-                noise = posenet_noise if refined is None or refined.source == "posenet" else refined.noise
-                step = self.pose_filter.step(raw if refined is None else refined.pose, frame.time_s, noise=noise)
+                noise = posenet_noise if from_posenet else refined.noise
+                step = self.pose_filter.step(raw if refined is None else refined_pose, frame.time_s, noise=noise)
                 if self.posenet_filter is not None:
                     posenet_filtered = self.posenet_filter.step(raw, frame.time_s, noise=posenet_noise).pose
             filtered, status = step.pose, step.status
-            if status == "start" and not new_segment and (refined is None or refined.source == "posenet"):
+            if status == "start" and not new_segment and from_posenet:
                 self._warn(f"frame {frame.index}: filter restarted after {self.pose_filter.config.max_rejections} "
                            "improbable measurements in a row", frame)
         with timer.stage("record"):
             if self.recorder is not None:
                 if new_segment:
                     self.recorder.break_trajectories()
-                errors = frame_errors(frame.truth, raw=raw, refined=None if refined is None else refined.pose,
-                                      filtered=filtered)
+                errors = frame_errors(frame.truth, raw=raw, refined=refined_pose, filtered=filtered)
                 self.recorder.log_frame(frame.index, frame.time_s, frame.rgb, raw, filtered, frame.truth, errors,
                                         source.intrinsics)
                 if refined is not None:
@@ -214,6 +206,6 @@ class StreamLoop:
         if self.recorder is not None:
             self.recorder.log_latency(frame.index, frame.time_s, latency)
         result.records.append(FrameRecord(frame.index, frame.time_s, frame.name, raw, filtered, frame.truth,
-                                          status, new_segment, None if refined is None else refined.pose,
+                                          status, new_segment, refined_pose,
                                           "posenet" if refined is None else refined.source,
                                           0 if refined is None else refined.inliers, posenet_filtered))

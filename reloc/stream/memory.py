@@ -9,6 +9,7 @@ reader decodes, the main thread drops) fragment it: resident memory crept up abo
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import ctypes.util
 
@@ -16,11 +17,7 @@ M_MMAP_THRESHOLD = -3  # glibc's mallopt parameter
 FRAME_BUFFER_BYTES = 256 * 1024  # blocks at least this large are mmapped (a 480x270 RGB frame is 389 KB)
 
 
-def keep_frame_buffers_out_of_the_heap() -> bool:
-    """Fix glibc's mmap threshold; False where the C library is not glibc (nothing to do there)."""
-    name = ctypes.util.find_library("c")
-    try:
-        libc = ctypes.CDLL(name)
-        return bool(libc.mallopt(M_MMAP_THRESHOLD, FRAME_BUFFER_BYTES))
-    except (OSError, AttributeError, TypeError):
-        return False
+def keep_frame_buffers_out_of_the_heap() -> None:
+    """Fix glibc's mmap threshold (nothing to do where the C library is not glibc)."""
+    with contextlib.suppress(OSError, AttributeError, TypeError):
+        ctypes.CDLL(ctypes.util.find_library("c")).mallopt(M_MMAP_THRESHOLD, FRAME_BUFFER_BYTES)

@@ -108,15 +108,13 @@ class ImageFilesSource(Source):
 def image_folder_source(pattern: str, **kw) -> ImageFilesSource:
     """A folder (its image files) or a glob pattern."""
     path = Path(pattern)
-    if path.is_dir():
-        files = sorted(p for p in path.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
-        if not files:
-            hint = f"; it is a dataset: use {path}:test" if _is_dataset(path) else ""
-            raise SourceError(f"{path}: no image files ({', '.join(sorted(IMAGE_SUFFIXES))}) in this folder{hint}")
-    else:
-        files = sorted(Path(p) for p in glob.glob(pattern) if Path(p).suffix.lower() in IMAGE_SUFFIXES)
-        if not files:
-            raise SourceError(f"{pattern}: no image files match")
+    found = path.iterdir() if path.is_dir() else map(Path, glob.glob(pattern))
+    files = sorted(p for p in found if p.suffix.lower() in IMAGE_SUFFIXES)
+    if not files and path.is_dir():
+        hint = f"; it is a dataset: use {path}:test" if _is_dataset(path) else ""
+        raise SourceError(f"{path}: no image files ({', '.join(sorted(IMAGE_SUFFIXES))}) in this folder{hint}")
+    if not files:
+        raise SourceError(f"{pattern}: no image files match")
     return ImageFilesSource(files, str(pattern), **kw)
 
 
@@ -174,8 +172,7 @@ class VideoSource(Source):
         while self.max_frames is None or kept < self.max_frames:
             t0 = time.perf_counter()
             try:
-                packet = next(packets)
-                decoded = packet.decode()
+                decoded = next(packets).decode()
             except StopIteration:
                 return
             except av.FFmpegError as e:  # a damaged packet: report it as one unreadable frame, go on

@@ -1,4 +1,4 @@
-"""The end-of-stream summary (stable JSON keys), its console form, and the TUM trajectory file."""
+"""The end-of-stream summary (stable JSON keys), its console form, and the atomic writing of output files."""
 
 from __future__ import annotations
 
@@ -98,9 +98,7 @@ def format_summary(s: dict) -> str:
             f"{k} {v['p50']:.1f} / {v['p95']:.1f}" for k, v in stages.items()))
     if s["position_median_raw"] is not None:
         u = s["units"]
-        lines.append(f"median error {'PoseNet raw:':17s} {s['position_median_raw']:.3f} {u}, {s['rotation_median_raw']:.2f}°, "
-                     f"jitter {s['position_jitter_raw'] or 0:.3f} {u}")
-        labels = {"posenet_filtered": "PoseNet filtered", "refined": "refined", "filtered":
+        labels = {"raw": "PoseNet raw", "posenet_filtered": "PoseNet filtered", "refined": "refined", "filtered":
                   "fused (output)" if s.get("refine", "none") != "none" else "filtered"}
         for kind, label in labels.items():
             if s.get(f"position_median_{kind}") is not None:

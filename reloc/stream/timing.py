@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import time
 from array import array
 from collections import defaultdict
@@ -49,6 +50,4 @@ class StageTimer:
 def streaming_threads() -> int:
     """Torch threads for the per-frame model: all cores but one, which the decoding thread and Rerun's
     encoder need (measured on 2 cores: 1 thread 39 fps end to end, 2 threads 15 fps)."""
-    import os
-
     return max(1, (os.cpu_count() or 2) - 1)

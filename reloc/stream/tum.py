@@ -12,16 +12,12 @@ from reloc.geometry import Pose, pose_from_tum, pose_to_tum
 from reloc.stream.sources import Source, SourceError, SourceFrame
 
 
-def format_tum(times: list[float], poses: list[Pose]) -> str:
-    lines = ["# timestamp tx ty tz qx qy qz qw (camera-to-world)"]
-    lines += [f"{t:.6f} " + " ".join(f"{v:.7f}" for v in pose_to_tum(p)) for t, p in zip(times, poses, strict=True)]
-    return "\n".join(lines) + "\n"
-
-
 def write_tum(path: str | Path, times: list[float], poses: list[Pose]) -> Path:
     from reloc.stream.summary import write_text_atomic
 
-    return write_text_atomic(path, format_tum(times, poses))
+    lines = ["# timestamp tx ty tz qx qy qz qw (camera-to-world)"]
+    lines += [f"{t:.6f} " + " ".join(f"{v:.7f}" for v in pose_to_tum(p)) for t, p in zip(times, poses, strict=True)]
+    return write_text_atomic(path, "\n".join(lines) + "\n")
 
 
 def read_tum(path: str | Path) -> tuple[np.ndarray, list[Pose]]:
