@@ -32,7 +32,6 @@ class FeatureExtractor:
     """SIFT keypoints (at most ``max_keypoints``, the strongest) and their RootSIFT descriptors."""
 
     def __init__(self, max_keypoints: int = 1024):
-        self.max_keypoints = max_keypoints
         self._sift = cv2.SIFT_create(nfeatures=max_keypoints)
 
     def __call__(self, rgb: np.ndarray) -> LocalFeatures:

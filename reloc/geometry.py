@@ -30,8 +30,7 @@ def quat_normalize(q: np.ndarray) -> np.ndarray:
 
 
 def quat_conjugate(q: np.ndarray) -> np.ndarray:
-    q = np.asarray(q, dtype=np.float64)
-    return q * np.array([1.0, -1.0, -1.0, -1.0])
+    return np.asarray(q, dtype=np.float64) * np.array([1.0, -1.0, -1.0, -1.0])
 
 
 def quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -86,16 +85,16 @@ def rotmat_to_quat(R: np.ndarray) -> np.ndarray:
 ROTATION_TOLERANCE = 1e-2
 
 
-def rotation_problem(R: np.ndarray, tolerance: float = ROTATION_TOLERANCE) -> str | None:
-    """Why ``R`` is not a proper rotation (within ``tolerance``), or None if it is one."""
+def rotation_problem(R: np.ndarray) -> str | None:
+    """Why ``R`` is not a proper rotation (within ROTATION_TOLERANCE), or None if it is one."""
     R = np.asarray(R, dtype=np.float64)
     if R.shape != (3, 3):
         return f"not a 3x3 matrix (shape {R.shape})"
     if not np.all(np.isfinite(R)):
         return "not finite (NaN or infinity)"
     defect = float(np.abs(R.T @ R - np.eye(3)).max())
-    if defect > tolerance:
-        return f"not orthonormal (max |R^T R - I| = {defect:.3g} > {tolerance:g})"
+    if defect > ROTATION_TOLERANCE:
+        return f"not orthonormal (max |R^T R - I| = {defect:.3g} > {ROTATION_TOLERANCE:g})"
     if np.linalg.det(R) < 0:
         return "a reflection (determinant -1), not a rotation"
     return None
@@ -192,10 +191,9 @@ def pose_from_sevenscenes(T_cw: np.ndarray) -> Pose:
 
 def pose_from_nerfstudio(transform_matrix: np.ndarray) -> Pose:
     """nerfstudio ``transform_matrix``: camera-to-world with OpenGL camera axes (y up, z backward)."""
-    T = np.asarray(transform_matrix, dtype=np.float64)
-    T_cv = T.copy()
-    T_cv[:3, :3] = T[:3, :3] @ _GL_TO_CV
-    return Pose.from_camera_to_world(T_cv)
+    T = np.array(transform_matrix, dtype=np.float64)  # a copy
+    T[:3, :3] = T[:3, :3] @ _GL_TO_CV
+    return Pose.from_camera_to_world(T)
 
 
 def pose_to_nerfstudio(pose: Pose) -> np.ndarray:
@@ -210,15 +208,8 @@ def pose_from_world_to_camera(R_wc: np.ndarray, t: np.ndarray) -> Pose:
     return Pose(-R_wc.T @ np.asarray(t, dtype=np.float64), rotmat_to_quat(R_wc.T))
 
 
-def pose_from_colmap(qvec_wxyz: np.ndarray, tvec: np.ndarray) -> Pose:
-    """COLMAP ``images.txt``: world-to-camera rotation (qw, qx, qy, qz) and translation t."""
-    q_wc = quat_normalize(qvec_wxyz)
-    R_wc = quat_to_rotmat(q_wc)
-    return Pose(-R_wc.T @ np.asarray(tvec, dtype=np.float64), quat_conjugate(q_wc))
-
-
 def pose_to_colmap(pose: Pose) -> tuple[np.ndarray, np.ndarray]:
-    """Inverse of :func:`pose_from_colmap`: (qvec_wxyz, tvec) of the world-to-camera transform."""
+    """COLMAP ``images.txt``: (qvec_wxyz, tvec) of the world-to-camera transform."""
     R_wc, t = pose.world_to_camera()
     return rotmat_to_quat(R_wc), t
 
@@ -303,9 +294,9 @@ def pose_from_tum(row: np.ndarray) -> Pose:
 
 
 def random_view_rotation(max_deg: float, rng: np.random.Generator) -> np.ndarray:
-    """Quaternion (w, x, y, z) of a random turn of a handheld camera, R_orig_virtual (the turned camera's
-    orientation in the original camera's frame: R_cw(turned) = R_cw(orig) @ R_orig_virtual): yaw (about the camera's y axis) up to ``max_deg``, pitch (x) up to a third of
-    it (frames are wider than tall), roll (z) up to a sixth."""
+    """Quaternion (w, x, y, z) of a random turn of a handheld camera: R_orig_virtual, so that R_cw(turned) =
+    R_cw(orig) @ R_orig_virtual. Yaw (about the camera's y axis) up to ``max_deg``, pitch (x) up to a third
+    of it (frames are wider than tall), roll (z) up to a sixth."""
     yaw, pitch, roll = np.radians(max_deg) * rng.uniform(-1, 1, 3) * np.array([1.0, 1 / 3, 1 / 6])
     return rotvec_to_quat(np.array([pitch, yaw, roll]))
 
@@ -318,5 +309,9 @@ def rotation_taking(a: np.ndarray, b: np.ndarray) -> np.ndarray:
         axis = np.cross(a, [1.0, 0, 0] if abs(a[0]) < 0.9 else [0, 1.0, 0])
         axis /= np.linalg.norm(axis)
         return 2 * np.outer(axis, axis) - np.eye(3)
-    K = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
+    K = skew(v)
     return np.eye(3) + K + K @ K / (1 + c)
+
+
+def skew(t: np.ndarray) -> np.ndarray:
+    return np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])

@@ -33,7 +33,7 @@ from tqdm import tqdm
 from reloc.cli import positive_int, run_main
 from reloc.datasets import Dataset, Intrinsics, open_dataset
 from reloc.features import FeatureExtractor, LocalFeatures, match, nearest_by_cosine
-from reloc.geometry import Pose
+from reloc.geometry import Pose, skew
 from reloc.preprocess import load_rgb
 
 MAP_ARRAYS = "map.npz"
@@ -93,9 +93,6 @@ class Map:
     def rows(self, i: int) -> np.ndarray:
         """Indices of image ``i``'s observations (rows of ``descriptors`` and ``point_index``)."""
         return np.arange(self.offsets[i], self.offsets[i + 1])
-
-    def nearest_images(self, feature: np.ndarray, k: int) -> np.ndarray:
-        return nearest_by_cosine(feature, self.retrieval, k)
 
     def save(self, folder: str | Path) -> Path:
         """Write atomically: the whole folder appears at once or not at all."""
@@ -210,10 +207,6 @@ def image_pairs(n: int, retrieval: np.ndarray, config: MapConfig) -> list[tuple[
     return sorted(pairs)
 
 
-def skew(t: np.ndarray) -> np.ndarray:
-    return np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
-
-
 def sampson_distance(E: np.ndarray, x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
     """First-order distance of normalised correspondences x1 <-> x2 to the epipolar geometry E."""
     h1 = np.c_[x1, np.ones(len(x1))]
@@ -283,8 +276,9 @@ def build_points(labels: np.ndarray, image_of: np.ndarray, normalised: np.ndarra
     threshold = config.reprojection_px / focal
     for length, gs in sorted(by_length.items()):
         kp = np.stack(gs)  # (T, V) keypoint rows
-        X = triangulate(extr[image_of[kp]], normalised[kp])
-        cam = np.einsum("tvij,tj->tvi", extr[image_of[kp]][..., :3], X) + extr[image_of[kp]][..., 3]
+        P = extr[image_of[kp]]
+        X = triangulate(P, normalised[kp])
+        cam = np.einsum("tvij,tj->tvi", P[..., :3], X) + P[..., 3]
         depth = cam[..., 2]
         err = np.linalg.norm(cam[..., :2] / np.maximum(depth[..., None], 1e-12) - normalised[kp], axis=-1)
         good = (err < threshold) & (depth > 0)
@@ -334,7 +328,7 @@ def build_map(dataset: Dataset, retrieval: np.ndarray, config: MapConfig = MapCo
     point_of, points = build_points(labels, image_of, np.concatenate(normalised), poses, focal, config)
     descriptors = np.concatenate([f.descriptors for f in feats])
     kept = point_of >= 0
-    new_offsets = np.concatenate([[0], np.cumsum([kept[offsets[i]:offsets[i + 1]].sum() for i in range(len(feats))])])
+    new_offsets = np.concatenate([[0], np.cumsum(kept)])[offsets]  # kept rows before each image's first
     info = {"model_sha256": model_sha256, "dataset": str(dataset.root), "split": dataset.split,
             "config": asdict(config), "n_pairs": len(pairs), "n_points3D": len(points),
             "n_observations": int(kept.sum()),

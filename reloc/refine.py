@@ -23,13 +23,12 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from reloc.datasets import Intrinsics
-from reloc.features import FeatureExtractor, grey, match
+from reloc.features import FeatureExtractor, grey, match, nearest_by_cosine
 from reloc.filter import MeasurementNoise
 from reloc.geometry import Pose, pose_from_world_to_camera, position_error, quat_to_rotmat, rotation_error_deg
 from reloc.map import Camera, Map, resized, working_size
 from reloc.sfm import _pycolmap
 
-SOURCES = ("map", "tracked", "posenet")
 MIN_POSITION_STD = 1e-3  # scene units: the map's own points are not better than this
 MIN_ROTATION_STD_DEG = 0.02
 
@@ -203,7 +202,6 @@ class MapLocalizer:
         self.config = config
         info = the_map.info.get("config", {})
         self.extract = FeatureExtractor(info.get("max_keypoints", 1024))
-        self.max_width = config.max_width
         self.descriptors = the_map.descriptors.astype(np.float32)
         self.optical_axes = np.stack([quat_to_rotmat(q)[:, 2] for q in the_map.quaternions])
         extent = float(np.linalg.norm(np.ptp(the_map.positions, axis=0)))
@@ -211,14 +209,14 @@ class MapLocalizer:
 
     def working_view(self, rgb: np.ndarray, camera: Camera) -> tuple[np.ndarray, Camera]:
         """The frame as matching and tracking see it: grey, at most ``max_width`` wide, with its camera."""
-        size = working_size(rgb.shape[1], rgb.shape[0], self.max_width)
+        size = working_size(rgb.shape[1], rgb.shape[0], self.config.max_width)
         return grey(resized(rgb, size)), camera.at_size(*size)
 
     def candidate_images(self, feature: np.ndarray, prior: Pose | None) -> np.ndarray:
         """The map images nearest by the model's feature, and with a recent pose the map cameras nearest
         to it that look the same way (retrieval alone fails where PoseNet's feature is ambiguous)."""
         k = self.config.retrieve
-        images = list(self.map.nearest_images(feature, k))
+        images = list(nearest_by_cosine(feature, self.map.retrieval, k))
         if prior is not None:
             same_way = self.optical_axes @ prior.rotation[:, 2] > np.cos(np.radians(45))
             distance = np.where(same_way, np.linalg.norm(self.map.positions - prior.position, axis=1), np.inf)
@@ -261,8 +259,7 @@ class MapLocalizer:
         proj = reprojection(xyz, solution.rvec, solution.tvec, K, dist)
         # the 4 keypoints nearest each projection within guided_px (index len(query) where there are fewer)
         _, near = cKDTree(query.xy).query(proj, k=4, distance_upper_bound=self.config.guided_px)
-        valid = near < len(query)
-        point_row, slot = np.nonzero(valid)
+        point_row, slot = np.nonzero(near < len(query))
         keypoint = near[point_row, slot]
         sim = np.einsum("ij,ij->i", self.descriptors[rows[first]][point_row], query.descriptors[keypoint])
         good = sim > self.config.guided_similarity
@@ -271,13 +268,9 @@ class MapLocalizer:
         order = np.argsort(-sim, kind="stable")
         point_row, keypoint = point_row[order], keypoint[order]
         _, first_kp = np.unique(keypoint, return_index=True)
-        keep = np.zeros(len(keypoint), bool)
-        keep[first_kp] = True
         _, first_pt = np.unique(point_row, return_index=True)
-        keep_pt = np.zeros(len(point_row), bool)
-        keep_pt[first_pt] = True
-        pick_rows, pick_kps = point_row[keep & keep_pt], keypoint[keep & keep_pt]
-        xy, xyz = query.xy[pick_kps].astype(np.float64), xyz[pick_rows]
+        pick = np.intersect1d(first_kp, first_pt)  # ascending, as a mask of both would select
+        xy, xyz = query.xy[keypoint[pick]].astype(np.float64), xyz[point_row[pick]]
         refined = refine_pnp(xyz, xy, camera, self.config, solution.rvec, solution.tvec)
         if refined is None or len(refined.inliers) < len(solution.inliers):
             return None
@@ -375,12 +368,11 @@ class Refiner:
         image, camera = self.localizer.working_view(rgb, self.frame_camera(intrinsics))
         if new_segment:
             self.reset()
-        solution, source = None, "posenet"
+        solution = source = None  # source is only read once there is a solution
         if self.job is not None:
             self.job.images.append(image)
             if len(self.job.images) > self.config.latency_frames:
-                solution = self.take_up(camera)
-                source = "map" if solution is not None else source
+                solution, source = self.take_up(camera), "map"
         if solution is None and self.tracker.active:
             solution, source = self.tracker.track(image, camera), "tracked"
             self.since_map += 1

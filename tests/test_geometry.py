@@ -7,7 +7,6 @@ from reloc.geometry import (
     Pose,
     average_quaternions,
     pose_from_cambridge,
-    pose_from_colmap,
     pose_from_nerfstudio,
     pose_from_sevenscenes,
     pose_from_world_to_camera,
@@ -73,14 +72,13 @@ def test_nerfstudio_flips_y_and_z_axes():
 
 def test_colmap_world_to_camera_known_value_and_round_trip():
     # Camera at C = (0, 0, -5) looking along +z with identity rotation: t = -R C = (0, 0, 5).
-    pose = pose_from_colmap([1, 0, 0, 0], [0, 0, 5])
+    pose = pose_from_world_to_camera(np.eye(3), [0, 0, 5])
     np.testing.assert_allclose(pose.position, [0, 0, -5])
     p = random_pose()
     q, t = pose_to_colmap(p)
-    back = pose_from_colmap(q, t)
+    back = pose_from_world_to_camera(quat_to_rotmat(q), t)
     assert position_error(back, p) < 1e-10 and rotation_error_deg(back, p) < 1e-6
     R_wc, t2 = p.world_to_camera()
-    assert position_error(pose_from_world_to_camera(R_wc, t2), p) < 1e-10
     # A world point maps to the same camera point through both conventions.
     X = np.array([0.3, -1.0, 2.0])
     np.testing.assert_allclose(quat_to_rotmat(q) @ X + t, R_wc @ X + t2, atol=1e-10)

@@ -41,10 +41,10 @@ def camera_pose(x: float, y: float = 0.0, yaw_deg: float = 0.0) -> Pose:
     return Pose(np.array([x, y, 0.0]), rotmat_to_quat(R_cw))
 
 
-def render(tex: np.ndarray, pose: Pose) -> np.ndarray:
+def render(tex: np.ndarray, pose: Pose, intrinsics: Intrinsics = K) -> np.ndarray:
     """The plane seen by ``pose``: texture -> image homography K [r1 r2 r3*z + t] A."""
     R, t = pose.world_to_camera()
-    plane_to_image = K.matrix() @ np.column_stack([R[:, 0], R[:, 1], R[:, 2] * PLANE_Z + t])
+    plane_to_image = intrinsics.matrix() @ np.column_stack([R[:, 0], R[:, 1], R[:, 2] * PLANE_Z + t])
     half = tex.shape[0] / 2
     s = TEXTURE_PX_PER_UNIT
     texture_to_plane = np.array([[1 / s, 0, -half / s], [0, 1 / s, -half / s], [0, 0, 1]])
@@ -231,14 +231,8 @@ def test_tracker_alone_follows_points_with_their_3d_positions(plane_map):
 def test_a_frame_seen_through_another_lens_is_refused_not_placed_far_away(plane_map):
     """Zoomed 1.5x but localised with the map's focal length, PnP explains the frame by a camera much closer
     to the plane than any map camera: refused, so PoseNet's pose is kept instead of a wrong one."""
-    global K
     tex, truth = texture(), camera_pose(0.0)
-    nominal = K
-    try:
-        K = Intrinsics(nominal.fx * 1.5, nominal.fy * 1.5, nominal.cx, nominal.cy, W, H)
-        zoomed = render(tex, truth)
-    finally:
-        K = nominal
+    zoomed = render(tex, truth, Intrinsics(K.fx * 1.5, K.fy * 1.5, K.cx, K.cy, W, H))
     refiner = Refiner(plane_map, extent=10.0, config=RefineConfig(latency_frames=0))
     feature = np.eye(1, 16, 3, dtype=np.float32)[0]
     out = refiner.step(zoomed, truth, feature, True, K)
