@@ -27,7 +27,6 @@ class KeyframeError(ValueError):
 @dataclass
 class Keyframe:
     index: int  # frame number in the video (or position in the folder)
-    time_s: float
     sharpness: float
     rgb: np.ndarray
     source_name: str = ""  # the file name, for image folders
@@ -58,7 +57,7 @@ def sharpest_per_window(frames: Iterable[SourceFrame], fps: float) -> Iterator[K
         window = w
         s = sharpness(frame.rgb)
         if best is None or s > best.sharpness:
-            best = Keyframe(frame.index, frame.time_s, s, frame.rgb)
+            best = Keyframe(frame.index, s, frame.rgb)
     if best is not None:
         yield best
 
@@ -68,22 +67,13 @@ def natural_key(name: str) -> list:
     return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", name)]
 
 
-def folder_images(folder: Path) -> list[Path]:
-    images = sorted((p for p in Path(folder).iterdir() if p.suffix.lower() in IMAGE_SUFFIXES),
-                    key=lambda p: natural_key(p.name))
-    if not images:
-        raise KeyframeError(f"{folder}: no images ({', '.join(sorted(IMAGE_SUFFIXES))})")
-    return images
-
-
-def folder_keyframes(folder: Path) -> Iterator[Keyframe]:
-    """Every image of a folder, in natural name order (an image folder is taken as already sampled)."""
-    for i, path in enumerate(folder_images(folder)):
+def folder_keyframes(images: list[Path]) -> Iterator[Keyframe]:
+    for i, path in enumerate(images):
         bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
         if bgr is None:
             raise KeyframeError(f"cannot decode image: {path}")
         rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
-        yield Keyframe(i, float(i), sharpness(rgb), rgb, path.name)
+        yield Keyframe(i, sharpness(rgb), rgb, path.name)
 
 
 def video_keyframes(path: Path, fps: float) -> tuple[Iterator[Keyframe], int | None]:
@@ -107,13 +97,17 @@ def video_keyframes(path: Path, fps: float) -> tuple[Iterator[Keyframe], int | N
 
 
 def keyframes(path: Path, fps: float) -> tuple[Iterator[Keyframe], int | None]:
-    """Frames of a video (sampled at ``fps``) or of an image folder (all of them), with a count hint."""
+    """Frames of a video (sampled at ``fps``) or of an image folder (all of them, in natural name order:
+    an image folder is taken as already sampled), with a count hint. ``path`` exists (``reloc.label``
+    checks)."""
     path = Path(path)
-    if path.is_dir():
-        return folder_keyframes(path), len(folder_images(path))
-    if not path.exists():
-        raise KeyframeError(f"video or image folder not found: {path}")
-    return video_keyframes(path, fps)
+    if not path.is_dir():
+        return video_keyframes(path, fps)
+    images = sorted((p for p in path.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES),
+                    key=lambda p: natural_key(p.name))
+    if not images:
+        raise KeyframeError(f"{path}: no images ({', '.join(sorted(IMAGE_SUFFIXES))})")
+    return folder_keyframes(images), len(images)
 
 
 def thumbnail(rgb: np.ndarray, width: int = 64) -> np.ndarray:

@@ -30,6 +30,7 @@ import shutil
 import sys
 import tempfile
 import time
+from collections import Counter
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -40,7 +41,7 @@ from tqdm import tqdm
 
 from reloc import cli, sequence
 from reloc.geometry import Pose, rotation_taking
-from reloc.keyframes import Keyframe, KeyframeError, count_distinct, keyframes, thumbnail
+from reloc.keyframes import KeyframeError, count_distinct, keyframes, thumbnail
 from reloc.sfm import (
     SfmError,
     SfmOptions,
@@ -59,7 +60,7 @@ from reloc.sfm.mapping import (
     transform_model,
     unregistered_reasons,
 )
-from reloc.sfm.match import match_pairs, num_verified_pairs
+from reloc.sfm.match import match_pairs, verified_name_pairs
 from reloc.sfm.pairs import sequential_pairs, unique_pairs
 from reloc.sfm.retrieval import build_vocabulary, match_by_retrieval
 
@@ -125,27 +126,18 @@ def resize_longest(rgb: np.ndarray, max_size: int) -> np.ndarray:
     return cv2.resize(rgb, (round(w * s), round(h * s)), interpolation=cv2.INTER_AREA)
 
 
-def frame_name(frame: Keyframe, prefix: str, from_video: bool) -> str:
-    """Video frames are named by their frame number; folder images keep their file name."""
-    if from_video:
-        return f"{prefix}frame_{frame.index:06d}.jpg"
-    return prefix + frame.source_name
-
-
 def write_frames(source: Path, images_dir: Path, prefix: str, cfg: LabelConfig, stages: Stages) -> list[str]:
-    """Write the keyframes of a video or image folder under ``images_dir/prefix``; return their names."""
+    """Write the keyframes of a video or image folder under ``images_dir/prefix``; return their names.
+    Video frames are named by their frame number; folder images keep their file name."""
+    from_video = Path(source).is_file()
+    names, thumbs, first_shape = [], [], None
     try:
         frames, expected = keyframes(source, cfg.fps)
-    except KeyframeError as e:
-        raise LabelError(str(e)) from None
-    from_video = Path(source).is_file()
-    (images_dir / prefix).mkdir(parents=True, exist_ok=True)
-    names, thumbs, first_shape = [], [], None
-    with stages.stage("frames" if not prefix else "frames/test", expected, "frame") as bar:
-        try:
+        (images_dir / prefix).mkdir(parents=True, exist_ok=True)
+        with stages.stage("frames" if not prefix else "frames/test", expected, "frame") as bar:
             for frame in frames:
                 rgb = resize_longest(frame.rgb, cfg.max_size)
-                name = frame_name(frame, prefix, from_video)
+                name = f"{prefix}frame_{frame.index:06d}.jpg" if from_video else prefix + frame.source_name
                 if thumbs and rgb.shape != first_shape:  # one camera per video: one image size
                     raise LabelError(f"{source}: {name} is {rgb.shape[1]}x{rgb.shape[0]}, the first frame "
                                      f"{first_shape[1]}x{first_shape[0]}; all frames of one video must "
@@ -157,8 +149,8 @@ def write_frames(source: Path, images_dir: Path, prefix: str, cfg: LabelConfig, 
                 names.append(name)
                 thumbs.append(thumbnail(rgb))
                 bar.update(1)
-        except KeyframeError as e:
-            raise LabelError(str(e)) from None
+    except KeyframeError as e:
+        raise LabelError(str(e)) from None
     if len(names) < 3:
         raise LabelError(f"{source}: only {len(names)} frame(s) at {cfg.fps:g} Hz; structure from motion "
                          "needs at least 3 (use a longer video or a higher --fps)")
@@ -217,21 +209,13 @@ def world_transform(poses: dict[str, Pose], cfg: LabelConfig) -> tuple[float, np
     return scale, R, t, info
 
 
-def units_of(cfg: LabelConfig) -> str:
-    if cfg.units:
-        return cfg.units
-    return "m" if cfg.known_distance else ("scaled units" if cfg.scale != 1.0 else "units")
-
-
 # ----------------------------------------------------------------------------- writing
 def write_pose_list(path: Path, poses: dict[str, Pose], units: str) -> None:
     header = ("# name x y z qw qx qy qz -- camera-to-world, OpenCV camera axes (x right, y down, z forward), "
               f"positions in {units}")
-    lines = [header]
-    for name in sorted(poses):
-        p = poses[name]
-        lines.append(" ".join([name, *(f"{v:.9f}" for v in (*p.position, *p.quaternion))]))
-    path.write_text("\n".join(lines) + "\n")
+    rows = (" ".join([n, *(f"{v:.9f}" for v in (*p.position, *p.quaternion))])
+            for n, p in sorted(poses.items()))
+    path.write_text("\n".join([header, *rows]) + "\n")
 
 
 def camera_records(rec) -> list[dict]:
@@ -274,7 +258,7 @@ def match_everything(db: Path, work: Path, names: list[str], test_names: list[st
             vocabulary = build_vocabulary(db, work / "vocabulary.bin", o)
             match_by_retrieval(db, vocabulary, queries, num_images, work, o, progress=bar.update)
     return {"sequential_pairs": len(pairs), "retrieval_queries": len(queries),
-            "verified_pairs": num_verified_pairs(db, o.min_num_matches)}
+            "verified_pairs": len(verified_name_pairs(db, o.min_num_matches))}
 
 
 def map_and_repair(db: Path, images: Path, out_dir: Path, names: list[str], cfg: LabelConfig,
@@ -301,7 +285,7 @@ def repair(db: Path, model, names: list[str], cfg: LabelConfig, stages: Stages, 
         for run, _ in stretched:
             sequence.deregister(model, run)
     rejected = sequence.reject_jumps(model, names, cfg.speed_factor) if jumps else {}
-    missing = sum(1 for n in names if not has_pose(model, n))
+    missing = sum(not has_pose(model, n) for n in names)
     if missing:  # frames left out or rejected: grow them back from their registered neighbours
         with stages.stage(f"reregister{tag}", missing, "image") as bar:
             register_missing(db, model, names, cfg.sfm, progress=bar.update)
@@ -327,7 +311,8 @@ def refold(db: Path, images: Path, work: Path, names: list[str], cfg: LabelConfi
     """The full model folded: consecutive frames turn against the rotation their own matches give. Map
     again with only the long-range pairs the chain confirmed (the unverifiable ones dropped): loop
     closures that hold keep the chain from drifting. If that folds too, keep the chain model; it has no
-    loop closures and may drift, so its use counts as an inconsistency (the folds are reported). Returns (model, models, rejected, steps left)."""
+    loop closures and may drift, so its use counts as an inconsistency (the folds are reported).
+    Returns (model, models, rejected, steps left)."""
     checked_db = sequence.without_pairs(db, work / "checked.db", unverifiable)
     model, models, rejected = map_and_repair(checked_db, images, work / "models_checked", names, cfg, stages,
                                              True, checks, "/checked", calibrate=False)
@@ -400,8 +385,7 @@ def build_dataset(source: Path, tmp: Path, cfg: LabelConfig, test_source: Path |
             bar.update(1)
     if test_names:
         with stages.stage("register", len(test_names), "image") as bar:
-            model = register_images(db, images, model, test_names, work / "register", o,
-                                    progress=bar.update)
+            model = register_images(db, images, model, test_names, work / "register", o, progress=bar.update)
         if test_source.is_file() and cfg.speed_factor > 0:  # the test video is time-ordered too
             rejected |= sequence.reject_jumps(model, test_names, cfg.speed_factor)
     factor = cfg.speed_factor or sequence.STEP_FACTOR
@@ -419,15 +403,15 @@ def build_dataset(source: Path, tmp: Path, cfg: LabelConfig, test_source: Path |
         scale, R, t, world = world_transform(camera_poses(model), cfg)
         transform_model(model, scale, R, t)
         poses = camera_poses(model)
-        units = units_of(cfg)
+        units = cfg.units or ("m" if cfg.known_distance else "scaled units" if cfg.scale != 1.0 else "units")
         if test_names:
-            train, test = [n for n in names if n in poses], [n for n in test_names if n in poses]
+            train, test = names, test_names
             split_rule = "train: the frames of the main video; test: the frames of --test-video"
         else:
             train, test = block_split(names, cfg.test_block, cfg.test_every)
-            train, test = [n for n in train if n in poses], [n for n in test if n in poses]
             split_rule = (f"blocks of {cfg.test_block} consecutive frames (in input order); every "
                           f"{cfg.test_every}th block is test")
+        train, test = [n for n in train if n in poses], [n for n in test if n in poses]
         # drop unregistered frames from the dataset folder: every image there has a pose
         for name in set(names + test_names) - set(poses):
             (images / name).unlink()
@@ -487,10 +471,8 @@ def label(source: str | Path, out: str | Path, cfg: LabelConfig | None = None,
             report = build_dataset(source, tmp, cfg, Path(test_source) if test_source else None, stages)
         except (SfmError, RuntimeError) as e:  # pycolmap reports its failures as RuntimeError
             raise LabelError(f"{source}: structure from motion failed: {e}") from None
-        report["seconds"] = {k: round(v, 2) for k, v in stages.seconds.items()}
-        report["seconds"]["total"] = round(sum(stages.seconds.values()), 2)
-        report["cpu_seconds"] = {k: round(v, 2) for k, v in stages.cpu_seconds.items()}
-        report["cpu_seconds"]["total"] = round(sum(stages.cpu_seconds.values()), 2)
+        for key, t in (("seconds", stages.seconds), ("cpu_seconds", stages.cpu_seconds)):
+            report[key] = {k: round(v, 2) for k, v in t.items()} | {"total": round(sum(t.values()), 2)}
         report["load_average"] = [round(v, 2) for v in os.getloadavg()]
         (tmp / "label.json").write_text(json.dumps(report, indent=1) + "\n")
         if out.exists():  # --overwrite: swap in the new folder, then drop the old one
@@ -521,14 +503,13 @@ def format_report(r: dict, out: Path) -> str:
              "  wall time: " + ", ".join(f"{k} {v:.1f}s" for k, v in r["seconds"].items()),
              "  CPU time:  " + ", ".join(f"{k} {v:.1f}s" for k, v in r["cpu_seconds"].items())
              + f"   (load average {' '.join(map(str, r['load_average']))})"]
-    checks = r.get("checks", {})
-    if checks.get("time_ordered"):
-        pairs = checks.get("long_range_pairs", {})
-        steps = checks.get("implausible_steps", [])
-        lines.append(f"  time order ({checks['order']}): of the long-range pairs, {pairs.get('checked', 0)} "
-                     f"checked against the near neighbours and {pairs.get('contradicted', 0)} that contradicted "
-                     f"them removed; {pairs.get('unverifiable_kept', 0)} could not be checked and "
-                     f"{pairs.get('between_pieces_kept', 0)} join pieces of the chain: kept")
+    checks = r["checks"]
+    if checks["time_ordered"]:
+        pairs, steps = checks["long_range_pairs"], checks["implausible_steps"]
+        lines.append(f"  time order ({checks['order']}): of the long-range pairs, {pairs['checked']} "
+                     f"checked against the near neighbours and {pairs['contradicted']} that contradicted "
+                     f"them removed; {pairs['unverifiable_kept']} could not be checked and "
+                     f"{pairs['between_pieces_kept']} join pieces of the chain: kept")
         if "chain_model_used" in checks:
             lines.append("  the full model folded onto itself: the near neighbours' model (no loop closures) "
                          "was written instead")
@@ -538,11 +519,8 @@ def format_report(r: dict, out: Path) -> str:
         lines.append("  time order: not used (an image folder is not assumed to be a walk)")
     reasons = r["unregistered"]
     if reasons:
-        counts: dict[str, int] = {}
-        for why in reasons.values():
-            counts[why] = counts.get(why, 0) + 1
         lines.append(f"  not registered ({len(reasons)}):")
-        lines += [f"    {n} x {why}" for why, n in sorted(counts.items(), key=lambda kv: -kv[1])]
+        lines += [f"    {n} x {why}" for why, n in Counter(reasons.values()).most_common()]
     return "\n".join(lines)
 
 
@@ -601,7 +579,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def config_from_args(args) -> LabelConfig:
-    o = SfmOptions(threads=args.threads, max_image_size=max(args.max_size, 1),
+    o = SfmOptions(threads=args.threads, max_image_size=args.max_size,
                    camera_model=args.camera_model, camera_params=args.camera_params, overlap=args.overlap,
                    quadratic_overlap=not args.no_quadratic, loop_candidates=args.loop_candidates,
                    seed=args.seed)
@@ -614,11 +592,9 @@ def config_from_args(args) -> LabelConfig:
             raise LabelError(f"--known-distance: {dist!r} is not a number") from None
     return LabelConfig(fps=args.fps, max_size=args.max_size, min_registered=args.min_registered,
                        align_up=args.align_up, speed_factor=args.speed_factor,
-                       allow_inconsistent=args.allow_inconsistent,
-                       scale=args.scale,
-                       known_distance=known, units=args.units,
-                       keep_database=args.keep_database, overwrite=args.overwrite, verbose=args.verbose,
-                       rrd=args.rrd, sfm=o)
+                       allow_inconsistent=args.allow_inconsistent, scale=args.scale, known_distance=known,
+                       units=args.units, keep_database=args.keep_database, overwrite=args.overwrite,
+                       verbose=args.verbose, rrd=args.rrd, sfm=o)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -29,6 +29,7 @@ import numpy as np
 
 from reloc.geometry import Pose, pose_from_world_to_camera, quat_to_rotvec, rotation_error_deg, rotmat_to_quat
 from reloc.sfm import _pycolmap, camera_pose
+from reloc.sfm.match import verified_name_pairs
 
 # a step may always turn this much: rooftop's fastest real pan is 37° between consecutive frames (5.4 x
 # its median); the flips of look-alike matches are 90-180°
@@ -171,27 +172,11 @@ def verify_long_range_pairs(database: Path, chains: Sequence, order: Sequence[st
             "chain_pieces": [c.num_reg_images() for c in chains]}
 
 
-def verified_pairs(database: Path, min_inliers: int) -> set[tuple[str, str]]:
-    """Every verified pair of image names (both orders) with at least ``min_inliers`` inliers."""
-    pycolmap = _pycolmap()
-    with pycolmap.Database.open(str(database)) as db:
-        names = {im.image_id: im.name for im in db.read_all_images()}
-        pair_ids, inliers = db.read_two_view_geometry_num_inliers()
-    pairs = set()
-    for pair_id, n in zip(pair_ids, inliers):
-        if n >= min_inliers:
-            a, b = (names[i] for i in pycolmap.pair_id_to_image_pair(pair_id))
-            pairs |= {(a, b), (b, a)}
-    return pairs
-
-
 def consecutive_overlap(database: Path, order: Sequence[str], min_inliers: int) -> float:
     """The fraction of consecutive images of ``order`` that match each other: near 1 for the frames of a
-    walk or a ring of photos taken in order, low for an unordered collection."""
-    if len(order) < 2:
-        return 0.0
-    pairs = verified_pairs(database, min_inliers)
-    return sum((a, b) in pairs for a, b in pairwise(order)) / (len(order) - 1)
+    walk or a ring of photos taken in order, low for an unordered collection. ``order``: 3 or more."""
+    pairs = set(verified_name_pairs(database, min_inliers))
+    return sum((a, b) in pairs or (b, a) in pairs for a, b in pairwise(order)) / (len(order) - 1)
 
 
 def neighbour_rotations(database: Path, rec, order: Sequence[str], min_inliers: int) -> dict:

@@ -9,12 +9,11 @@ from reloc.sfm import SfmError, SfmOptions, _pycolmap, chunks
 
 
 def extract_features(database: Path, image_dir: Path, names: Sequence[str], opts: SfmOptions,
-                     progress: Callable[[int], None] | None = None) -> int:
+                     progress: Callable[[int], None] | None = None) -> None:
     """SIFT for ``names`` (paths relative to ``image_dir``), all sharing ONE new camera: call it once per
     video. The images are entered first, in the given order, so that their ids do not depend on which
     extraction thread finishes first (with two threads they did, and every later stage gave another
-    model). Runs in chunks so that ``progress(n_done_in_chunk)`` can drive a progress bar.
-    Returns the camera id."""
+    model). Runs in chunks so that ``progress(n_done_in_chunk)`` can drive a progress bar."""
     pycolmap = _pycolmap()
     reader = pycolmap.ImageReaderOptions()
     reader.camera_model = opts.camera_model
@@ -24,8 +23,8 @@ def extract_features(database: Path, image_dir: Path, names: Sequence[str], opts
     pycolmap.import_images(str(database), str(image_dir), camera_mode=pycolmap.CameraMode.SINGLE,
                            image_names=list(names), options=reader)
     with pycolmap.Database.open(str(database)) as db:
-        images = [db.read_image_with_name(n) for n in names]
-    if unread := [n for n, image in zip(names, images) if image is None]:
+        unread = [n for n in names if db.read_image_with_name(n) is None]
+    if unread:
         raise SfmError(f"could not read {image_dir / unread[0]}" + (f" and {len(unread) - 1} more"
                                                                    if len(unread) > 1 else ""))
     extraction = pycolmap.FeatureExtractionOptions()
@@ -39,7 +38,6 @@ def extract_features(database: Path, image_dir: Path, names: Sequence[str], opts
                                   extraction_options=extraction, device=pycolmap.Device.cpu)
         if progress:
             progress(len(chunk))
-    return images[0].camera_id
 
 
 def keypoint_counts(database: Path) -> dict[str, int]:

@@ -9,7 +9,7 @@ import numpy as np
 
 from reloc.sfm import TO_OPENCV, SfmError, SfmOptions, _pycolmap
 from reloc.sfm.extract import keypoint_counts
-from reloc.sfm.match import verified_pair_counts
+from reloc.sfm.match import verified_name_pairs
 
 
 def _shared_options(options, opts: SfmOptions, names: Sequence[str] | None):
@@ -79,12 +79,12 @@ def reconstruct(database: Path, image_dir: Path, out_dir: Path, opts: SfmOptions
         calibrate_focal_lengths(database, opts)
     models = pycolmap.global_mapping(str(database), str(image_dir), str(out_dir),
                                      options=_global_options(opts, names))
-    if progress and models:
-        progress(max(r.num_reg_images() for r in models.values()))
     if not models:
         raise SfmError("no initial image pair could be reconstructed (too little overlap or parallax "
                        "between the frames, or too few features)")
     ranked = sorted(models.values(), key=lambda r: r.num_reg_images(), reverse=True)
+    if progress:
+        progress(ranked[0].num_reg_images())
     return ranked[0], ranked
 
 
@@ -138,9 +138,7 @@ def register_images(database: Path, image_dir: Path, model, new_names: Sequence[
     callback = (lambda: progress(1)) if progress else None
     models = pycolmap.incremental_mapping(str(database), str(image_dir), str(out_dir), options=options,
                                           input_path=str(input_dir), next_image_callback=callback)
-    if not models:
-        return model
-    return max(models.values(), key=lambda r: r.num_reg_images())
+    return max(models.values(), key=lambda r: r.num_reg_images(), default=model)
 
 
 # the smallest angle a new point is triangulated under: COLMAP's default, then a second try for the frames
@@ -226,14 +224,15 @@ def unregistered_reasons(database: Path, names: Sequence[str], model, other_mode
     registered = {im.name for im in model.images.values() if im.has_pose}
     elsewhere = {im.name: len(r.images) for r in other_models if r is not model
                  for im in r.images.values() if im.has_pose}
-    features, pairs = keypoint_counts(database), verified_pair_counts(database, opts.min_num_matches)
+    features = keypoint_counts(database)
+    paired = {name for pair in verified_name_pairs(database, opts.min_num_matches) for name in pair}
     reasons = {}
     for name in names:
         if name in registered:
             continue
         if features.get(name, 0) < min_features:
             reasons[name] = f"too few SIFT features ({features.get(name, 0)}): blurred, dark or textureless"
-        elif pairs.get(name, 0) == 0:
+        elif name not in paired:
             reasons[name] = "no verified match with any other frame"
         elif name in elsewhere:
             reasons[name] = (f"in a separate, smaller model ({elsewhere[name]} frames) not connected to "

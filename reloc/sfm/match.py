@@ -35,22 +35,11 @@ def match_pairs(database: Path, pairs: Sequence[tuple[str, str]], work_dir: Path
     pairs_file.unlink(missing_ok=True)
 
 
-def verified_pair_counts(database: Path, min_inliers: int) -> dict[str, int]:
-    """Name -> number of verified pairs with at least ``min_inliers`` inliers."""
+def verified_name_pairs(database: Path, min_inliers: int) -> list[tuple[str, str]]:
+    """The image names of every verified pair with at least ``min_inliers`` inliers."""
     pycolmap = _pycolmap()
     with pycolmap.Database.open(str(database)) as db:
         names = {im.image_id: im.name for im in db.read_all_images()}
         pair_ids, inliers = db.read_two_view_geometry_num_inliers()
-    counts = dict.fromkeys(names.values(), 0)
-    for pair_id, n in zip(pair_ids, inliers):
-        if n >= min_inliers:
-            for image_id in pycolmap.pair_id_to_image_pair(pair_id):
-                counts[names[image_id]] += 1
-    return counts
-
-
-def num_verified_pairs(database: Path, min_inliers: int) -> int:
-    pycolmap = _pycolmap()
-    with pycolmap.Database.open(str(database)) as db:
-        _, inliers = db.read_two_view_geometry_num_inliers()
-    return int(sum(n >= min_inliers for n in inliers))
+    return [tuple(names[i] for i in pycolmap.pair_id_to_image_pair(pair_id))
+            for pair_id, n in zip(pair_ids, inliers) if n >= min_inliers]
