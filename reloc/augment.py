@@ -76,15 +76,6 @@ def rotate_view(rgb: np.ndarray, R_orig_virtual: np.ndarray, fx: float, fy: floa
                                borderMode=cv2.BORDER_CONSTANT, borderValue=(fill, fill, fill))
 
 
-def intrinsics_or_assumed(dataset: Dataset) -> Intrinsics:
-    """The dataset's intrinsics, or a pinhole with a 60 degree field of view when it has none."""
-    if dataset.intrinsics is not None:
-        return dataset.intrinsics
-    h, w = load_rgb(dataset.frames[0].image_path).shape[:2]
-    f = 0.5 * w / np.tan(np.radians(ASSUMED_HFOV_DEG) / 2)
-    return Intrinsics(f, f, w / 2, h / 2, w, h)
-
-
 @dataclass(frozen=True)
 class ViewRotation:
     """Synthetic turns of the training cameras: each training image is re-rendered as seen by the same
@@ -100,20 +91,22 @@ class ViewRotation:
 
     @classmethod
     def for_dataset(cls, dataset: Dataset, resized_shape: tuple[int, ...], max_deg: float) -> ViewRotation | None:
-        """Turns of up to ``max_deg`` for images of ``dataset`` resized to ``resized_shape``; None if 0."""
+        """Turns of up to ``max_deg`` for images of ``dataset`` resized to ``resized_shape``; None if 0.
+        A dataset without intrinsics gets a pinhole with a 60 degree field of view."""
         if max_deg <= 0:
             return None
-        k = intrinsics_or_assumed(dataset).scaled_to(resized_shape[1], resized_shape[0])
+        k = dataset.intrinsics
+        if k is None:
+            h, w = load_rgb(dataset.frames[0].image_path).shape[:2]
+            f = 0.5 * w / np.tan(np.radians(ASSUMED_HFOV_DEG) / 2)
+            k = Intrinsics(f, f, w / 2, h / 2, w, h)
+        k = k.scaled_to(resized_shape[1], resized_shape[0])
         return cls(max_deg, k.fx, k.fy, k.cx, k.cy)
 
     def apply(self, img: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
         """(turned image, the turn as a quaternion R_orig_virtual)."""
         q = random_view_rotation(self.max_deg, rng)
         return rotate_view(img, quat_to_rotmat(q), self.fx, self.fy, self.cx, self.cy), q
-
-
-def random_offset(shape: tuple[int, ...], crop: int, rng: np.random.Generator) -> tuple[int, int]:
-    return int(rng.integers(0, shape[0] - crop + 1)), int(rng.integers(0, shape[1] - crop + 1))
 
 
 def augmented_batch(images: list[np.ndarray], positions: np.ndarray, quaternions: np.ndarray, idx,
@@ -128,7 +121,7 @@ def augmented_batch(images: list[np.ndarray], positions: np.ndarray, quaternions
         if view_rotation is not None:
             img, turn = view_rotation.apply(img, rng)
             q = quat_multiply(q, turn)
-        y, x = random_offset(img.shape, c, rng)
+        y, x = int(rng.integers(0, img.shape[0] - c + 1)), int(rng.integers(0, img.shape[1] - c + 1))
         crop = photometric_jitter(img[y:y + c, x:x + c], jitter, rng)
         crop = appearance(crop, appearance_probability, rng)
         crops.append(preprocessor.normalize(crop[None], img.shape, [(y, x)]))

@@ -7,7 +7,7 @@ from __future__ import annotations
 import hashlib
 import os
 import tempfile
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -41,8 +41,8 @@ class Checkpoint:
         return Preprocessor(self.preprocess, self.mean_image)
 
 
-def _tensor(a):
-    return None if a is None else torch.as_tensor(np.asarray(a))
+def _tensor(a, dtype=None):
+    return None if a is None else torch.as_tensor(np.asarray(a, dtype=dtype))
 
 
 def _array(t):
@@ -68,12 +68,12 @@ def save_checkpoint(ckpt: Checkpoint, path: str | Path, extra: dict | None = Non
         "code_version": reloc.__version__,
         "state_dict": ckpt.model.state_dict(),
         "preprocess": ckpt.preprocess.to_dict(),
-        "meta": {**ckpt.meta, "model": ckpt.model.config.to_dict()},
+        "meta": {**ckpt.meta, "model": asdict(ckpt.model.config)},
         "train_positions": _tensor(ckpt.train_positions),
         "train_quaternions": _tensor(ckpt.train_quaternions),
         "intrinsics": None if ckpt.intrinsics is None else ckpt.intrinsics.to_dict(),
-        "mean_image": _tensor(None if ckpt.mean_image is None else ckpt.mean_image.astype(np.float16)),
-        "train_features": _tensor(None if ckpt.train_features is None else ckpt.train_features.astype(np.float16)),
+        "mean_image": _tensor(ckpt.mean_image, np.float16),
+        "train_features": _tensor(ckpt.train_features, np.float16),
         "extra": extra or {},
     }
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")

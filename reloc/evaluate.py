@@ -93,8 +93,8 @@ def format_table(result: dict) -> str:
         rows.insert(0, ("nearest neighbour (2048-d feature)", result["baseline_nn"]))
     head = (f"{'method':38s} {'pos med':>8s} {'rot med':>8s} {'pos mean':>8s} {'rot mean':>8s} "
             f"{'pos p90':>8s} {'rot p90':>8s} " + " ".join(f"{f'{p:g}{u[0]},{r:g}°':>9s}" for p, r in THRESHOLDS))
-    lines = [f"{result['dataset']} [{result['split']}], {result['n_frames']} frames; positions in {u}, "
-             "rotations in degrees", head]
+    lines = [(f"{result['dataset']} [{result['split']}], {result['n_frames']} frames; positions in {u}, "
+              "rotations in degrees"), head]
     for name, r in rows:
         lines.append(f"{name:38s} {r['position_median']:8.3f} {r['rotation_median']:8.2f} {r['position_mean']:8.3f} "
                      f"{r['rotation_mean']:8.2f} {r['position_p90']:8.3f} {r['rotation_p90']:8.2f} "

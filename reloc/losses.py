@@ -46,11 +46,11 @@ class LearnedWeightingLoss(nn.Module):
     ``position_scale`` divides L_x so the learned weights start in a scale-free range; ``pos=None``: the
     orientation part alone."""
 
-    def __init__(self, position_scale: float = 1.0, s_x: float = 0.0, s_q: float = -3.0):
+    def __init__(self, position_scale: float = 1.0):
         super().__init__()
         self.position_scale = position_scale
-        self.s_x = nn.Parameter(torch.tensor(s_x))
-        self.s_q = nn.Parameter(torch.tensor(s_q))
+        self.s_x = nn.Parameter(torch.tensor(0.0))
+        self.s_q = nn.Parameter(torch.tensor(-3.0))
 
     def forward(self, pos, quat, pos_t, quat_t) -> tuple[torch.Tensor, dict[str, float]]:
         lq = orientation_term(quat, quat_t)

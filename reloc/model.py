@@ -12,7 +12,7 @@ The position head is one of two (``ModelConfig.head``):
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -42,13 +42,6 @@ class ModelConfig:
             raise ValueError(f"unknown backbone {self.backbone!r}; expected one of {', '.join(BACKBONES)}")
         if self.head not in HEADS:
             raise ValueError(f"unknown head {self.head!r}; expected one of {', '.join(HEADS)}")
-
-    def to_dict(self) -> dict:
-        return asdict(self)
-
-
-def channels_last(x: torch.Tensor) -> torch.Tensor:
-    return x.contiguous(memory_format=torch.channels_last) if x.dim() == 4 else x
 
 
 class PoseRegressor(nn.Module):
@@ -124,7 +117,7 @@ class PoseNet(nn.Module):
         raw during it, as in the paper), ``feature`` (N,2048), with the anchor head ``anchor_logits``
         (N,A) (the position is the argmax's row of ``self.anchors``), and for GoogLeNet in training
         ``aux``: its auxiliary regressors' (position, quaternion) pairs."""
-        out = self.backbone(channels_last(images))
+        out = self.backbone(images.contiguous(memory_format=torch.channels_last))
         feat, aux_feats = out if isinstance(out, tuple) else (out, [])
         f, position, q = self.head(feat)
         q = q.float()
@@ -138,10 +131,3 @@ class PoseNet(nn.Module):
             result["aux"] = [(self._denormalise(ax), aq.float()) for _, ax, aq in
                              (head(a) for head, a in zip(self.aux, aux_feats, strict=True))]
         return result
-
-    def freeze_backbone_blocks(self, n: int) -> None:
-        if n <= 0:
-            return
-        if not hasattr(self.backbone, "freeze_first"):
-            raise ValueError(f"--freeze is only supported for efficientnet_lite0, not {self.config.backbone}")
-        self.backbone.freeze_first(n)

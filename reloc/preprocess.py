@@ -49,26 +49,6 @@ def load_rgb(path: str | Path) -> np.ndarray:
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
 
 
-def resize_short_side(rgb: np.ndarray, short_side: int) -> np.ndarray:
-    h, w = rgb.shape[:2]
-    s = short_side / min(h, w)
-    size = (max(short_side, round(w * s)), max(short_side, round(h * s)))
-    if size == (w, h):
-        return rgb
-    return cv2.resize(rgb, size, interpolation=cv2.INTER_AREA if s < 1 else cv2.INTER_LINEAR)
-
-
-def resize_square(rgb: np.ndarray, size: int) -> np.ndarray:
-    h, w = rgb.shape[:2]
-    if (h, w) == (size, size):
-        return rgb
-    return cv2.resize(rgb, (size, size), interpolation=cv2.INTER_AREA if min(h, w) > size else cv2.INTER_LINEAR)
-
-
-def center_offset(shape: tuple[int, ...], crop: int) -> tuple[int, int]:
-    return (shape[0] - crop) // 2, (shape[1] - crop) // 2
-
-
 def dense_offsets(shape: tuple[int, ...], crop: int, n: int) -> list[tuple[int, int]]:
     """About ``n`` crop origins spaced uniformly over the image (a grid matching its aspect ratio)."""
     h, w = shape[0] - crop, shape[1] - crop
@@ -89,9 +69,17 @@ class Preprocessor:
         self._std = torch.tensor(config.std, dtype=torch.float32).view(1, 3, 1, 1)
 
     def resize(self, rgb: np.ndarray) -> np.ndarray:
+        """To short_side x short_side (squash), or the short side to short_side; area filter to shrink."""
+        h, w = rgb.shape[:2]
+        side = self.config.short_side
         if self.config.squash:
-            return resize_square(rgb, self.config.short_side)
-        return resize_short_side(rgb, self.config.short_side)
+            size, shrink = (side, side), min(h, w) > side
+        else:
+            s = side / min(h, w)
+            size, shrink = (max(side, round(w * s)), max(side, round(h * s))), s < 1
+        if size == (w, h):
+            return rgb
+        return cv2.resize(rgb, size, interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
 
     def crops_to_tensor(self, resized: np.ndarray, offsets: list[tuple[int, int]]) -> torch.Tensor:
         """Cut ``offsets`` crops from a resized uint8 image and normalise them: (N, 3, crop, crop)."""
@@ -105,17 +93,14 @@ class Preprocessor:
         c = self.config.crop_size
         x = torch.from_numpy(np.ascontiguousarray(crops)).permute(0, 3, 1, 2).float().div_(255.0)
         if self.mean_image is not None:
-            mean = self._mean_image_for(resized_shape)
+            mean = self.mean_image
+            if mean.shape[:2] != resized_shape[:2]:  # a source of another aspect ratio
+                mean = cv2.resize(mean, (resized_shape[1], resized_shape[0]), interpolation=cv2.INTER_LINEAR)
             m = np.stack([mean[y:y + c, x_:x_ + c] for y, x_ in offsets])
             x -= torch.from_numpy(m).permute(0, 3, 1, 2)
         else:
             x -= self._mean
         return x.div_(self._std)
-
-    def _mean_image_for(self, shape: tuple[int, ...]) -> np.ndarray:
-        if self.mean_image.shape[:2] != shape[:2]:  # a source of another aspect ratio
-            return cv2.resize(self.mean_image, (shape[1], shape[0]), interpolation=cv2.INTER_LINEAR)
-        return self.mean_image
 
     def dense(self, rgb: np.ndarray, n_crops: int = 128) -> torch.Tensor:
         """About ``n_crops`` crops spaced uniformly over the resized image, as one batch."""
@@ -124,7 +109,8 @@ class Preprocessor:
 
     def center(self, rgb: np.ndarray) -> torch.Tensor:
         resized = self.resize(rgb)
-        return self.crops_to_tensor(resized, [center_offset(resized.shape, self.config.crop_size)])
+        c = self.config.crop_size
+        return self.crops_to_tensor(resized, [((resized.shape[0] - c) // 2, (resized.shape[1] - c) // 2)])
 
 
 def mean_image(resized_images: list[np.ndarray]) -> np.ndarray:

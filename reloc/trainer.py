@@ -133,15 +133,12 @@ def scene_statistics(positions: np.ndarray) -> dict:
     return {"center": center.tolist(), "scale": scale.tolist(), "extent": extent}
 
 
-def default_beta(cfg: TrainConfig, extent: float) -> float:
-    return cfg.beta if cfg.beta > 0 else cfg.beta_per_unit_extent * extent
-
-
 def build_model(cfg: TrainConfig, train_set: Dataset, stats: dict) -> PoseNet:
     model = PoseNet(cfg.model_config(len(train_set)), cfg.pretrained, stats["center"], stats["scale"])
     if model.anchors is not None:
         model.set_anchors(train_set.positions)
-    model.freeze_backbone_blocks(cfg.freeze if cfg.pretrained else 0)  # frozen random weights teach nothing
+    if cfg.pretrained:  # frozen random weights teach nothing (and only efficientnet_lite0 is pretrained)
+        model.backbone.freeze_first(cfg.freeze)
     for m in model.modules():
         if isinstance(m, torch.nn.BatchNorm2d):
             m.momentum = cfg.bn_momentum  # fine-tuning: the statistics follow the changing weights faster
@@ -168,15 +165,11 @@ def lr_milestones(cfg: TrainConfig) -> list[int]:
     return sorted({max(1, round(cfg.epochs * 2 / 3)), max(1, round(cfg.epochs * 0.9))})
 
 
-def training_loss(model: PoseNet, loss_fn, batch, pos_t, quat_t, cfg: TrainConfig):
+def step(model, loss_fn, optimizer, batch, pos_t, quat_t, cfg: TrainConfig) -> tuple[float, dict]:
     with autocast(cfg.bf16):
         out = model(batch)
     target = model.nearest_anchor(pos_t) if model.anchors is not None else None
-    return pose_loss(out, pos_t, quat_t, loss_fn, target, cfg.anchor_smoothing)
-
-
-def step(model, loss_fn, optimizer, batch, pos_t, quat_t, cfg: TrainConfig) -> tuple[float, dict]:
-    loss, parts = training_loss(model, loss_fn, batch, pos_t, quat_t, cfg)
+    loss, parts = pose_loss(out, pos_t, quat_t, loss_fn, target, cfg.anchor_smoothing)
     optimizer.zero_grad(set_to_none=True)
     loss.backward()
     optimizer.step()
@@ -195,11 +188,6 @@ def validate(model, preprocessor, images, dataset: Dataset, bf16: bool) -> tuple
     model.train()
     pos, rot = pose_errors([p.pose for p in preds], [f.pose for f in dataset.frames])
     return float(np.median(pos)), float(np.median(rot))
-
-
-def compute_features(model, preprocessor, images, bf16: bool) -> np.ndarray:
-    """The training images' 2048-d features, for the nearest-neighbour baseline."""
-    return np.stack([p.feature for p in predict_in_chunks(model, preprocessor, images, bf16)]).astype(np.float32)
 
 
 # ----------------------------------------------------------------------------- resume
@@ -241,7 +229,7 @@ class Trainer:
                             preprocessor=self.preprocessor, jitter=cfg.jitter, appearance_probability=cfg.appearance,
                             view_rotation=ViewRotation.for_dataset(train_set, self.images[0].shape, cfg.view_rotation))
 
-        beta = default_beta(cfg, stats["extent"])
+        beta = cfg.beta if cfg.beta > 0 else cfg.beta_per_unit_extent * stats["extent"]
         self.loss_fn = make_loss(cfg.loss, beta, float(np.mean(stats["scale"])))
         self.optimizer = make_optimizer(self.model, self.loss_fn, cfg)
         self.scheduler = torch.optim.lr_scheduler.MultiStepLR(self.optimizer, lr_milestones(cfg), gamma=0.1)
@@ -280,10 +268,6 @@ class Trainer:
         return {"epoch": self.meta["epoch"], "loss": float(np.mean(losses)) if losses else float("nan"), **parts,
                 "seconds": self.meta["train_seconds"]}
 
-    def validate_now(self, last: bool) -> bool:
-        every = self.cfg.val_every
-        return bool(self.val_images) and (last or bool(every and self.meta["epoch"] % every == 0))
-
     def save(self) -> None:
         save_checkpoint(self.ckpt, self.ckpt_path)
         save_checkpoint(self.ckpt, self.state_path, extra={
@@ -297,7 +281,8 @@ class Trainer:
         for _ in bar:
             record = self.run_epoch()
             last = self.meta["epoch"] == self.cfg.epochs or self.out_of_steps()
-            if self.validate_now(last):
+            every = self.cfg.val_every
+            if self.val_images and (last or (every and self.meta["epoch"] % every == 0)):
                 record["val_position_median"], record["val_rotation_median"] = validate(
                     self.model, self.preprocessor, self.val_images, self.val_set, self.cfg.bf16)
             self.meta["history"].append(record)
@@ -307,7 +292,8 @@ class Trainer:
             if last:
                 break
         self.model.eval()
-        self.ckpt.train_features = compute_features(self.model, self.preprocessor, self.images, self.cfg.bf16)
+        preds = predict_in_chunks(self.model, self.preprocessor, self.images, self.cfg.bf16)
+        self.ckpt.train_features = np.stack([p.feature for p in preds]).astype(np.float32)
         save_checkpoint(self.ckpt, self.ckpt_path)  # complete: with the features of the NN baseline
         (self.out_dir / "history.json").write_text(json.dumps(self.meta["history"], indent=1))
         return self.ckpt_path

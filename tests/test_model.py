@@ -102,7 +102,7 @@ def test_anchor_head_loss_has_no_position_regression_term(kind):
 
 def test_frozen_blocks_keep_weights_and_bn_statistics():
     model = PoseNet(ModelConfig(head="affine"), pretrained=False)
-    model.freeze_backbone_blocks(4)
+    model.backbone.freeze_first(4)
     model.train()
     before = {k: v.clone() for k, v in model.backbone._blocks[0].state_dict().items()}
     out = model(torch.randn(2, 3, 64, 64))

@@ -113,7 +113,7 @@ class EfficientNetLite0(nn.Module):
         self._fc = nn.Linear(FEATURE_DIM, num_classes)
         self.n_frozen = 0  # MBConv blocks frozen by freeze_first (the stem too when > 0)
 
-    def features(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
         """The pooled 1280-d feature."""
         x = F.relu6(self._bn0(self._conv_stem(x)))
         for block in self._blocks:
@@ -123,10 +123,7 @@ class EfficientNetLite0(nn.Module):
 
     def classify(self, x: torch.Tensor) -> torch.Tensor:
         """ImageNet logits (used to check that the pretrained weights really loaded)."""
-        return self._fc(self.features(x))
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.features(x)
+        return self._fc(self(x))
 
     def freeze_first(self, n_blocks: int) -> None:
         """Freeze the stem and the first ``n_blocks`` MBConv blocks (weights and BN statistics)."""

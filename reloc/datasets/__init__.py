@@ -13,6 +13,7 @@ from reloc.datasets.readers import (
     read_sevenscenes,
 )
 
+SPLITS = ("train", "test", "all")
 READERS = {
     "nerfstudio": read_nerfstudio,
     "cambridge": read_cambridge,
@@ -39,18 +40,19 @@ def detect_format(root: Path) -> str:
     )
 
 
-def open_dataset(path: str | Path, split: str = "train", format: str | None = None) -> Dataset:
+def open_dataset(path: str | Path, split: str = "train") -> Dataset:
+    """The ``split`` ("train", "test" or "all") of the dataset at ``path``, whatever its layout."""
     root = Path(path)
-    fmt = format or detect_format(root)
-    if fmt not in READERS:
-        raise DatasetError(f"unknown dataset format {fmt!r}; expected one of {', '.join(READERS)}")
+    fmt = detect_format(root)
+    if split not in SPLITS:
+        raise DatasetError(f"unknown split {split!r}; expected one of {', '.join(SPLITS)}")
     return READERS[fmt](root, split)
 
 
 def parse_dataset_spec(spec: str, default_split: str = "test") -> tuple[Path, str]:
     """``DATASET`` or ``DATASET:split`` -> (path, split)."""
     path, sep, split = spec.rpartition(":")
-    if sep and split in ("train", "test", "all") and path:
+    if sep and split in SPLITS and path:
         return Path(path), split
     return Path(spec), default_split
 

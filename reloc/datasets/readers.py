@@ -1,4 +1,4 @@
-"""One small reader per dataset layout. Each returns a Dataset for a split ("train", "test" or "all")."""
+"""One small reader per dataset layout; open_dataset picks one and checks the split (train, test, all)."""
 
 from __future__ import annotations
 
@@ -34,13 +34,6 @@ from reloc.geometry import (
     pose_from_world_to_camera,
 )
 
-SPLITS = ("train", "test", "all")
-
-
-def _check_split(split: str) -> None:
-    if split not in SPLITS:
-        raise DatasetError(f"unknown split {split!r}; expected one of {', '.join(SPLITS)}")
-
 
 def checked(frame: Frame, where: str) -> Frame:
     check_frame(frame, where)
@@ -50,7 +43,6 @@ def checked(frame: Frame, where: str) -> Frame:
 # ----------------------------------------------------------------------------- Cambridge Landmarks
 def read_cambridge(root: Path, split: str) -> Dataset:
     """``dataset_train.txt`` / ``dataset_test.txt``: 3 header lines, then ``image X Y Z W P Q R``."""
-    _check_split(split)
     frames: list[Frame] = []
     for s in ("train", "test") if split == "all" else (split,):
         listing = require_file(root / f"dataset_{s}.txt", "Cambridge Landmarks split file", MissingSplitError)
@@ -86,11 +78,9 @@ def _sevenscenes_sequences(listing: Path) -> list[str]:
 
 
 def read_sevenscenes(root: Path, split: str) -> Dataset:
-    _check_split(split)
-    names = {"train": ["TrainSplit.txt"], "test": ["TestSplit.txt"], "all": ["TrainSplit.txt", "TestSplit.txt"]}
     frames: list[Frame] = []
-    for listing_name in names[split]:
-        listing = require_file(root / listing_name, "7-Scenes split file", MissingSplitError)
+    for s in ("Train", "Test") if split == "all" else (split.capitalize(),):
+        listing = require_file(root / f"{s}Split.txt", "7-Scenes split file", MissingSplitError)
         for seq in _sevenscenes_sequences(listing):
             seq_dir = root / seq
             if not seq_dir.is_dir():
@@ -160,7 +150,6 @@ def _image_size(path: Path) -> tuple[int, int]:
 
 
 def read_nerfstudio(root: Path, split: str) -> Dataset:
-    _check_split(split)
     source = require_file(root / "transforms.json", "nerfstudio transforms.json")
     try:
         meta = json.loads(source.read_text())
@@ -172,7 +161,7 @@ def read_nerfstudio(root: Path, split: str) -> Dataset:
     full = _nerfstudio_intrinsics(meta, source)
     frames: list[Frame] = []
     names: list[str] = []
-    scaled: dict[tuple[int, int], Intrinsics] = {}
+    intr = None
     for i, entry in enumerate(meta["frames"]):
         where = f"{source}: frames[{i}]"
         if not isinstance(entry, dict) or "file_path" not in entry or "transform_matrix" not in entry:
@@ -187,13 +176,9 @@ def read_nerfstudio(root: Path, split: str) -> Dataset:
         image = root / name
         if not image.is_file():
             raise DatasetError(f"{where}: image not found: {image}")
-        intr = None
-        if full is not None:
-            # Intrinsics are given for (w, h); images on disk may be downscaled: rescale to them.
-            size = _image_size(image) if not scaled else next(iter(scaled))
-            if size not in scaled:
-                scaled[size] = full.scaled_to(*size)
-            intr = scaled[size]
+        if full is not None and intr is None:
+            # Intrinsics are given for (w, h); images on disk may be downscaled: rescale to the first one.
+            intr = full.scaled_to(*_image_size(image))
         frames.append(checked(Frame(image, pose_from_nerfstudio(T), name, intr), where))
     check_split_names(wanted, names, listing)
     if wanted is not None and not frames:
@@ -215,10 +200,7 @@ def read_colmap(root: Path, split: str) -> Dataset:
     ``root/images``; split from ``train.txt`` / ``test.txt`` (image names) at ``root``."""
     import pycolmap
 
-    _check_split(split)
-    model_dir = find_colmap_model(root)
-    if model_dir is None:
-        raise DatasetError(f"{root}: no COLMAP model (cameras/images .bin or .txt)")
+    model_dir = find_colmap_model(root)  # open_dataset found it there
     try:
         rec = pycolmap.Reconstruction(str(model_dir))
     except Exception as e:  # pycolmap raises plain RuntimeError/ValueError on malformed files

@@ -15,13 +15,7 @@ from reloc.datasets.base import DatasetError, Frame, Intrinsics
 from reloc.geometry import ROTATION_TOLERANCE, rotation_problem
 
 __all__ = ["ROTATION_TOLERANCE", "check_camera_to_world", "check_frame", "check_intrinsics",
-           "check_quaternion", "check_rotation", "check_split_names"]
-
-
-def check_rotation(R: np.ndarray, where: str) -> None:
-    problem = rotation_problem(R)
-    if problem:
-        raise DatasetError(f"{where}: the pose's rotation is {problem}")
+           "check_quaternion", "check_split_names"]
 
 
 def check_finite(values: np.ndarray, what: str, where: str) -> None:
@@ -37,7 +31,9 @@ def check_camera_to_world(T: np.ndarray, where: str) -> None:
         raise DatasetError(f"{where}: the pose matrix is all zeros")
     if T.shape == (4, 4) and not np.allclose(T[3], [0.0, 0.0, 0.0, 1.0], atol=ROTATION_TOLERANCE):
         raise DatasetError(f"{where}: the pose matrix's last row is {T[3].tolist()}, expected [0, 0, 0, 1]")
-    check_rotation(T[:3, :3], where)
+    problem = rotation_problem(T[:3, :3])
+    if problem:
+        raise DatasetError(f"{where}: the pose's rotation is {problem}")
 
 
 def check_quaternion(q: np.ndarray, where: str) -> None:
