@@ -81,8 +81,7 @@ def int_range(low: int, high: int) -> Callable[[str], int]:
 def describe(error: BaseException) -> str:
     """One line for an expected error; OSErrors as 'what: path' instead of '[Errno 13] ...'."""
     if isinstance(error, OSError) and error.strerror:
-        where = error.filename if error.filename is not None else ""
-        return f"{error.strerror}: {where}" if where != "" else error.strerror
+        return f"{error.strerror}: {error.filename}" if error.filename not in (None, "") else error.strerror
     return str(error) or type(error).__name__
 
 
@@ -113,8 +112,7 @@ def write_error_log(text: str, output: str | None) -> Path:
     return Path(name)
 
 
-def run_main(main: Callable[[list[str] | None], int], argv: list[str] | None = None,
-             output_options: Sequence[str] = OUTPUT_OPTIONS) -> int:
+def run_main(main: Callable[[list[str] | None], int], argv: list[str] | None = None) -> int:
     """Call ``main(argv)`` and turn whatever escapes it into one line on stderr and an exit code."""
     if threading.current_thread() is threading.main_thread():  # signal handlers can only be set there
         signal.signal(signal.SIGINT, signal.default_int_handler)  # from here on Ctrl-C is a KeyboardInterrupt
@@ -130,7 +128,7 @@ def run_main(main: Callable[[list[str] | None], int], argv: list[str] | None = N
         return EXIT_ERROR
     except Exception as e:  # noqa: BLE001  (a bug: the traceback goes to a file, the console gets one line)
         args = sys.argv[1:] if argv is None else argv
-        log = write_error_log(traceback.format_exc(), _option_value(args, output_options))
+        log = write_error_log(traceback.format_exc(), _option_value(args, OUTPUT_OPTIONS))
         print(f"error: unexpected {type(e).__name__}: {e} (full traceback in {log})", file=sys.stderr)
         return 1
 

@@ -71,7 +71,7 @@ def make_texture(width_m: float, height_m: float, seed: int,
     w, h = max(16, int(width_m * pixels_per_metre)), max(16, int(height_m * pixels_per_metre))
     base = rng.uniform(60, 200, 3)
     ramp = np.linspace(0.7, 1.3, w)[None, :, None] * np.linspace(1.2, 0.8, h)[:, None, None]
-    tex = np.clip(base * ramp, 0, 255).astype(np.uint8).copy()
+    tex = np.clip(base * ramp, 0, 255).astype(np.uint8)
     for _ in range(int(8 * width_m * height_m) + 6):
         color = tuple(int(c) for c in rng.integers(0, 256, 3))
         x, y = int(rng.integers(0, w)), int(rng.integers(0, h))
@@ -83,10 +83,9 @@ def make_texture(width_m: float, height_m: float, seed: int,
             cv2.circle(tex, (x, y), size // 2, color, -1)
         else:
             cv2.line(tex, (x, y), (x + size, y + int(rng.integers(-size, size))), color, 3)
-    label = f"{seed:02d}"
     scale = min(w, h) / 120
-    cv2.putText(tex, label, (w // 2 - int(20 * scale), h // 2 + int(12 * scale)), cv2.FONT_HERSHEY_SIMPLEX, scale,
-                (255, 255, 255), max(1, int(3 * scale)))
+    cv2.putText(tex, f"{seed:02d}", (w // 2 - int(20 * scale), h // 2 + int(12 * scale)),
+                cv2.FONT_HERSHEY_SIMPLEX, scale, (255, 255, 255), max(1, int(3 * scale)))
     return tex
 
 
@@ -205,17 +204,21 @@ def test_poses() -> list[Pose]:
 
 
 # ----------------------------------------------------------------------------- files
-def write_video(path: Path, frames: list[np.ndarray], fps: float = FPS) -> Path:
+def write_video(path: Path, frames: list[np.ndarray], fps: float = FPS,
+                pts: np.ndarray | None = None) -> Path:
+    """H.264 mp4; frame i is shown at pts[i] / fps seconds (default i / fps: the ground truth's timestamps).
+    yuv420p needs even sizes: an odd last row or column is dropped."""
     import av
 
+    h, w = (frames[0].shape[0] // 2) * 2, (frames[0].shape[1] // 2) * 2
     with av.open(str(path), "w") as out:
         rate = Fraction(fps).limit_denominator(1000)
         stream = out.add_stream("libx264", rate=rate, options={"crf": "18", "preset": "fast"})
-        stream.width, stream.height, stream.pix_fmt = frames[0].shape[1], frames[0].shape[0], "yuv420p"
+        stream.width, stream.height, stream.pix_fmt = w, h, "yuv420p"
         stream.time_base = 1 / rate
         for i, rgb in enumerate(frames):
-            frame = av.VideoFrame.from_ndarray(rgb, format="rgb24")
-            frame.pts = i  # frame i is shown at i / fps: the ground truth's timestamps
+            frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(rgb[:h, :w]), format="rgb24")
+            frame.pts = i if pts is None else int(pts[i])
             out.mux(stream.encode(frame))
         out.mux(stream.encode())
     return path

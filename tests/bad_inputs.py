@@ -19,9 +19,9 @@ NAMES = [f"images/frame_{i:03d}.png" for i in range(3)]
 
 
 # ----------------------------------------------------------------------------- images and videos
-def good_image(path: Path, seed: int = 0, size: tuple[int, int] = (W, H)) -> Path:
+def good_image(path: Path, seed: int = 0) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
-    rgb = np.random.default_rng(seed).integers(0, 255, (size[1], size[0], 3), dtype=np.uint8)
+    rgb = np.random.default_rng(seed).integers(0, 255, (H, W, 3), dtype=np.uint8)
     cv2.imwrite(str(path), rgb)
     return path
 
@@ -94,8 +94,8 @@ def bad_checkpoint(path: Path, kind: str, good: Path | None = None, marker: Path
 
 
 # ----------------------------------------------------------------------------- datasets
-def _poses(n: int = 3) -> list[Pose]:
-    return [Pose([0.3 * i, 0.0, -0.2 * i], rotvec_to_quat([0.0, 0.2 * i, 0.05])) for i in range(n)]
+def _poses() -> list[Pose]:
+    return [Pose([0.3 * i, 0.0, -0.2 * i], rotvec_to_quat([0.0, 0.2 * i, 0.05])) for i in range(3)]
 
 
 def nerfstudio(root: Path, break_it=None) -> Path:

@@ -175,21 +175,16 @@ def cmd_grid(args) -> int:
     index = len(frames) // 2 if args.frame is None else args.frame
     if not 0 <= index < len(frames):
         raise ValueError(f"--frame {index} is outside the split's {len(frames)} frames")
-    print(
-        f"wrote {save_grid(load_rgb(frames[index].image_path), args.out, resolve_corruptions(args.corruptions), args.seed)}"
-    )
+    image = load_rgb(frames[index].image_path)
+    print(f"wrote {save_grid(image, args.out, resolve_corruptions(args.corruptions), args.seed)}")
     return 0
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    from reloc.checkpoint import CheckpointError
-    from reloc.datasets import DatasetError
-    from reloc.preprocess import ImageReadError
-
     try:
         return {"make": cmd_make, "eval": cmd_eval, "grid": cmd_grid}[args.command](args)
-    except (CheckpointError, DatasetError, ImageReadError, ValueError, FileNotFoundError, OSError) as e:
+    except (ValueError, OSError) as e:  # the reloc errors (dataset, checkpoint, image) are ValueErrors
         print(f"error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -123,23 +123,9 @@ def dusk(image: np.ndarray, severity: int, rng: np.random.Generator) -> np.ndarr
     return _to_uint8(linear_to_srgb(lin))
 
 
-def _light_glows(shape: tuple[int, int], count: int, rng: np.random.Generator) -> np.ndarray:
-    """Street lamps: Gaussian glows of warm light in the upper two thirds of the frame (linear light)."""
-    h, w = shape
-    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
-    glow = np.zeros((h, w, 3), np.float32)
-    for _ in range(count):
-        cy, cx = rng.uniform(0, 0.66 * h), rng.uniform(0, w)
-        r = rng.uniform(0.01, 0.04) * min(h, w)
-        falloff = np.exp(-((yy - cy) ** 2 + (xx - cx) ** 2) / (2 * (3 * r) ** 2))
-        glow += falloff[..., None] * np.array([1.0, 0.75, 0.4], np.float32) * rng.uniform(0.3, 0.8)
-    return glow
-
-
-def night(image: np.ndarray, severity: int, rng: np.random.Generator, lights: int = 0) -> np.ndarray:
+def night(image: np.ndarray, severity: int, rng: np.random.Generator) -> np.ndarray:
     """Night: very little light (exposure x0.08 to x0.01) partly made up by camera gain, so the mean
-    brightness drops while the noise grows; colours desaturate towards a cool cast. ``lights`` adds
-    that many street-lamp glows (off by default: in a clip they would jump from frame to frame)."""
+    brightness drops while the noise grows; colours desaturate towards a cool cast."""
     _check(image, severity)
     exposure = _level((0.08, 0.05, 0.03, 0.018, 0.01), severity)
     gain = _level((4.0, 5.0, 6.0, 7.0, 8.0), severity)
@@ -148,8 +134,6 @@ def night(image: np.ndarray, severity: int, rng: np.random.Generator, lights: in
     t = 0.4 + 0.1 * severity  # dim light: rods see no colour; a bluish moonlight cast
     lin = (1 - t) * lin + t * grey[..., None] * np.array([0.8, 0.95, 1.25], np.float32)
     lin = lin * exposure
-    if lights:
-        lin = lin + exposure * 3.0 * _light_glows(image.shape[:2], lights, rng)
     lin = _sensor_noise(lin, photons=4000.0 * exposure, read_noise=0.0004, rng=rng) * gain
     return _to_uint8(linear_to_srgb(lin))
 
@@ -197,11 +181,7 @@ def jpeg(image: np.ndarray, severity: int, rng: np.random.Generator) -> np.ndarr
     """JPEG compression at quality 50, 25, 15, 10, 6 (rng unused: no randomness)."""
     _check(image, severity)
     quality = int(_level((50, 25, 15, 10, 6), severity))
-    ok, buf = cv2.imencode(
-        ".jpg", cv2.cvtColor(image, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, quality]
-    )
-    if not ok:
-        raise RuntimeError("JPEG encoding failed")
+    _, buf = cv2.imencode(".jpg", cv2.cvtColor(image, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, quality])
     return cv2.cvtColor(cv2.imdecode(buf, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
 
 
@@ -241,9 +221,7 @@ def transform_intrinsics(intr: Intrinsics, pixel_map: np.ndarray) -> Intrinsics:
 
 
 # ----------------------------------------------------------------------------- registry
-Corruption = Callable[[np.ndarray, int, np.random.Generator], np.ndarray]
-
-CORRUPTIONS: dict[str, Corruption] = {
+CORRUPTIONS: dict[str, Callable[[np.ndarray, int, np.random.Generator], np.ndarray]] = {
     "motion_blur": motion_blur,
     "defocus_blur": defocus_blur,
     "dusk": dusk,
@@ -312,17 +290,12 @@ def corrupt(
     rng: np.random.Generator,
     intrinsics: Intrinsics | None = None,
 ) -> tuple[np.ndarray, Intrinsics | None]:
-    """Apply corruption ``name``; returns the image and the intrinsics of the corrupted image."""
-    name = ALIASES.get(name, name)
+    """Apply canonical corruption ``name``; returns the image and the intrinsics of the corrupted image."""
     if name not in CORRUPTIONS:
         raise ValueError(f"unknown corruption {name!r}")
-    if name != "zoom":
+    if name != "zoom" or intrinsics is None:
         return CORRUPTIONS[name](image, severity, rng), intrinsics
     _check(image, severity)
     pixel_map = zoom_transform(image.shape, severity, rng)
-    new_intr = (
-        None
-        if intrinsics is None
-        else transform_intrinsics(intrinsics.scaled_to(image.shape[1], image.shape[0]), pixel_map)
-    )
-    return warp_affine(image, pixel_map), new_intr
+    scaled = intrinsics.scaled_to(image.shape[1], image.shape[0])
+    return warp_affine(image, pixel_map), transform_intrinsics(scaled, pixel_map)

@@ -42,7 +42,6 @@ from reloc.robust.make import CLEAN, corrupt_clip
 from reloc.robust.sequences import frame_numbers, stretches
 
 SUCCESS = (1.0, 10.0)  # (position in dataset units, rotation in degrees)
-METHODS = ("posenet", "posenet_kalman", "sift", "posenet_map")
 
 
 @dataclass
@@ -70,7 +69,6 @@ def summarize(
 ) -> dict:
     """The stable keys of one (method, corruption, level) cell; failures carry infinite errors.
     ``times``: (n, 2) wall and CPU seconds per query."""
-    pos, rot = np.asarray(pos, float), np.asarray(rot, float)
     ok = (pos <= SUCCESS[0]) & (rot <= SUCCESS[1])
     out = {
         "position_median": float(np.median(pos)),
@@ -83,10 +81,9 @@ def summarize(
         "n_queries": len(pos),
     }
     if registered is not None:
-        reg = np.asarray(registered, bool)
-        out["registration_rate"] = float(reg.mean())
-        out["position_median_registered"] = float(np.median(pos[reg])) if reg.any() else float("inf")
-        out["rotation_median_registered"] = float(np.median(rot[reg])) if reg.any() else float("inf")
+        out["registration_rate"] = float(registered.mean())
+        for key, errors in (("position_median_registered", pos), ("rotation_median_registered", rot)):
+            out[key] = float(np.median(errors[registered])) if registered.any() else float("inf")
     return out
 
 
@@ -110,27 +107,22 @@ def posenet_predictions(predictor: Predictor, images: list[np.ndarray]) -> tuple
     return preds, np.array(times)
 
 
-def stream_filter(ckpt: Checkpoint, fps: float):
-    """The Kalman filter and its per-frame confidence exactly as ``reloc.run`` sets them up for a source of
-    ``fps`` frames per second (noise from the scene extent, the training walk's motion and each frame's
-    feature distance to the training images)."""
-    from types import SimpleNamespace
-
-    from reloc.run import make_confidence, make_filter
-
-    return make_filter(ckpt, SimpleNamespace(fps=fps), 1, None), make_confidence(ckpt)
-
-
 def kalman_poses(
     ckpt: Checkpoint, preds: list[Prediction], names: list[str], fps: float
 ) -> tuple[list[Pose], np.ndarray]:
     """Filter each sequential stretch from its own start, as ``reloc.run`` streams it; returns poses and
     (wall, CPU) seconds per frame."""
+    from types import SimpleNamespace
+
+    from reloc.run import make_confidence, make_filter
+
     numbers = frame_numbers(names)
     out: list[Pose] = []
     times = []
     for stretch in stretches(names):
-        pose_filter, confidence = stream_filter(ckpt, fps)
+        # exactly as reloc.run sets them up for ``fps`` frames per second (noise from the scene extent, the
+        # training walk's motion and each frame's feature distance to the training images)
+        pose_filter, confidence = make_filter(ckpt, SimpleNamespace(fps=fps), 1, None), make_confidence(ckpt)
         for pred, n in zip(preds[stretch], numbers[stretch]):
             t0 = clock()
             noise = posenet_noise(pose_filter, pred.confidence, pred.feature, confidence)
@@ -151,10 +143,6 @@ def map_answers(localizer: MapLocalizer, images: list[np.ndarray], preds: list[P
 
 
 # ----------------------------------------------------------------------------- the run
-def conditions(config: RobustConfig) -> list[tuple[str, int]]:
-    return [(CLEAN, 0)] + [(c, s) for c in config.corruptions for s in config.levels]
-
-
 def run_robustness(
     model_path: str | Path,
     dataset_path: str | Path,
@@ -189,15 +177,13 @@ def run_robustness(
                      "retrieve": localizer.config.retrieve}
     peer_idx = np.arange(0, len(test), max(1, config.peer_every))
 
-    results: dict = {m: {} for m in METHODS if m in ("posenet", "posenet_kalman") or localizer is not None}
-    if not config.kalman:
-        results.pop("posenet_kalman")
-    per_frame: dict = {m: {} for m in results}
-    for corruption, level in tqdm(conditions(config), desc="robustness", disable=quiet):
+    results: dict = {}  # method (in the order of ``cells``) -> corruption -> level -> summary
+    per_frame: dict = {}
+    conditions = [(CLEAN, 0)] + [(c, s) for c in config.corruptions for s in config.levels]
+    for corruption, level in tqdm(conditions, desc="robustness", disable=quiet):
         images, _ = corrupt_clip(clean_images, corruption, level, config.seed, test.intrinsics)
         preds, net_times = posenet_predictions(predictor, images)
-        raw = [p.pose for p in preds]
-        cells = {"posenet": (errors_with_failures(raw, truth), net_times, None)}
+        cells = {"posenet": (errors_with_failures([p.pose for p in preds], truth), net_times, None)}
         if config.kalman:
             filtered, filter_times = kalman_poses(ckpt, preds, names, config.fps)
             cells["posenet_kalman"] = (errors_with_failures(filtered, truth), net_times + filter_times, None)
@@ -211,8 +197,9 @@ def run_robustness(
             fused = [pose or preds[i].pose for pose, i in zip(poses, peer_idx)]
             cells["posenet_map"] = (errors_with_failures(fused, peer_truth), times, registered)
         for method, ((pos, rot), times, registered) in cells.items():
-            results[method].setdefault(corruption, {})[str(level)] = summarize(pos, rot, times, registered)
-            per_frame[method].setdefault(corruption, {})[str(level)] = {
+            cell = summarize(pos, rot, times, registered)
+            results.setdefault(method, {}).setdefault(corruption, {})[str(level)] = cell
+            per_frame.setdefault(method, {}).setdefault(corruption, {})[str(level)] = {
                 "position_errors": pos.tolist(),
                 "rotation_errors": rot.tolist(),
             }

@@ -12,7 +12,6 @@ from __future__ import annotations
 import json
 import shutil
 import tempfile
-from fractions import Fraction
 from pathlib import Path
 
 import cv2
@@ -26,12 +25,9 @@ from reloc.preprocess import load_rgb
 from reloc.robust.corruptions import corrupt, frame_rng
 from reloc.robust.grid import save_grid
 from reloc.robust.sequences import frame_numbers
+from reloc.synth import write_video
 
 CLEAN = "clean"
-
-
-def clip_name(corruption: str, level: int) -> str:
-    return CLEAN if corruption == CLEAN else f"{corruption}_{level}"
 
 
 def corrupt_clip(
@@ -94,26 +90,6 @@ def write_image_folder(
     )
 
 
-def write_video(path: Path, images: list[np.ndarray], numbers: np.ndarray, fps: float) -> None:
-    """H.264 mp4; frame i is shown at (numbers[i] - numbers[0]) / fps seconds. yuv420p needs even sizes:
-    an odd last row or column is dropped."""
-    import av
-
-    h, w = (images[0].shape[0] // 2) * 2, (images[0].shape[1] // 2) * 2
-    rate = Fraction(fps).limit_denominator(1000)
-    time_base = 1 / rate  # one tick per frame of the original sequence
-    with av.open(str(path), "w", format="mp4") as container:
-        stream = container.add_stream("libx264", rate=rate)
-        stream.width, stream.height, stream.pix_fmt = w, h, "yuv420p"
-        stream.time_base = time_base
-        stream.options = {"crf": "18", "preset": "fast"}
-        for image, n in zip(images, numbers - numbers[0]):
-            frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(image[:h, :w]), format="rgb24")
-            frame.pts, frame.time_base = int(n), time_base
-            container.mux(stream.encode(frame))
-        container.mux(stream.encode(None))
-
-
 def make_clips(
     dataset: Dataset,
     out: str | Path,
@@ -137,7 +113,7 @@ def make_clips(
     written = []
     for corruption, level in tqdm(jobs, desc="clips", disable=quiet):
         frames, intr = corrupt_clip(source, corruption, level, seed, dataset.intrinsics)
-        name = clip_name(corruption, level)
+        name = CLEAN if corruption == CLEAN else f"{corruption}_{level}"
         extra = {
             "corruption": corruption,
             "severity": level,
@@ -154,7 +130,7 @@ def make_clips(
                 _replace(tmp / name, out / name)
                 entry["images"] = str(out / name)
             if video:
-                write_video(tmp / f"{name}.mp4", frames, numbers, fps)
+                write_video(tmp / f"{name}.mp4", frames, fps, numbers - numbers[0])
                 _replace(tmp / f"{name}.mp4", out / f"{name}.mp4")
                 entry["video"] = str(out / f"{name}.mp4")
         finally:

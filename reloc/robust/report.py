@@ -50,12 +50,11 @@ def clean_table(result: dict) -> list[str]:
     ]
     for m, cells in result["results"].items():
         r = cells["clean"]["0"]
-        reg = f"{100 * r['registration_rate']:.0f}%" if "registration_rate" in r else "100%"
-        reg_med = (
-            f"{_num(r['position_median_registered'], 3)} {u} / {_num(r['rotation_median_registered'], 2)}°"
-            if "registration_rate" in r
-            else "-"
-        )
+        reg, reg_med = "100%", "-"
+        if "registration_rate" in r:
+            reg = f"{100 * r['registration_rate']:.0f}%"
+            reg_med = (f"{_num(r['position_median_registered'], 3)} {u} / "
+                       f"{_num(r['rotation_median_registered'], 2)}°")
         if m == "sift":
             mem = f"map {_mib(methods['sift']['map_folder_bytes'])} on disk"
         elif m == "posenet_map":
@@ -147,13 +146,10 @@ def plot_severity(result: dict, path: str | Path) -> Path:
     fig, axes = plt.subplots(
         2, len(corruptions), figsize=(2.6 * len(corruptions), 5.2), squeeze=False, sharey="row"
     )
+    rows = (("position_median", f"median position error ({result['units']})"),
+            ("rotation_median", "median rotation error (°)"))
     for col, c in enumerate(corruptions):
-        for row, (key, label) in enumerate(
-            (
-                ("position_median", f"median position error ({result['units']})"),
-                ("rotation_median", "median rotation error (°)"),
-            )
-        ):
+        for row, (key, label) in enumerate(rows):
             ax = axes[row, col]
             for m, cells in res.items():
                 levels = [0] + sorted(int(k) for k in cells[c])
