@@ -251,7 +251,9 @@ class FeatureConfidence:
     map as training frames are to each other gets the nominal noise, one ten times farther ten times more."""
 
     def __init__(self, train_features: np.ndarray, bounds: tuple[float, float] = (0.1, 20.0)):
-        f = np.asarray(train_features, dtype=np.float32)  # at least two (run.make_confidence)
+        f = np.asarray(train_features, dtype=np.float32)
+        if len(f) < 2:  # one feature has no nearest neighbour: the reference would be NaN
+            raise ValueError("FeatureConfidence needs at least two training features")
         self.train = f / np.maximum(np.linalg.norm(f, axis=1, keepdims=True), 1e-12)
         nearest = []
         for start in range(0, len(f), 1024):  # in blocks: N x N similarities of a big map would not fit
