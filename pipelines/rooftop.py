@@ -1,9 +1,12 @@
 """Train with the default settings on ../shared/data/rooftop, evaluate (nearest neighbour, centre
-crop, dense crops) on the test split, and print the README table (paper Table 1 style).
+crop, dense crops) on the validation and the test split, and print the README table (paper Table 1
+style). With several ``--seeds`` each seed trains its own model and the table gives the spread.
 
-    python pipelines/rooftop.py [--data ../shared/data/rooftop] [--out runs/rooftop] [--skip-train]
+    python pipelines/rooftop.py [--data ../shared/data/rooftop] [--out runs/rooftop] [--seeds 0 1 2]
+                                [--skip-train]
 
-Writes OUT/eval_center.json, OUT/eval_dense.json, OUT/cdf.png and OUT/table.md.
+The first seed's model is OUT/model.pt, the others OUT/seed-K/model.pt. Writes eval_center.json,
+eval_dense.json, eval_val.json and cdf.png beside each model, and OUT/table.md.
 """
 
 from __future__ import annotations
@@ -12,6 +15,8 @@ import argparse
 import json
 import time
 from pathlib import Path
+
+import numpy as np
 
 from reloc import evaluate, train
 from reloc.checkpoint import load_checkpoint
@@ -37,26 +42,42 @@ def table(center: dict, dense: dict, train_minutes: float | None) -> str:
     return "\n".join(lines)
 
 
-def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--data", default=str(ROOT.parent / "shared" / "data" / "rooftop"))
-    p.add_argument("--out", default=str(ROOT / "runs" / "rooftop"))
-    p.add_argument("--skip-train", action="store_true", help="evaluate an existing OUT/model.pt")
-    p.add_argument("--n-crops", type=int, default=128)
-    args = p.parse_args()
-    out = Path(args.out)
+def spread(rows: list[dict], key: str) -> str:
+    values = [r[key] for r in rows]
+    return f"{np.median(values):.2f} ({min(values):.2f}–{max(values):.2f})"
+
+
+def seed_table(runs: list[tuple[int, dict, dict]]) -> str:
+    """One row per seed (validation, then test), and the median and range over the seeds."""
+    u = runs[0][1]["units"]
+    lines = [f"| seed | val position ({u}) | val rotation (°) | test NN | test centre crop | minutes |",
+             "|---|---|---|---|---|---|"]
+    for seed, val, center in runs:
+        nn = center["baseline_nn"]
+        lines.append(f"| {seed} | {val['position_median']:.2f} | {val['rotation_median']:.1f} | "
+                     f"{nn['position_median']:.2f} {u} / {nn['rotation_median']:.1f}° | "
+                     f"{center['position_median']:.2f} {u} / {center['rotation_median']:.1f}° | "
+                     f"{center['train_minutes']:.1f} |")
+    vals, centers = [r[1] for r in runs], [r[2] for r in runs]
+    lines.append(f"| median (range) | {spread(vals, 'position_median')} | {spread(vals, 'rotation_median')} | "
+                 f"{spread([c['baseline_nn'] for c in centers], 'position_median')} {u} / "
+                 f"{spread([c['baseline_nn'] for c in centers], 'rotation_median')}° | "
+                 f"{spread(centers, 'position_median')} {u} / {spread(centers, 'rotation_median')}° | |")
+    return "\n".join(lines)
+
+
+def train_and_evaluate(data: str, out: Path, seed: int, skip_train: bool, n_crops: int) -> tuple[dict, dict, dict]:
     model = out / "model.pt"
-    if not args.skip_train:
+    if not skip_train:
         t0 = time.perf_counter()
-        train.train(args.data, out, train.TrainConfig())
-        print(f"trained in {(time.perf_counter() - t0) / 60:.1f} min")
-    minutes = load_checkpoint(model).meta.get("train_seconds", 0) / 60
-    center = evaluate.evaluate(model, args.data, "test", "center", baseline="nn")
-    dense = evaluate.evaluate(model, args.data, "test", "dense", n_crops=args.n_crops)
-    (out / "eval_center.json").write_text(json.dumps(center, indent=1))
-    (out / "eval_dense.json").write_text(json.dumps(dense, indent=1))
-    print(evaluate.format_table(center))
-    print(evaluate.format_table(dense))
+        train.train(data, out, train.TrainConfig(seed=seed))
+        print(f"seed {seed}: trained in {(time.perf_counter() - t0) / 60:.1f} min")
+    val = evaluate.evaluate(model, data, "val", "center")
+    center = evaluate.evaluate(model, data, "test", "center", baseline="nn")
+    center["train_minutes"] = load_checkpoint(model).meta.get("train_seconds", 0) / 60
+    dense = evaluate.evaluate(model, data, "test", "dense", n_crops=n_crops)
+    for name, result in (("eval_val", val), ("eval_center", center), ("eval_dense", dense)):
+        (out / f"{name}.json").write_text(json.dumps(result, indent=1))
     curves = {
         "nearest neighbour": (center["baseline_nn"]["position_errors"], center["baseline_nn"]["rotation_errors"]),
         "PoseNet (centre)": ([f["position_error"] for f in center["frames"]],
@@ -65,7 +86,28 @@ def main() -> None:
                             [f["rotation_error"] for f in dense["frames"]]),
     }
     evaluate.plot_cumulative(curves, out / "cdf.png", center["units"])
-    md = table(center, dense, minutes)
+    return val, center, dense
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--data", default=str(ROOT.parent / "shared" / "data" / "rooftop"))
+    p.add_argument("--out", default=str(ROOT / "runs" / "rooftop"))
+    p.add_argument("--skip-train", action="store_true", help="evaluate an existing OUT/model.pt")
+    p.add_argument("--n-crops", type=int, default=128)
+    p.add_argument("--seeds", type=int, nargs="+", default=[0], help="one model per seed; the table gives the spread")
+    args = p.parse_args()
+    out = Path(args.out)
+    runs = []
+    for k, seed in enumerate(args.seeds):
+        folder = out if k == 0 else out / f"seed-{seed}"
+        val, center, dense = train_and_evaluate(args.data, folder, seed, args.skip_train, args.n_crops)
+        print(evaluate.format_table(center))
+        print(evaluate.format_table(dense))
+        if k == 0:
+            first = (center, dense)
+        runs.append((seed, val, center))
+    md = table(*first, first[0]["train_minutes"]) + "\n\n" + seed_table(runs)
     (out / "table.md").write_text(md + "\n")
     print(md)
 

@@ -40,6 +40,11 @@ class Checkpoint:
     def preprocessor(self) -> Preprocessor:
         return Preprocessor(self.preprocess, self.mean_image)
 
+    @property
+    def train_split(self) -> str:
+        """The dataset split the model learned from (checkpoints older than the val split: all of train)."""
+        return self.meta.get("train_split", "trainval")
+
 
 def _tensor(a, dtype=None):
     return None if a is None else torch.as_tensor(np.asarray(a, dtype=dtype))

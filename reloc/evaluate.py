@@ -19,7 +19,7 @@ from tqdm import tqdm
 
 from reloc.checkpoint import Checkpoint, CheckpointError, load_checkpoint
 from reloc.cli import positive_int, run_main
-from reloc.datasets import Dataset, DatasetError, open_dataset
+from reloc.datasets import SPLITS, Dataset, DatasetError, open_dataset
 from reloc.geometry import Pose, pose_errors
 from reloc.metrics import THRESHOLDS, error_summary, threshold_key
 from reloc.predict import BACKEND_HELP, BACKENDS, Prediction, Predictor
@@ -51,10 +51,10 @@ def nearest_neighbour_poses(query_features: np.ndarray, train_features: np.ndarr
 
 
 def train_features_of(ckpt: Checkpoint, predictor: Predictor, dataset_path: Path, quiet: bool):
-    """Training features stored in the checkpoint, or computed from the dataset's train split."""
+    """Training features stored in the checkpoint, or computed from the frames it learned from."""
     if ckpt.train_features is not None:
         return ckpt.train_features, ckpt.train_positions, ckpt.train_quaternions
-    train_set = open_dataset(dataset_path, "train")
+    train_set = open_dataset(dataset_path, ckpt.train_split)
     preds, _ = predict_dataset(predictor, train_set, "center", 1, quiet=quiet)
     return np.stack([p.feature for p in preds]), train_set.positions, train_set.quaternions
 
@@ -137,7 +137,7 @@ def main(argv: list[str] | None = None) -> int:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("model", help="checkpoint written by reloc.train (model.pt)")
     p.add_argument("dataset", help="dataset folder")
-    p.add_argument("--split", default="test", choices=("train", "test", "all"))
+    p.add_argument("--split", default="test", choices=SPLITS)
     p.add_argument("--crops", default="center", choices=("center", "dense"))
     p.add_argument("--n-crops", type=positive_int, default=128, help="dense crops per image (paper: 128)")
     p.add_argument("--baseline", choices=("nn",), help="also run the nearest-neighbour baseline")

@@ -173,10 +173,10 @@ def dataset_camera(dataset: Dataset) -> Camera:
 
 def colmap_distortion(root: Path) -> np.ndarray:
     """The distortion of a COLMAP dataset's first camera (its datasets hold one camera per video)."""
-    import pycolmap
-
     from reloc.datasets.readers import find_colmap_model
-    from reloc.sfm import TO_OPENCV
+    from reloc.sfm import TO_OPENCV, _pycolmap
+
+    pycolmap = _pycolmap()
 
     rec = pycolmap.Reconstruction(str(find_colmap_model(root)))
     camera = rec.cameras[min(rec.cameras)]
@@ -352,12 +352,12 @@ def map_folder_for(model_path: str | Path) -> Path:
 
 def build_map_for_model(dataset_path: str | Path, model_path: str | Path, out: str | Path | None = None,
                         config: MapConfig = MapConfig(), quiet: bool = False) -> Path:
-    """Build and save the map of the dataset's training split for the checkpoint at ``model_path``."""
+    """Build and save the map of the frames the checkpoint at ``model_path`` learned from."""
     from reloc.checkpoint import load_checkpoint  # torch only when a model is involved
     from reloc.predict import Predictor
 
     ckpt = load_checkpoint(model_path)
-    dataset = open_dataset(dataset_path, "train")
+    dataset = open_dataset(dataset_path, ckpt.train_split)
     retrieval = ckpt.train_features  # computed at the end of training, in the train split's order
     if retrieval is None or len(retrieval) != len(dataset.frames):
         predictor = Predictor.from_checkpoint(ckpt)

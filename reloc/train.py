@@ -36,8 +36,10 @@ def build_parser() -> argparse.ArgumentParser:
         kind = {"action": argparse.BooleanOptionalAction} if isinstance(default, bool) else {"type": type(default)}
         kind.update({k: v for k, v in f.metadata.items() if k != "help"})  # a field's own type= checks its range
         p.add_argument("--" + f.name.replace("_", "-"), default=default, help=f.metadata["help"], **kind)
-    p.add_argument("--val-split", default="test", help="split shown as validation ('' = none); "
-                   "monitoring only, never used to pick a checkpoint")
+    p.add_argument("--val-split", default="val", help="split shown as validation: 'val' (whole blocks of "
+                   "training frames held out, not trained on), another split, or '' for none (then every "
+                   "training frame is learned from: a final model); monitoring only, never used to pick a "
+                   "checkpoint")
     p.add_argument("--resume", action="store_true", help="continue OUT/model.pt")
     return p
 

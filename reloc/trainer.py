@@ -111,14 +111,21 @@ class TrainConfig:
 
 
 # ----------------------------------------------------------------------------- data and scene
+def training_split(val_split: str | None) -> str:
+    """The frames held out as validation are not learned from; validating on another split (or on none),
+    the model learns from every training frame of the dataset."""
+    return "train" if val_split == "val" else "trainval"
+
+
 def open_splits(dataset_path: str | Path, val_split: str | None) -> tuple[Dataset, Dataset | None]:
-    train_set = open_dataset(dataset_path, "train")
+    try:
+        val_set = open_dataset(dataset_path, val_split) if val_split else None
+    except MissingSplitError:
+        val_set = None  # no such split (too few frames to hold one out): no validation, every frame trains
+    train_set = open_dataset(dataset_path, training_split(val_split if val_set else None))
     if len(train_set) < 2:
         raise DatasetError(f"{dataset_path}: the train split has {len(train_set)} frame(s); need at least 2")
-    try:
-        return train_set, open_dataset(dataset_path, val_split) if val_split else None
-    except MissingSplitError:
-        return train_set, None  # no such split: train without validation (a broken one is an error)
+    return train_set, val_set
 
 
 def load_images(dataset: Dataset, preprocessor: Preprocessor, desc: str) -> list[np.ndarray]:
@@ -209,7 +216,7 @@ class Trainer:
     epoch by epoch and rewrites OUT/model.pt (and the optimiser state, for ``resume``) after each."""
 
     def __init__(self, dataset_path: str | Path, out_dir: str | Path, cfg: TrainConfig,
-                 val_split: str | None = "test", resume: bool = False, quiet: bool = False):
+                 val_split: str | None = "val", resume: bool = False, quiet: bool = False):
         if cfg.threads:
             torch.set_num_threads(cfg.threads)
         self.cfg, self.quiet = cfg, quiet
@@ -238,7 +245,8 @@ class Trainer:
             progress = restore(self.ckpt_path, self.state_path, self.model, self.optimizer, self.scheduler,
                                self.loss_fn)
         self.meta = {"config": asdict(cfg), "beta": beta, "units": train_set.units, "dataset": str(dataset_path),
-                     "dataset_format": train_set.format, "n_train": len(train_set), "scene": stats,
+                     "dataset_format": train_set.format, "train_split": train_set.split,
+                     "val_split": self.val_set.split if self.val_set else None, "n_train": len(train_set), "scene": stats,
                      "reloc_version": reloc.__version__, **progress}
         self.ckpt = Checkpoint(self.model, self.preprocessor.config, self.meta, train_set.positions,
                                train_set.quaternions, train_set.intrinsics, mean_img)
@@ -300,7 +308,7 @@ class Trainer:
 
 
 def train(dataset_path: str | Path, out_dir: str | Path, cfg: TrainConfig | None = None,
-          val_split: str | None = "test", resume: bool = False, quiet: bool = False) -> Path:
+          val_split: str | None = "val", resume: bool = False, quiet: bool = False) -> Path:
     """Train and return the path of the checkpoint (and with ``cfg.map`` build its map beside it).
     Raises DatasetError/CheckpointError on bad input."""
     cfg = cfg or TrainConfig()

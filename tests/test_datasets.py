@@ -18,8 +18,29 @@ from reloc.geometry import (
 )
 
 
+def test_validation_is_whole_blocks_of_training_frames_never_trained_on(rooftop):
+    listed = [f.name for f in open_dataset(rooftop, "trainval").frames]
+    train, val = ([f.name for f in open_dataset(rooftop, s).frames] for s in ("train", "val"))
+    assert (len(train), len(val)) == (192, 40) and sorted(train + val) == sorted(listed)
+    # every 5th block of 10 training frames: four blocks of consecutive frames, as the test blocks are
+    blocks = [val[i:i + 10] for i in range(0, 40, 10)]
+    assert blocks[0] == listed[40:50] and all(b == listed[listed.index(b[0]):listed.index(b[0]) + 10] for b in blocks)
+    assert open_dataset(rooftop, "val").split == "val"
+
+
+def test_too_few_training_frames_hold_out_no_validation(tmp_path):
+    from reloc import synth
+    from reloc.datasets import MissingSplitError
+
+    scene = synth.write_demo_dataset(tmp_path / "scene", step=8, size=(64, 48))
+    n = len(open_dataset(scene, "trainval"))
+    assert n < 50 and len(open_dataset(scene, "train")) == n
+    with pytest.raises(MissingSplitError, match="too few to hold out a validation split"):
+        open_dataset(scene, "val")
+
+
 def test_rooftop_nerfstudio_split_and_intrinsics(rooftop):
-    train, test = open_dataset(rooftop, "train"), open_dataset(rooftop, "test")
+    train, test = open_dataset(rooftop, "trainval"), open_dataset(rooftop, "test")
     assert (train.format, len(train), len(test)) == ("nerfstudio", 232, 70)
     assert {f.name for f in train.frames}.isdisjoint(f.name for f in test.frames)
     assert test.frames[0].name == "images/frame_00031.png"  # sorted in video order

@@ -38,19 +38,20 @@ def test_a_few_steps_lower_the_loss(rooftop_frames, head, optimizer, lr):
 def tiny_checkpoint(rooftop, tmp_path_factory):
     out = tmp_path_factory.mktemp("run")
     cfg = TrainConfig(**TINY, epochs=2, max_steps=3, val_every=1)
-    path = train_mod.train(rooftop, out, cfg, val_split="test", quiet=True)
-    return path
+    return train_mod.train(rooftop, out, cfg, quiet=True)  # validated on the held-out blocks (default)
 
 
 def test_train_writes_a_self_contained_checkpoint(tiny_checkpoint, rooftop):
     ckpt = load_checkpoint(tiny_checkpoint)
-    assert ckpt.meta["model"] == {"backbone": "efficientnet_lite0", "head": "anchor", "anchors": 232, "dropout": 0.0}
-    assert ckpt.meta["n_train"] == 232 and ckpt.preprocess.crop_size == 56
-    assert ckpt.train_positions.shape == (232, 3) and ckpt.train_features.shape == (232, 2048)
+    # learned from the 192 training frames left after the 40 validation frames were held out
+    assert ckpt.meta["model"] == {"backbone": "efficientnet_lite0", "head": "anchor", "anchors": 192, "dropout": 0.0}
+    assert (ckpt.meta["train_split"], ckpt.meta["val_split"]) == ("train", "val")
+    assert ckpt.meta["n_train"] == 192 and ckpt.preprocess.crop_size == 56
+    assert ckpt.train_positions.shape == (192, 3) and ckpt.train_features.shape == (192, 2048)
     assert ckpt.intrinsics.width == 480
     # one anchor per training camera: every anchor is a training camera centre
     d = np.linalg.norm(ckpt.model.anchors.numpy()[:, None] - ckpt.train_positions[None], axis=2)
-    assert d.min(1).max() < 1e-5 and len(np.unique(d.argmin(1))) == 232
+    assert d.min(1).max() < 1e-5 and len(np.unique(d.argmin(1))) == 192
     history = json.loads((tiny_checkpoint.parent / "history.json").read_text())
     assert "val_position_median" in history[-1] and "l_anchor" in history[-1] and "l_pos" not in history[-1]
     assert (tiny_checkpoint.parent / "train_state.pt").is_file()
@@ -73,7 +74,7 @@ def test_resume_continues_from_the_saved_epoch(tiny_checkpoint, rooftop, tmp_pat
     shutil.copytree(tiny_checkpoint.parent, run)
     before = load_checkpoint(run / "model.pt").meta["epoch"]
     cfg = TrainConfig(**TINY, epochs=before + 1, max_steps=0, val_every=0)
-    train_mod.train(rooftop, run, cfg, val_split=None, resume=True, quiet=True)
+    train_mod.train(rooftop, run, cfg, resume=True, quiet=True)
     resumed = load_checkpoint(run / "model.pt").meta
     assert resumed["epoch"] == before + 1 and len(resumed["history"]) == before + 1
 

@@ -1,7 +1,15 @@
-"""Dataset readers behind one entry point: ``open_dataset(path, split)`` detects the layout."""
+"""Dataset readers behind one entry point: ``open_dataset(path, split)`` detects the layout.
+
+Splits: a dataset lists its ``train`` and ``test`` frames; reloc holds out whole blocks of consecutive
+training frames as ``val`` (every VALIDATION_EVERY-th block of VALIDATION_BLOCK), so that every choice is
+made on frames the model and the map never saw and the test split is only reported. ``train`` is what is
+left for learning, ``trainval`` the dataset's whole training listing (for a final model), ``all`` every
+frame.
+"""
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 from reloc.datasets.base import Dataset, DatasetError, Frame, Intrinsics, MissingSplitError
@@ -13,7 +21,10 @@ from reloc.datasets.readers import (
     read_sevenscenes,
 )
 
-SPLITS = ("train", "test", "all")
+SPLITS = ("train", "val", "trainval", "test", "all")
+# Blocks of 10 frames, every 5th held out: gaps between training stretches, as rooftop's test blocks are
+# (every 4th of 10), so validation asks the same question as the test (interpolate along the path).
+VALIDATION_BLOCK, VALIDATION_EVERY = 10, 5
 READERS = {
     "nerfstudio": read_nerfstudio,
     "cambridge": read_cambridge,
@@ -40,13 +51,29 @@ def detect_format(root: Path) -> str:
     )
 
 
+def validation_blocks(n_frames: int) -> list[bool]:
+    """For each of ``n_frames`` training frames in capture order: does it belong to the validation split?
+    Fewer than VALIDATION_EVERY blocks give no validation frames (the frames are too few to spare)."""
+    return [(i // VALIDATION_BLOCK) % VALIDATION_EVERY == VALIDATION_EVERY - 1 for i in range(n_frames)]
+
+
 def open_dataset(path: str | Path, split: str = "train") -> Dataset:
-    """The ``split`` ("train", "test" or "all") of the dataset at ``path``, whatever its layout."""
+    """The ``split`` (one of SPLITS) of the dataset at ``path``, whatever its layout."""
     root = Path(path)
     fmt = detect_format(root)
     if split not in SPLITS:
         raise DatasetError(f"unknown split {split!r}; expected one of {', '.join(SPLITS)}")
-    return READERS[fmt](root, split)
+    if split in ("test", "all"):
+        return READERS[fmt](root, split)
+    listed = READERS[fmt](root, "train")
+    if split == "trainval":
+        return replace(listed, split=split)
+    held_out = validation_blocks(len(listed.frames))
+    if split == "val" and not any(held_out):
+        raise MissingSplitError(f"{root}: {len(listed.frames)} training frames are too few to hold out a "
+                                f"validation split (blocks of {VALIDATION_BLOCK}, every {VALIDATION_EVERY}th)")
+    frames = [f for f, v in zip(listed.frames, held_out) if v == (split == "val")]
+    return replace(listed, split=split, frames=frames)
 
 
 def parse_dataset_spec(spec: str, default_split: str = "test") -> tuple[Path, str]:
@@ -59,6 +86,7 @@ def parse_dataset_spec(spec: str, default_split: str = "test") -> tuple[Path, st
 
 __all__ = [
     "READERS",
+    "SPLITS",
     "Dataset",
     "DatasetError",
     "Frame",
@@ -67,4 +95,5 @@ __all__ = [
     "detect_format",
     "open_dataset",
     "parse_dataset_spec",
+    "validation_blocks",
 ]
