@@ -4,7 +4,7 @@ Structure from motion (pycolmap) on a video of the place gives every frame a cam
 poses become a dataset folder that ``reloc.train`` and ``reloc.evaluate`` open directly:
 
     VIDEO or image folder ─► sharpest frame per 1/fps window ─► SIFT ─► pairs (video neighbours +
-    loop closures by retrieval) ─► matching ─► focal length from the view graph ─► global mapping
+    loop closures by retrieval on the scene's own visual words) ─► matching ─► focal length from the view graph ─► global mapping
     (largest model kept) ─► drop frames that jump away from their neighbours ─► grow the missing
     frames back from their neighbours (PnP) ─► bundle adjustment ─► the lens (OPENCV: k1, k2, p1, p2)
     refined in a last bundle adjustment
@@ -25,12 +25,14 @@ from __future__ import annotations
 
 import argparse
 import json
+import multiprocessing
 import os
 import shutil
 import sys
 import tempfile
 import time
 from collections import Counter
+from concurrent.futures import ProcessPoolExecutor
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -62,7 +64,7 @@ from reloc.sfm.mapping import (
 )
 from reloc.sfm.match import match_pairs, verified_name_pairs
 from reloc.sfm.pairs import sequential_pairs, unique_pairs
-from reloc.sfm.retrieval import build_vocabulary, match_by_retrieval
+from reloc.sfm.retrieval import retrieval_pairs
 
 DEFAULT_FPS = 2.0
 TEST_FOLDER = "test"
@@ -251,13 +253,15 @@ def match_everything(db: Path, work: Path, names: list[str], test_names: list[st
     with stages.stage("matching", len(pairs), "pair") as bar:
         match_pairs(db, pairs, work, o, progress=bar.update)
     queries = names[:: max(1, o.loop_period)] + test_names if o.loop_candidates > 0 else []
+    loops = []
     if queries:
         # the nearest neighbours in time come back first; ask for enough to reach past them
         num_images = o.loop_candidates + 2 * o.overlap
-        with stages.stage("loops", len(queries), "query") as bar:
-            vocabulary = build_vocabulary(db, work / "vocabulary.bin", o)
-            match_by_retrieval(db, vocabulary, queries, num_images, work, o, progress=bar.update)
-    return {"sequential_pairs": len(pairs), "retrieval_queries": len(queries),
+        matched = set(pairs)
+        loops = [p for p in unique_pairs(retrieval_pairs(db, queries, num_images, o)) if p not in matched]
+        with stages.stage("loops", len(loops), "pair") as bar:
+            match_pairs(db, loops, work, o, progress=bar.update)
+    return {"sequential_pairs": len(pairs), "retrieval_queries": len(queries), "retrieval_pairs": len(loops),
             "verified_pairs": len(verified_name_pairs(db, o.min_num_matches))}
 
 
@@ -460,19 +464,10 @@ def label(source: str | Path, out: str | Path, cfg: LabelConfig | None = None,
         raise LabelError(f"{out} already exists (use --overwrite to replace it)")
     if cfg.fps <= 0:
         raise LabelError(f"--fps must be positive, got {cfg.fps:g}")
-    cv2.setNumThreads(max(1, cfg.sfm.threads))
-    set_colmap_logging(cfg.verbose)
-    reset_random_state(cfg.sfm.seed)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".partial", dir=out.parent))
-    stages = Stages(quiet)
     try:
-        try:
-            report = build_dataset(source, tmp, cfg, Path(test_source) if test_source else None, stages)
-        except (SfmError, RuntimeError) as e:  # pycolmap reports its failures as RuntimeError
-            raise LabelError(f"{source}: structure from motion failed: {e}") from None
-        for key, t in (("seconds", stages.seconds), ("cpu_seconds", stages.cpu_seconds)):
-            report[key] = {k: round(v, 2) for k, v in t.items()} | {"total": round(sum(t.values()), 2)}
+        report = build_in_a_new_process(source, tmp, cfg, Path(test_source) if test_source else None, quiet)
         report["load_average"] = [round(v, 2) for v in os.getloadavg()]
         (tmp / "label.json").write_text(json.dumps(report, indent=1) + "\n")
         if out.exists():  # --overwrite: swap in the new folder, then drop the old one
@@ -485,6 +480,33 @@ def label(source: str | Path, out: str | Path, cfg: LabelConfig | None = None,
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+    return report
+
+
+def build_in_a_new_process(source: Path, tmp: Path, cfg: LabelConfig, test_source: Path | None,
+                           quiet: bool) -> dict:
+    """:func:`build_dataset` in a Python process of its own, so that every labelling starts from the same
+    COLMAP state: its random generators, thread pools and whatever it sets up on first use live for the
+    whole process. With AVX2 kernels the second labelling in one process gave another model (0.19 units
+    on the small walk of the tests; the retrieval chose one pair differently), while the first labelling
+    of every process agreed (docs/experiments.md). Costs a few seconds of start-up."""
+    context = multiprocessing.get_context("spawn")  # a fork would inherit the caller's COLMAP state
+    with ProcessPoolExecutor(max_workers=1, mp_context=context) as pool:
+        return pool.submit(build_and_time, source, tmp, cfg, test_source, quiet).result()
+
+
+def build_and_time(source: Path, tmp: Path, cfg: LabelConfig, test_source: Path | None, quiet: bool) -> dict:
+    """:func:`build_dataset` with the process set up for it; the report gets the stages' times."""
+    cv2.setNumThreads(max(1, cfg.sfm.threads))
+    set_colmap_logging(cfg.verbose)
+    reset_random_state(cfg.sfm.seed)
+    stages = Stages(quiet)
+    try:
+        report = build_dataset(source, tmp, cfg, test_source, stages)
+    except (SfmError, RuntimeError) as e:  # pycolmap reports its failures as RuntimeError
+        raise LabelError(f"{source}: structure from motion failed: {e}") from None
+    for key, t in (("seconds", stages.seconds), ("cpu_seconds", stages.cpu_seconds)):
+        report[key] = {k: round(v, 2) for k, v in t.items()} | {"total": round(sum(t.values()), 2)}
     return report
 
 

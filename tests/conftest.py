@@ -9,6 +9,11 @@ ROOFTOP = SHARED_DATA / "rooftop"
 SEVENSCENES = SHARED_DATA / "7scenes-stairs-mini"
 
 torch.set_num_threads(2)
+# pycolmap loaded as reloc loads it (one OpenMP thread inside it, for repeatable labelling) before any test
+# imports it directly
+from reloc.sfm import _pycolmap
+
+_pycolmap()
 
 
 def require(path: Path) -> Path:

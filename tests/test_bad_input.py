@@ -315,7 +315,7 @@ def test_ctrl_c_mid_label_leaves_nothing(tmp_path, capsys, monkeypatch):
         (tmp / "half_written.txt").write_text("x")
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(label, "build_dataset", interrupted)
+    monkeypatch.setattr(label, "build_in_a_new_process", interrupted)
     video = bad.write_video(tmp_path / "v.mp4")
     code, _, err = call(label, [video, "--out", tmp_path / "ds", "--quiet"], capsys)
     assert_one_error(code, err, 130, mentions="interrupted")

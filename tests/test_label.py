@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import shutil
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -161,6 +162,7 @@ def test_video_keyframes_are_numbered_by_video_frame(tmp_path, rooftop):
 
 
 # ----------------------------------------------------------------------------- SfM on real frames
+WALK_OPTIONS = SfmOptions(overlap=6, loop_candidates=4)  # a short walk: fewer neighbours and loop candidates
 @pytest.fixture(scope="module")
 def small_walk(rooftop, tmp_path_factory):
     """24 rooftop frames as the main "video" (a folder) and 6 others as a separate test walk."""
@@ -170,8 +172,7 @@ def small_walk(rooftop, tmp_path_factory):
         for n in names:
             shutil.copy(rooftop / "images" / n, root / folder / n)
     out = root / "datasets" / "walk"
-    # one thread: bitwise repeatable (two threads repeat to ~1e-9 units), and the checks below are strict
-    cfg = LabelConfig(rrd=str(root / "walk.rrd"), sfm=SfmOptions(threads=1, overlap=6, loop_candidates=4))
+    cfg = LabelConfig(rrd=str(root / "walk.rrd"), sfm=WALK_OPTIONS)  # the default thread count
     report = label(root / "train", out, cfg, test_source=root / "test")
     return out, report
 
@@ -203,14 +204,14 @@ def test_label_registers_the_walk_and_matches_the_reference(small_walk, rooftop)
 
 def test_labelling_again_in_one_process_overwrites_with_the_same_poses(small_walk, tmp_path):
     """A second label() call in the same process replaces an existing dataset (--overwrite) and gives
-    exactly the first call's poses: COLMAP's process-wide random generator is reseeded (without it these
-    frames came out up to 0.04 units apart)."""
+    exactly the first call's poses, with the default thread count: every stage that draws from COLMAP's
+    process-wide random generator reseeds it, and mapping runs on one thread (docs/experiments.md)."""
     out, _ = small_walk
     root = out.parents[1]
     again = tmp_path / "walk"
     shutil.copytree(out, again)
     (again / "stale.txt").write_text("from an earlier run")
-    cfg = LabelConfig(overwrite=True, sfm=SfmOptions(threads=1, overlap=6, loop_candidates=4))
+    cfg = LabelConfig(overwrite=True, sfm=WALK_OPTIONS)
     label(root / "train", again, cfg, test_source=root / "test")
     assert not (again / "stale.txt").exists() and not leftovers(tmp_path)
     first = {f.name: f.pose for f in open_dataset(out, "all").frames}
@@ -221,30 +222,81 @@ def test_labelling_again_in_one_process_overwrites_with_the_same_poses(small_wal
         np.testing.assert_array_equal(second[name].quaternion, pose.quaternion)
 
 
-def test_register_missing_grows_frames_back_from_their_neighbours(small_walk):
-    import pycolmap
+def test_labelling_in_a_new_process_writes_the_same_poses(small_walk, tmp_path):
+    """``python -m reloc.label`` in a process of its own writes poses.txt byte for byte as the fixture's
+    call did in this one (the printed digits: 1e-9)."""
+    import subprocess
+    import sys
 
     out, _ = small_walk
+    root = out.parents[1]
+    o = WALK_OPTIONS
+    subprocess.run([sys.executable, "-m", "reloc.label", str(root / "train"), "--test-video", str(root / "test"),
+                    "--out", str(tmp_path / "walk"), "--overlap", str(o.overlap), "--loop-candidates",
+                    str(o.loop_candidates), "--quiet"], check=True, capture_output=True)
+    assert (tmp_path / "walk" / "poses.txt").read_text() == (out / "poses.txt").read_text()
+
+
+# The repairs must hold when the floats change in the last bits: another CPU's kernels give another model
+# of the same frames (1.45 units off on an AMD EPYC where this Xeon's model gave 0.1). Each repair therefore
+# runs on the walk labelled with three seeds (three slightly different models) and must meet the
+# user-level bounds on every one.
+REPAIR_SEEDS = (0, 1, 2)
+
+
+@pytest.fixture(scope="module")
+def walk_models(small_walk, tmp_path_factory):
+    """seed -> the small walk's dataset folder labelled with that seed (seed 0: the fixture's)."""
+    out, _ = small_walk
+    root, made = out.parents[1], {0: out}
+
+    def labelled(seed: int) -> Path:
+        if seed not in made:
+            made[seed] = tmp_path_factory.mktemp(f"walk_seed{seed}") / "walk"
+            label(root / "train", made[seed], LabelConfig(sfm=replace(WALK_OPTIONS, seed=seed)),
+                  test_source=root / "test")
+        return made[seed]
+
+    return labelled
+
+
+def walk_model(walk_models, seed: int):
+    """The walk labelled with ``seed``: its folder, model, poses, train frames in order and options."""
+    import pycolmap
+
+    out = walk_models(seed)
     model = pycolmap.Reconstruction(str(out / "sparse" / "0"))
     before = camera_poses(model)
     names = sorted(n for n in before if not n.startswith("test/"))
-    dropped = names[10:13]  # three frames in a row, regrown from both sides
-    kept = [n for n in names if n not in dropped]
-    for name in dropped:
-        model.deregister_frame(model.find_image_with_name(name).frame_id)
-    added = register_missing(out / "database.db", model, names, SfmOptions(threads=1))  # 1: repeatable
-    assert sorted(added) == dropped
+    return out, model, before, names, replace(WALK_OPTIONS, seed=seed)
+
+
+def assert_grown_back(model, before, names, grown, max_fraction=0.02, max_turn_deg=1.0):
+    """Each grown-back frame within ``max_fraction`` of the extent of where it was, after a similarity fitted
+    to the frames that stayed (the final bundle adjustment moves the whole model a little), and turned by
+    less than ``max_turn_deg`` relative to the nearest frame that stayed."""
     after = camera_poses(model)
-    # the final bundle adjustment moves the whole model a little: compare in the frame of the kept frames
+    kept = [n for n in names if n not in grown]
     sim = umeyama_sim3(np.array([after[n].position for n in kept]), np.array([before[n].position for n in kept]))
     extent = np.ptp([p.position for p in before.values()], axis=0).max()
-    anchor = names[9]  # rotations relative to a kept neighbour do not depend on the alignment
-    for name in dropped:
-        assert np.linalg.norm(sim.apply_points(after[name].position[None])[0] - before[name].position) < 0.02 * extent
+    for name in grown:
+        error = np.linalg.norm(sim.apply_points(after[name].position[None])[0] - before[name].position)
+        assert error < max_fraction * extent, (name, error / extent)
+        anchor = min(kept, key=lambda n: abs(names.index(n) - names.index(name)))
         turn_before = before[anchor].rotation.T @ before[name].rotation
         turn_after = after[anchor].rotation.T @ after[name].rotation
         angle = np.degrees(np.arccos(np.clip((np.trace(turn_before.T @ turn_after) - 1) / 2, -1, 1)))
-        assert angle < 1.0
+        assert angle < max_turn_deg, (name, angle)
+
+
+@pytest.mark.parametrize("seed", REPAIR_SEEDS)
+def test_register_missing_grows_frames_back_from_their_neighbours(walk_models, seed):
+    out, model, before, names, options = walk_model(walk_models, seed)
+    dropped = names[10:13]  # three frames in a row, regrown from both sides
+    for name in dropped:
+        model.deregister_frame(model.find_image_with_name(name).frame_id)
+    assert sorted(register_missing(out / "database.db", model, names, options)) == dropped
+    assert_grown_back(model, before, names, dropped)
 
 
 def test_the_lens_pass_recovers_a_phone_lens_that_mapping_modelled_with_one_term():
@@ -262,7 +314,7 @@ def test_the_lens_pass_recovers_a_phone_lens_that_mapping_modelled_with_one_term
     camera = next(iter(model.cameras.values()))
     camera.model, camera.params = pycolmap.CameraModelId.SIMPLE_RADIAL, [421.0, 240.0, 135.0, 0.02]
     model.cameras[camera.camera_id] = camera
-    refine_lens(model, SfmOptions(threads=1))
+    refine_lens(model, SfmOptions())
     camera = next(iter(model.cameras.values()))
     assert camera.model.name == "OPENCV"
     fx, fy, cx, cy, k1, k2, p1, p2 = camera.params
@@ -270,31 +322,22 @@ def test_the_lens_pass_recovers_a_phone_lens_that_mapping_modelled_with_one_term
     assert abs(k1 - 0.088) < 0.005 and abs(k2 + 0.181) < 0.01 and max(abs(p1), abs(p2)) < 1e-3
 
 
-def test_frames_whose_points_are_gone_grow_back_from_low_parallax_points(small_walk):
+@pytest.mark.parametrize("seed", REPAIR_SEEDS)
+def test_frames_whose_points_are_gone_grow_back_from_low_parallax_points(walk_models, seed):
     """The first six frames taken out with every 3D point they saw: no point is left for them, and new
     ones between the kept frames must be triangulated. Under a 60° minimum none is (nothing grows back);
     the second try at 0.5° triangulates them and all six grow back, near where they were."""
-    import pycolmap
-
-    out, _ = small_walk
     for angles, grows_back in (((60.0,), False), ((60.0, 0.5), True)):
-        model = pycolmap.Reconstruction(str(out / "sparse" / "0"))
-        before = camera_poses(model)
-        names = sorted(n for n in before if not n.startswith("test/"))
+        out, model, before, names, options = walk_model(walk_models, seed)
         dropped = names[:6]
         seen = {p.point3D_id for n in dropped for p in model.find_image_with_name(n).points2D if p.has_point3D()}
         for point in seen:
             model.delete_point3D(point)
         for name in dropped:
             model.deregister_frame(model.find_image_with_name(name).frame_id)
-        added = register_missing(out / "database.db", model, names, SfmOptions(threads=1), angles_deg=angles)
+        added = register_missing(out / "database.db", model, names, options, angles_deg=angles)
         assert sorted(added) == (dropped if grows_back else [])
-    after = camera_poses(model)
-    kept = [n for n in names if n not in dropped]
-    sim = umeyama_sim3(np.array([after[n].position for n in kept]), np.array([before[n].position for n in kept]))
-    extent = np.ptp([p.position for p in before.values()], axis=0).max()
-    for name in dropped:
-        assert np.linalg.norm(sim.apply_points(after[name].position[None])[0] - before[name].position) < 0.02 * extent
+    assert_grown_back(model, before, names, dropped)
 
 
 def moved_to(rec, name: str, centre: np.ndarray) -> None:
@@ -319,29 +362,19 @@ def test_a_long_run_faster_than_the_walk_is_found_but_a_short_spurt_is_not():
     assert runs[0][1] == pytest.approx(3.0)
 
 
-def test_a_stretched_run_grows_back_to_scale(small_walk):
+@pytest.mark.parametrize("seed", REPAIR_SEEDS)
+def test_a_stretched_run_grows_back_to_scale(walk_models, seed):
     """The first 12 frames placed 2.5x farther apart (as global mapping did to rooftop's first stairs),
-    deregistered and grown back from the rest: back at their places."""
-    import pycolmap
-
-    out, report = small_walk
-    assert report["checks"]["stretched_runs_regrown"] == []
-    model = pycolmap.Reconstruction(str(out / "sparse" / "0"))
-    before = camera_poses(model)
-    names = sorted(n for n in before if not n.startswith("test/"))
+    deregistered and grown back from the rest, from one side only: back at their places."""
+    out, model, before, names, options = walk_model(walk_models, seed)
+    assert json.loads((out / "label.json").read_text())["checks"]["stretched_runs_regrown"] == []
     assert stretched_runs(model, names) == []
     anchor = before[names[11]].position
     for name in names[:11]:
         moved_to(model, name, anchor + 2.5 * (before[name].position - anchor))
     deregister(model, names[:11])
-    assert sorted(register_missing(out / "database.db", model, names, SfmOptions(threads=1))) == names[:11]
-    after = camera_poses(model)
-    kept = names[11:]
-    sim = umeyama_sim3(np.array([after[n].position for n in kept]), np.array([before[n].position for n in kept]))
-    extent = np.ptp([p.position for p in before.values()], axis=0).max()
-    stretched = np.linalg.norm(1.5 * (before[names[0]].position - anchor))
-    errors = [np.linalg.norm(sim.apply_points(after[n].position[None])[0] - before[n].position) for n in names[:11]]
-    assert max(errors) < 0.03 * extent < 0.2 * stretched  # grown 11 frames from one side: a little drift
+    assert sorted(register_missing(out / "database.db", model, names, options)) == names[:11]
+    assert_grown_back(model, before, names, names[:11])
 
 
 def turned_in_place(rec, name: str, degrees: float) -> None:

@@ -4,8 +4,8 @@ database file; poses leave as :class:`reloc.geometry.Pose`.
 
     images ──extract.extract_features──► database (keypoints, descriptors, one camera per sequence)
            ──pairs.sequential_pairs──► match.match_pairs ──► verified two-view geometries of neighbours
-           ──retrieval.build_vocabulary──► visual words of the scene's own descriptors (no download)
-           ──retrieval.match_by_retrieval──► loop closures, pairs between a second video and the first
+           ──retrieval.retrieval_pairs──► loop closures, pairs between a second video and the first, by
+               a bag of the scene's own visual words (no download) ──► match.match_pairs
            ──mapping.reconstruct──► largest pycolmap.Reconstruction (global mapping)
            ──mapping.register_missing / register_images──► the same model with more images
 
@@ -15,6 +15,8 @@ Known-pose triangulation and localisation against a map (the stream's) are ``rel
 
 from __future__ import annotations
 
+import os
+import sys
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
@@ -61,12 +63,26 @@ def chunks(items: Sequence, size: int) -> Iterable[Sequence]:
 
 
 def _pycolmap():
+    """pycolmap, loaded the one way reloc needs it loaded (every module gets it from here)."""
     # OpenCV must be loaded before pycolmap: pycolmap's wheel carries its own zlib, and when it is loaded
     # first, cv2.imwrite of a PNG aborts the process (double free in deflateEnd; pycolmap 4.2.1).
     import cv2  # noqa: F401
-    import pycolmap
 
-    return pycolmap
+    if "pycolmap" not in sys.modules:
+        # pycolmap brings its own OpenMP runtime, which reads OMP_NUM_THREADS once, when it is loaded.
+        # Left at every core, the code inside it that uses OpenMP (faiss, OpenBLAS) splits work as threads
+        # come free, so its sums depend on the schedule. One OpenMP thread there; COLMAP's own thread
+        # pools still use SfmOptions.threads, and torch keeps its own runtime.
+        previous = os.environ.get("OMP_NUM_THREADS")
+        os.environ["OMP_NUM_THREADS"] = "1"
+        try:
+            import pycolmap  # noqa: F401
+        finally:
+            if previous is None:
+                del os.environ["OMP_NUM_THREADS"]
+            else:
+                os.environ["OMP_NUM_THREADS"] = previous
+    return sys.modules["pycolmap"]
 
 
 def set_colmap_logging(verbose: bool) -> None:
@@ -78,8 +94,9 @@ def set_colmap_logging(verbose: bool) -> None:
 
 def reset_random_state(seed: int) -> None:
     """Seed COLMAP's process-wide random generator (and C's rand). The options' own seeds do not reach
-    every draw: without this, a second label() call in one process continues the first call's random
-    sequence and gives another model (32 rooftop frames: centres 0.088 units apart; reseeded: identical)."""
+    every draw, so every stage that draws from it reseeds it first: its result then depends on its inputs
+    alone, not on what ran before it in the process (without it, a second label() call gave another
+    model, and each COLMAP vocabulary built in one process differed from the one before it)."""
     _pycolmap().set_random_seed(seed)
 
 

@@ -7,14 +7,21 @@ from pathlib import Path
 
 import numpy as np
 
-from reloc.sfm import TO_OPENCV, SfmError, SfmOptions, _pycolmap
+from reloc.sfm import TO_OPENCV, SfmError, SfmOptions, _pycolmap, reset_random_state
 from reloc.sfm.extract import keypoint_counts
 from reloc.sfm.match import verified_name_pairs
+
+# Mapping, registration and bundle adjustment run on one thread whatever SfmOptions.threads says: with two,
+# Ceres and GLOMAP split their sums across threads as the threads come free, and the small rooftop walk of
+# the tests came out as another model on each of five runs in one process; with one, five of five agreed
+# to the bit (docs/experiments.md). Features and matching keep every thread: their results do not depend
+# on the schedule.
+MAPPING_THREADS = 1
 
 
 def _shared_options(options, opts: SfmOptions, names: Sequence[str] | None):
     """What the incremental (registration) and the global (mapping) pipeline options have in common."""
-    options.num_threads = opts.threads
+    options.num_threads = MAPPING_THREADS
     options.random_seed = opts.seed
     options.min_num_matches = opts.min_num_matches
     if names:
@@ -24,7 +31,7 @@ def _shared_options(options, opts: SfmOptions, names: Sequence[str] | None):
 
 def _pipeline_options(opts: SfmOptions, names: Sequence[str] | None):
     options = _shared_options(_pycolmap().IncrementalPipelineOptions(), opts, names)
-    options.mapper.num_threads = opts.threads  # as in _global_options: the stages' own seeds and threads
+    options.mapper.num_threads = MAPPING_THREADS  # as in _global_options: the stages' own seeds and threads
     options.mapper.random_seed = options.triangulation.random_seed = opts.seed
     # COLMAP 4's fallback registers frames from 2D-2D geometry alone; on low-parallax video it let
     # badly scaled poses into the model, so every frame here must see triangulated points.
@@ -40,7 +47,7 @@ def _global_options(opts: SfmOptions, names: Sequence[str] | None):
     # the top-level seed and thread count do not reach the stages' own options (pycolmap 4.2: all -1,
     # i.e. a random seed and every core); set each so that reruns make the same choices
     mapper = options.mapper
-    mapper.num_threads = opts.threads
+    mapper.num_threads = mapper.bundle_adjustment.ceres.solver_options.num_threads = MAPPING_THREADS
     for stage in (mapper, mapper.rotation_averaging, mapper.global_positioning, mapper.retriangulation):
         stage.random_seed = opts.seed
     options.mapper.global_positioning.use_gpu = False  # CPU build: skip the fallback warnings
@@ -75,6 +82,7 @@ def reconstruct(database: Path, image_dir: Path, out_dir: Path, opts: SfmOptions
     SfmError when no model could be started."""
     pycolmap = _pycolmap()
     out_dir.mkdir(parents=True, exist_ok=True)
+    reset_random_state(opts.seed)
     if calibrate and not opts.camera_params:
         calibrate_focal_lengths(database, opts)
     models = pycolmap.global_mapping(str(database), str(image_dir), str(out_dir),
@@ -108,7 +116,7 @@ def refine_lens(model, opts: SfmOptions) -> None:
     options.refine_focal_length = options.refine_extra_params = True
     options.refine_principal_point = False
     options.print_summary = False
-    options.ceres.solver_options.num_threads = opts.threads
+    options.ceres.solver_options.num_threads = MAPPING_THREADS
     pycolmap.bundle_adjustment(model, options)
 
 
@@ -136,6 +144,7 @@ def register_images(database: Path, image_dir: Path, model, new_names: Sequence[
     options.fix_existing_frames = True
     options.multiple_models = False  # grow the given model only
     callback = (lambda: progress(1)) if progress else None
+    reset_random_state(opts.seed)
     models = pycolmap.incremental_mapping(str(database), str(image_dir), str(out_dir), options=options,
                                           input_path=str(input_dir), next_image_callback=callback)
     return max(models.values(), key=lambda r: r.num_reg_images(), default=model)
@@ -170,8 +179,9 @@ def register_missing(database: Path, model, names_in_order: Sequence[str], opts:
         cache = pycolmap.DatabaseCache.create(db, cache_options)
     mapper = pycolmap.IncrementalMapper(cache)
     mapper.begin_reconstruction(model)
+    reset_random_state(opts.seed)
     options = pycolmap.IncrementalMapperOptions()
-    options.num_threads, options.random_seed = opts.threads, opts.seed
+    options.num_threads, options.random_seed = MAPPING_THREADS, opts.seed
     options.abs_pose_min_num_inliers = opts.reregister_min_inliers
     known = bool(opts.camera_params)
     options.abs_pose_refine_focal_length = options.abs_pose_refine_extra_params = not known
@@ -208,6 +218,7 @@ def register_missing(database: Path, model, names_in_order: Sequence[str], opts:
         added += grow(triangulation)
     if added:
         bundle = pycolmap.BundleAdjustmentOptions()
+        bundle.ceres.solver_options.num_threads = MAPPING_THREADS
         bundle.refine_principal_point = False
         bundle.refine_focal_length = bundle.refine_extra_params = not known
         triangulation = pycolmap.IncrementalTriangulatorOptions()  # COLMAP's defaults for the whole model
