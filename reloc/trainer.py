@@ -117,11 +117,18 @@ def training_split(val_split: str | None) -> str:
     return "train" if val_split == "val" else "trainval"
 
 
-def open_splits(dataset_path: str | Path, val_split: str | None) -> tuple[Dataset, Dataset | None]:
+def open_if_present(dataset_path: str | Path, split: str) -> Dataset | None:
+    """The split, or None where the dataset has none (a broken one is an error)."""
     try:
-        val_set = open_dataset(dataset_path, val_split) if val_split else None
+        return open_dataset(dataset_path, split)
     except MissingSplitError:
-        val_set = None  # no such split (too few frames to hold one out): no validation, every frame trains
+        return None
+
+
+def open_splits(dataset_path: str | Path, val_split: str | None) -> tuple[Dataset, Dataset | None]:
+    """(train, validation) sets; no validation where the split is missing (too few frames to hold out)."""
+    open_if_present(dataset_path, "test")  # a broken test listing is named now, not after the training
+    val_set = open_if_present(dataset_path, val_split) if val_split else None
     train_set = open_dataset(dataset_path, training_split(val_split if val_set else None))
     if len(train_set) < 2:
         raise DatasetError(f"{dataset_path}: the train split has {len(train_set)} frame(s); need at least 2")
