@@ -38,7 +38,10 @@ class SfmError(RuntimeError):
 
 @dataclass
 class SfmOptions:
-    threads: int = 2
+    # One thread by default: with two, features and matching ran 1.5-2x faster but under a loaded CPU the
+    # same input gave poses ~1e-3 units apart (the suite's small walk, docs/experiments.md); labelling
+    # must give the same dataset twice. --threads 2 trades that for speed.
+    threads: int = 1
     max_image_size: int = 1600  # SIFT runs on images downscaled to this longest side
     max_num_features: int = 8192
     # SIFT's default DoG threshold (0.0067) keeps too few low-contrast near-field features at video

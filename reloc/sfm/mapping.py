@@ -13,9 +13,7 @@ from reloc.sfm.match import verified_name_pairs
 
 # Mapping, registration and bundle adjustment run on one thread whatever SfmOptions.threads says: with two,
 # Ceres and GLOMAP split their sums across threads as the threads come free, and the small rooftop walk of
-# the tests came out as another model on each of five runs in one process; with one, five of five agreed
-# to the bit (docs/experiments.md). Features and matching keep every thread: their results do not depend
-# on the schedule.
+# the tests came out as another model on each of five runs in one process (docs/experiments.md).
 MAPPING_THREADS = 1
 
 
