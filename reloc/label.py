@@ -4,10 +4,10 @@ Structure from motion (pycolmap) on a video of the place gives every frame a cam
 poses become a dataset folder that ``reloc.train`` and ``reloc.evaluate`` open directly:
 
     VIDEO or image folder ─► sharpest frame per 1/fps window ─► SIFT ─► pairs (video neighbours +
-    loop closures by retrieval on the scene's own visual words) ─► matching ─► focal length from the view graph ─► global mapping
-    (largest model kept) ─► drop frames that jump away from their neighbours ─► grow the missing
-    frames back from their neighbours (PnP) ─► bundle adjustment ─► the lens (OPENCV: k1, k2, p1, p2)
-    refined in a last bundle adjustment
+    loop closures by retrieval on the scene's own visual words) ─► matching ─► focal length from the
+    view graph ─► global mapping (largest model kept) ─► drop frames that jump away from their
+    neighbours ─► grow the missing frames back from their neighbours (PnP) ─► bundle adjustment ─► the
+    lens (OPENCV: k1, k2, p1, p2) refined in a last bundle adjustment
     [--test-video ─► its frames registered into the same model, train poses fixed]
     ─► world frame (up = +z, optional metric scale) ─► OUT/ (COLMAP model, images, poses, split)
 
