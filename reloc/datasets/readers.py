@@ -1,4 +1,5 @@
-"""One small reader per dataset layout; open_dataset picks one and checks the split (train, test, all)."""
+"""One small reader per dataset layout, each reading the listed train and test splits (and all);
+open_dataset picks one, checks the split and carves val / train / trainval from the listed train."""
 
 from __future__ import annotations
 
