@@ -29,12 +29,12 @@ import numpy as np
 import torch
 from common import ROOT, default_model  # also puts the project root on sys.path
 
-from reloc.checkpoint import load_checkpoint
 from reloc.datasets import open_dataset
-from reloc.map import Map
-from reloc.predict import Predictor
-from reloc.preprocess import load_rgb
-from reloc.run import RunOptions, load_map, run
+from reloc.posenet.checkpoint import load_checkpoint
+from reloc.posenet.predict import Predictor
+from reloc.posenet.preprocess import load_rgb
+from reloc.stream.map_store import Map
+from reloc.stream.relocalize import RunOptions, load_map, run
 from reloc.stream.sources import VideoSource
 from reloc.stream.timing import STAGES, streaming_threads
 from reloc.stream.tum import WithGroundTruth, write_tum

@@ -34,9 +34,9 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from reloc import synth_orbit
 from reloc.geometry import Pose, quat_conjugate, quat_multiply, rotation_error_deg, umeyama_sim3
-from reloc.label import LabelConfig, LabelError, label
+from reloc.label.pipeline import LabelConfig, LabelError, label
+from reloc.synthetic import orbit as synth_orbit
 
 FULL = {"orbit": (600, (640, 480)), "ring": (47, (640, 480))}  # (frames or stills, size)
 SMALL = {"orbit": (240, (320, 240)), "ring": (16, (320, 240))}

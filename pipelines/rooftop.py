@@ -18,8 +18,9 @@ from pathlib import Path
 
 import numpy as np
 
-from reloc import evaluate, train
-from reloc.checkpoint import load_checkpoint
+from reloc.posenet import evaluate
+from reloc.posenet import trainer as train
+from reloc.posenet.checkpoint import load_checkpoint
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -22,8 +22,8 @@ from pathlib import Path
 
 from common import ROOT, default_model  # also puts the project root on sys.path
 
-from reloc.checkpoint import load_checkpoint
-from reloc.run import RunOptions, load_map, run
+from reloc.posenet.checkpoint import load_checkpoint
+from reloc.stream.relocalize import RunOptions, load_map, run
 from reloc.stream.sources import open_source
 
 ROWS = (("raw", "PoseNet raw"), ("posenet_filtered", "PoseNet filtered"), ("refined", "refined"),

@@ -39,8 +39,8 @@ sys.path.insert(0, str(ROOT))
 
 from reloc.datasets import open_dataset
 from reloc.geometry import rotation_error_deg, umeyama_sim3
-from reloc.label import LabelConfig, LabelError, label
-from reloc.sfm import SfmOptions
+from reloc.label.pipeline import LabelConfig, LabelError, label
+from reloc.label.sfm import SfmOptions
 
 REFERENCE = ROOT.parent / "shared" / "data" / "rooftop"
 VIDEO_FPS = 10

@@ -26,11 +26,11 @@ import cv2
 import numpy as np
 from common import ROOT, default_model  # also puts the project root on sys.path
 
-from reloc.checkpoint import load_checkpoint
 from reloc.datasets import open_dataset
-from reloc.preprocess import load_rgb
-from reloc.recording import RECORD_SIZE
-from reloc.run import RunOptions, run
+from reloc.posenet.checkpoint import load_checkpoint
+from reloc.posenet.preprocess import load_rgb
+from reloc.stream.recording import RECORD_SIZE
+from reloc.stream.relocalize import RunOptions, run
 from reloc.stream.sources import Source, VideoSource
 
 FPS = 30

@@ -3,11 +3,12 @@
     p.add_argument("--fps", type=positive_float)           # "argument --fps: must be > 0, got '0'"
     sys.exit(run_main(main))                               # in ``if __name__ == "__main__":``
 
-``run_main`` turns an expected failure (bad data, checkpoint, source, option, an output that cannot be
-written, a full disk: ValueError and OSError, which every reloc error class derives from) into one
-``error: ...`` line and exit code 2; anything else into one line naming the log file that holds the
-traceback; Ctrl-C into a quiet exit 130. This module imports only the standard library: it is loaded
-before torch so that Ctrl-C during start-up is quiet too (see ``quiet_interrupts_until_main``).
+``run_main`` turns an expected failure (a ``reloc.errors.RelocError``: bad data, checkpoint, source or
+option; an ``OSError``: a missing file, an output that cannot be written, a full disk) into one
+``error: ...`` line and exit code 2; anything else (a bug, e.g. a numpy ValueError) into one line naming
+the log file that holds the traceback; Ctrl-C into a quiet exit 130. This module imports only the
+standard library and reloc.errors: it is loaded before torch so that Ctrl-C during start-up is quiet too
+(see ``quiet_interrupts_until_main``).
 """
 
 from __future__ import annotations
@@ -22,6 +23,8 @@ import threading
 import traceback
 from collections.abc import Callable, Sequence
 from pathlib import Path
+
+from reloc.errors import RelocError
 
 EXIT_ERROR = 2
 EXIT_INTERRUPTED = 130
@@ -85,6 +88,11 @@ def describe(error: BaseException) -> str:
     return str(error) or type(error).__name__
 
 
+def notes(error: BaseException) -> str:
+    """What the code that saw the error added to it (``add_note``), e.g. which output was kept."""
+    return "".join(f"; {note}" for note in getattr(error, "__notes__", ()))
+
+
 def _option_value(argv: Sequence[str], names: Sequence[str]) -> str | None:
     for i, arg in enumerate(argv):
         for name in names:
@@ -123,13 +131,13 @@ def run_main(main: Callable[[list[str] | None], int], argv: list[str] | None = N
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
-    except (ValueError, OSError) as e:
-        print(f"error: {describe(e)}", file=sys.stderr)
+    except (RelocError, OSError) as e:
+        print(f"error: {describe(e)}{notes(e)}", file=sys.stderr)
         return EXIT_ERROR
     except Exception as e:  # noqa: BLE001  (a bug: the traceback goes to a file, the console gets one line)
         args = sys.argv[1:] if argv is None else argv
         log = write_error_log(traceback.format_exc(), _option_value(args, OUTPUT_OPTIONS))
-        print(f"error: unexpected {type(e).__name__}: {e} (full traceback in {log})", file=sys.stderr)
+        print(f"error: unexpected {type(e).__name__}: {e}{notes(e)} (full traceback in {log})", file=sys.stderr)
         return 1
 
 

@@ -1,7 +1,7 @@
 """The no-argument demo of ``python -m reloc.run``: everything it needs is made here, nothing is read from
 outside the package.
 
-1. reloc.synth renders a textured room: a nerfstudio dataset (train + test views), the test trajectory as a
+1. reloc.synthetic.scene renders a textured room: a nerfstudio dataset (train + test views), the test trajectory as a
    video and its ground truth (TUM);
 2. reloc.train fits a small PoseNet on the train views (about two minutes on two CPU cores);
    both are cached under the user's cache directory, so the second run starts streaming at once;
@@ -17,12 +17,12 @@ import sys
 import time
 from pathlib import Path
 
-from reloc import synth
-from reloc.checkpoint import CheckpointError, load_checkpoint
-from reloc.map import MAP_META, build_map_for_model, map_folder_for
+from reloc.posenet.checkpoint import CheckpointError, load_checkpoint
+from reloc.posenet.trainer import TrainConfig, train
+from reloc.stream.map_store import MAP_META, build_map_for_model, map_folder_for
 from reloc.stream.sources import VideoSource
 from reloc.stream.tum import WithGroundTruth, read_tum
-from reloc.train import TrainConfig, train
+from reloc.synthetic import scene as synth
 
 # Small inputs and a frozen first half of the backbone: the model trains in minutes on a laptop CPU.
 # The affine head and no synthetic turns: the settings the demo's README numbers were measured with
@@ -81,7 +81,7 @@ def say(quiet: bool, message: str) -> None:
 
 
 def run_demo() -> int:
-    from reloc.run import RunOptions, load_map, report
+    from reloc.stream.relocalize import RunOptions, load_map, report
 
     scene, model = prepare()
     source = WithGroundTruth(VideoSource(scene / "test.mp4"), *read_tum(scene / "test_groundtruth.txt"))

@@ -12,131 +12,10 @@ anchor head, ``anchor_logits`` (N, A). The metadata also holds the checkpoint's 
 from __future__ import annotations
 
 import argparse
-import io
-import json
-import os
 import sys
-import warnings
-from pathlib import Path
 
-import torch
-from torch import nn
-
-import reloc
-from reloc.checkpoint import CheckpointError, file_sha256, load_checkpoint
-from reloc.predict import OUTPUTS
-
-FORMAT = "reloc-onnx"
-# 2: the "same" padding folded into each Conv (1.8x faster in ONNX Runtime); a graph of another version is
-# re-exported by cached_onnx like a stale one
-GRAPH_VERSION = "2"
-OPSET = 17
-
-
-class ExportError(ValueError):
-    """A model that cannot be exported, or an ONNX file that is not this checkpoint's graph."""
-
-
-class ExportedOutputs(nn.Module):
-    """The model's output dict as a tuple of the named outputs it has, in ``OUTPUTS`` order (ONNX outputs are
-    positional; anything else the model returns stays out of the graph)."""
-
-    def __init__(self, model: nn.Module, names: list[str]):
-        super().__init__()
-        self.model = model
-        self.names = names
-
-    def forward(self, images: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        out = self.model(images)
-        return tuple(out[name] for name in self.names)
-
-
-def output_names(model: nn.Module, crop_size: int) -> list[str]:
-    with torch.inference_mode():
-        out = model(torch.zeros(2, 3, crop_size, crop_size))
-    missing = [name for name in OUTPUTS[:3] if name not in out]
-    if missing:
-        raise ExportError(f"the model returns no {', '.join(missing)}: not a PoseNet this exporter knows")
-    return [name for name in OUTPUTS if name in out]
-
-
-def export_model(model: nn.Module, crop_size: int, out: str | Path, metadata: dict[str, str]) -> Path:
-    """Write ``model`` (in eval mode, float32) as ONNX to ``out``, with ``metadata`` in the graph's
-    metadata_props. The TorchScript exporter (``dynamo=False``) needs no onnxscript and gives outputs equal to
-    eager torch to float rounding."""
-    import onnx
-
-    model = model.eval().float()
-    names = output_names(model, crop_size)
-    wrapper = ExportedOutputs(model, names).eval()
-    buffer = io.BytesIO()
-    try:
-        with warnings.catch_warnings():
-            # the tracer's notes on shapes: the padding of each convolution is fixed for the crop size, which
-            # the graph's input fixes too; only the batch dimension varies
-            warnings.simplefilter("ignore")
-            torch.onnx.export(wrapper, (torch.zeros(1, 3, crop_size, crop_size),), buffer, dynamo=False,
-                              input_names=["images"], output_names=names, opset_version=OPSET,
-                              dynamic_axes={name: {0: "batch"} for name in ["images", *names]})
-    except Exception as e:  # any exporter failure is one clear message
-        raise ExportError(f"cannot export this model to ONNX: {type(e).__name__}: {str(e).splitlines()[0]}") from e
-    graph = onnx.load_from_string(buffer.getvalue())
-    for key, value in {"format": FORMAT, "graph_version": GRAPH_VERSION, **metadata}.items():
-        graph.metadata_props.add(key=key, value=value)
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    partial = out.with_name(out.name + ".partial")  # renamed into place: a reader never sees half a graph
-    partial.write_bytes(graph.SerializeToString())
-    os.replace(partial, out)
-    return out
-
-
-def checkpoint_metadata(checkpoint: str | Path, ckpt) -> dict[str, str]:
-    return {"checkpoint_sha256": file_sha256(checkpoint), "checkpoint": Path(checkpoint).name,
-            "code_version": reloc.__version__, "backbone": ckpt.model.config.backbone,
-            "preprocess": json.dumps(ckpt.preprocess.to_dict()),
-            "mean_image": "yes" if ckpt.mean_image is not None else "no"}
-
-
-def export_checkpoint(checkpoint: str | Path, out: str | Path | None = None, ckpt=None) -> Path:
-    """Export the checkpoint file (already loaded as ``ckpt``, or loaded here) to ``out`` (default: beside it,
-    ``.onnx``)."""
-    checkpoint = Path(checkpoint)
-    ckpt = ckpt or load_checkpoint(checkpoint)
-    out = Path(out) if out else checkpoint.with_suffix(".onnx")
-    return export_model(ckpt.model, ckpt.preprocess.crop_size, out, checkpoint_metadata(checkpoint, ckpt))
-
-
-def read_metadata(path: str | Path) -> dict[str, str]:
-    """The graph's metadata_props, read without the weights' tensors."""
-    import onnx
-
-    graph = onnx.load(str(path), load_external_data=False)
-    return {p.key: p.value for p in graph.metadata_props}
-
-
-def onnx_matches(path: Path, sha256: str) -> bool:
-    """Whether ``path`` is a reloc ONNX graph exported from the checkpoint with this hash."""
-    try:
-        meta = read_metadata(path)
-    except Exception:  # noqa: BLE001  (unreadable, truncated, not ONNX: not a match)
-        return False
-    return (meta.get("format") == FORMAT and meta.get("graph_version") == GRAPH_VERSION
-            and meta.get("checkpoint_sha256") == sha256)
-
-
-def cached_onnx(checkpoint: str | Path, ckpt=None, quiet: bool = False) -> Path:
-    """``model.onnx`` beside ``model.pt``, exported on first use; a graph of another checkpoint (stale or
-    foreign: its stored hash differs) is replaced, so a changed checkpoint never runs an old graph."""
-    checkpoint = Path(checkpoint)
-    path = checkpoint.with_suffix(".onnx")
-    if path.exists() and onnx_matches(path, file_sha256(checkpoint)):
-        return path
-    if not quiet:
-        why = ("is not this checkpoint's graph of this reloc version" if path.exists()
-               else "does not exist yet")
-        print(f"exporting {checkpoint} to {path} ({path.name} {why})", file=sys.stderr)
-    return export_checkpoint(checkpoint, path, ckpt)
+from reloc.cli import run_main
+from reloc.posenet.export import export_checkpoint
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -145,14 +24,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("model", help="checkpoint written by reloc.train (model.pt)")
     p.add_argument("--out", help="ONNX file to write (default: MODEL with the suffix .onnx)")
     args = p.parse_args(argv)
-    try:
-        out = export_checkpoint(args.model, args.out)
-    except (CheckpointError, ExportError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    out = export_checkpoint(args.model, args.out)
     print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB)")
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_main(main))

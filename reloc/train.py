@@ -1,6 +1,6 @@
 """Train PoseNet on a dataset folder: ``python -m reloc.train DATASET --out runs/NAME``.
 
-The options are ``reloc.trainer.TrainConfig``'s fields, with their defaults and help texts from there.
+The options are ``reloc.posenet.trainer.TrainConfig``'s fields, with their defaults and help texts from there.
 """
 
 from __future__ import annotations
@@ -11,13 +11,8 @@ import time
 from dataclasses import fields
 from pathlib import Path
 
-from reloc.checkpoint import CheckpointError
 from reloc.cli import run_main
-from reloc.datasets import DatasetError
-from reloc.preprocess import ImageReadError
-from reloc.trainer import TrainConfig, train
-
-__all__ = ["TrainConfig", "build_parser", "main", "train"]
+from reloc.posenet.trainer import TrainConfig, train
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -25,7 +20,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog="python -m reloc.train",
         description="Train a PoseNet camera relocalizer on a dataset folder (nerfstudio transforms.json, "
                     "Cambridge Landmarks, 7-Scenes or a COLMAP model). The defaults are the best general "
-                    "settings measured on the rooftop scene (see README).",
+                    "settings measured (docs/benchmarks.md).",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     p.add_argument("dataset", help="dataset folder")
@@ -50,9 +45,6 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     try:
         path = train(args["dataset"], args["out"], cfg, args["val_split"] or None, args["resume"])
-    except (DatasetError, CheckpointError, ImageReadError, ValueError, FileNotFoundError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
     except KeyboardInterrupt:
         print(f"\ninterrupted: the last finished epoch is saved in {Path(args['out']) / 'model.pt'} "
               "(continue with --resume)", file=sys.stderr)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import errno
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -17,12 +18,17 @@ import time
 from functools import partial
 from pathlib import Path
 
-import bad_inputs as bad
 import numpy as np
 import pytest
 
-from reloc import cli, evaluate, label, run, train
+from reloc import cli, evaluate, run, train
+from reloc.label import __main__ as label
+from reloc.label import pipeline
 from reloc.robust import __main__ as robust
+from reloc.stream import recording
+from reloc.stream.tum import read_tum
+from tests import bad_inputs as bad
+from tests.recordings import read_back, verify
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY_TRAIN = ["--epochs", "1", "--max-steps", "1", "--batch-size", "2", "--short-side", "64",
@@ -214,7 +220,7 @@ def test_outputs_below_a_file_are_one_error(tiny_model, tiny_scene, tmp_path, ca
     video = bad.write_video(tmp_path / "in" / "v.mp4")
     before = files_in(tmp_path)
     cases = {
-        "run": (run, [video, "--model", tiny_model, "--out", out / "r.rrd", "--quiet"], 1),
+        "run": (run, [video, "--model", tiny_model, "--out", out / "r.rrd", "--quiet"], 2),
         "train": (train, [tiny_scene, "--out", out / "run", *TINY_TRAIN], 2),
         "evaluate": (evaluate, [tiny_model, tiny_scene, "--json", out / "e.json"], 2),
         "label": (label, [video, "--out", out / "ds", "--quiet"], 2),
@@ -290,7 +296,7 @@ def test_ctrl_c_during_start_up_is_quiet(module, tmp_path):
 
 
 def test_ctrl_c_mid_stream_closes_the_recording(tiny_model, tiny_scene, tmp_path, capsys, monkeypatch):
-    from reloc.predict import Predictor
+    from reloc.posenet.predict import Predictor
 
     calls = {"n": 0}
     original = Predictor.infer
@@ -315,7 +321,7 @@ def test_ctrl_c_mid_label_leaves_nothing(tmp_path, capsys, monkeypatch):
         (tmp / "half_written.txt").write_text("x")
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(label, "build_in_a_new_process", interrupted)
+    monkeypatch.setattr(pipeline, "build_in_a_new_process", interrupted)
     video = bad.write_video(tmp_path / "v.mp4")
     code, _, err = call(label, [video, "--out", tmp_path / "ds", "--quiet"], capsys)
     assert_one_error(code, err, 130, mentions="interrupted")
@@ -328,3 +334,62 @@ def test_real_data_still_loads_within_the_rotation_tolerance(rooftop, sevenscene
     assert len(open_dataset(rooftop, "all")) == 302
     frames = open_dataset(sevenscenes, "all").frames
     assert len(frames) == 12 and all(np.isfinite(f.pose.position).all() for f in frames)
+
+
+def test_a_full_disk_stops_the_stream_and_keeps_what_was_recorded(tmp_path, capsys, monkeypatch, tiny_scene,
+                                                                   tiny_model):
+    """The disk of the recording fills after a few frames: one error line naming the file and the cause,
+    the frames before it in a complete recording under the final name, their poses in the trajectory."""
+    real_statvfs, checks = os.statvfs, []
+
+    def filling_up(path):
+        checks.append(path)
+        stats = real_statvfs(path)
+        return stats if len(checks) <= 4 else os.statvfs_result((*stats[:4], 0, *stats[5:]))  # f_bavail = 0
+
+    monkeypatch.setattr(recording.os, "statvfs", filling_up)
+    rrd, trajectory = tmp_path / "r.rrd", tmp_path / "t.txt"
+    code, _, err = call(run, [f"{tiny_scene}:test", "--model", tiny_model, "--out", rrd, "--trajectory",
+                              trajectory, "--quiet"], capsys)
+    line = assert_one_error(code, err, 2, mentions=f"cannot write {rrd}: no space left")
+    assert str(trajectory) in line
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["r.rrd", "t.txt"]  # no .partial left
+    verify(rrd)
+    assert len(read_back(rrd)["/world/camera/image"]) == 4
+    assert len(read_tum(trajectory)[0]) == 4
+
+
+def test_a_recording_folder_removed_mid_stream_is_named(tmp_path, capsys, monkeypatch, tiny_scene, tiny_model):
+    out = tmp_path / "recordings"
+    original, logged = recording.Recorder.log_frame, []
+
+    def removing_after_two(self, *args, **kwargs):
+        logged.append(1)
+        if len(logged) == 3:
+            shutil.rmtree(out)
+        return original(self, *args, **kwargs)
+
+    monkeypatch.setattr(recording.Recorder, "log_frame", removing_after_two)
+    code, _, err = call(run, [f"{tiny_scene}:test", "--model", tiny_model, "--out", out / "r.rrd", "--quiet"],
+                        capsys)
+    assert_one_error(code, err, 2, mentions="was removed while recording")
+
+
+def test_a_checkpoint_that_fills_the_disk_is_one_error_naming_it(tmp_path, monkeypatch, tiny_model):
+    """torch.save reports a full disk as a RuntimeError without the cause: the error names the file and
+    the disk's state, and no temporary file is left beside it."""
+    import torch
+
+    from reloc.errors import OutputError
+    from reloc.posenet.checkpoint import load_checkpoint, save_checkpoint
+
+    ckpt = load_checkpoint(tiny_model)
+
+    def disk_full(*args, **kwargs):
+        raise RuntimeError("[enforce fail at inline_container.cc:672] . unexpected pos 291392 vs 291288")
+
+    monkeypatch.setattr(torch, "save", disk_full)
+    monkeypatch.setattr(shutil, "disk_usage", lambda path: shutil._ntuple_diskusage(10**9, 10**9, 0))
+    with pytest.raises(OutputError, match=r"cannot write .*model\.pt: no space left on device"):
+        save_checkpoint(ckpt, tmp_path / "model.pt")
+    assert list(tmp_path.iterdir()) == []

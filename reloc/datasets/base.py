@@ -7,10 +7,11 @@ from pathlib import Path
 
 import numpy as np
 
+from reloc.errors import RelocError
 from reloc.geometry import Pose
 
 
-class DatasetError(ValueError):
+class DatasetError(RelocError):
     """A dataset folder or file that cannot be read; the message names the file (and line)."""
 
 

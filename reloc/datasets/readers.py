@@ -199,9 +199,9 @@ def find_colmap_model(root: Path) -> Path | None:
 def read_colmap(root: Path, split: str) -> Dataset:
     """A COLMAP model (``cameras/images/points3D`` as .bin or .txt) read with pycolmap; images under
     ``root/images``; split from ``train.txt`` / ``test.txt`` (image names) at ``root``."""
-    from reloc.sfm import _pycolmap
+    from reloc.colmap import load_pycolmap
 
-    pycolmap = _pycolmap()
+    pycolmap = load_pycolmap()
     model_dir = find_colmap_model(root)  # open_dataset found it there
     try:
         rec = pycolmap.Reconstruction(str(model_dir))

@@ -1,2 +1,3 @@
-"""Robustness runs: seeded corruptions (``corruptions``), corrupted clips (``make``), the SIFT + PnP peer
-(``peer``) and the table that compares it with PoseNet (``evaluate``, ``report``); CLI in ``__main__``."""
+"""Robustness runs: seeded corruptions (``corruptions``), corrupted clips (``make``, ``grid``), the table that
+compares PoseNet with a SIFT + PnP peer (the stream's map localiser) on them (``evaluate``, ``report``);
+CLI in ``__main__``."""

@@ -15,6 +15,8 @@ import sys
 from pathlib import Path
 
 from reloc.cli import non_negative_int, positive_float, positive_int, run_main
+from reloc.errors import ConfigError
+from reloc.outputs import write_text_atomic
 from reloc.robust.corruptions import parse_levels, resolve_corruptions
 
 
@@ -53,7 +55,7 @@ def build_parser() -> argparse.ArgumentParser:
     make.add_argument("--no-video", action="store_true", help="image folders only")
     make.add_argument("--no-images", action="store_true", help="videos only")
 
-    from reloc.predict import BACKEND_HELP, BACKENDS  # here: the make and grid commands need no torch
+    from reloc.posenet.predict import BACKEND_HELP, BACKENDS  # here: the make and grid commands need no torch
 
     ev = sub.add_parser(
         "eval",
@@ -106,7 +108,7 @@ def cmd_make(args) -> int:
     dataset = open_dataset(path, split)
     names = resolve_corruptions(args.corruptions)
     if not names and not args.clean:
-        raise ValueError("no clip to make: name some corruptions or add --clean")
+        raise ConfigError("no clip to make: name some corruptions or add --clean")
     clips = make_clips(
         dataset,
         args.out,
@@ -152,14 +154,13 @@ def cmd_eval(args) -> int:
     out.mkdir(parents=True, exist_ok=True)
     text = markdown(result)
     print(text)
-    (out / "robust.md").write_text(text + "\n")
-    (out / "robust.json").write_text(to_json(result))
+    write_text_atomic(out / "robust.md", text + "\n")
+    write_text_atomic(out / "robust.json", to_json(result))
     written = [out / "robust.md", out / "robust.json"]
     if config.corruptions:
         written.append(plot_severity(result, out / "robust_severity.png"))
     if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(to_json(result))
+        write_text_atomic(args.json, to_json(result))
         written.append(Path(args.json))
     print("wrote " + ", ".join(map(str, written)))
     return 0
@@ -167,14 +168,14 @@ def cmd_eval(args) -> int:
 
 def cmd_grid(args) -> int:
     from reloc.datasets import open_dataset, parse_dataset_spec
-    from reloc.preprocess import load_rgb
+    from reloc.posenet.preprocess import load_rgb
     from reloc.robust.grid import save_grid
 
     path, split = parse_dataset_spec(args.dataset)
     frames = open_dataset(path, split).frames
     index = len(frames) // 2 if args.frame is None else args.frame
     if not 0 <= index < len(frames):
-        raise ValueError(f"--frame {index} is outside the split's {len(frames)} frames")
+        raise ConfigError(f"--frame {index} is outside the split's {len(frames)} frames")
     image = load_rgb(frames[index].image_path)
     print(f"wrote {save_grid(image, args.out, resolve_corruptions(args.corruptions), args.seed)}")
     return 0
@@ -184,9 +185,6 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return {"make": cmd_make, "eval": cmd_eval, "grid": cmd_grid}[args.command](args)
-    except (ValueError, OSError) as e:  # the reloc errors (dataset, checkpoint, image) are ValueErrors
-        print(f"error: {e}", file=sys.stderr)
-        return 2
     except KeyboardInterrupt:
         print("error: interrupted", file=sys.stderr)
         return 130

@@ -18,6 +18,7 @@ import cv2
 import numpy as np
 
 from reloc.datasets import Intrinsics
+from reloc.errors import ConfigError
 
 SEVERITIES = (1, 2, 3, 4, 5)
 
@@ -253,14 +254,14 @@ def resolve_corruptions(spec: str) -> list[str]:
             continue
         name = ALIASES.get(raw, raw)
         if name not in CORRUPTIONS:
-            raise ValueError(
+            raise ConfigError(
                 f"unknown corruption {raw!r}; expected 'all', 'none' or some of "
                 f"{', '.join(CORRUPTIONS)} (aliases: {', '.join(ALIASES)})"
             )
         if name not in names:
             names.append(name)
     if not names:
-        raise ValueError("no corruption named")
+        raise ConfigError("no corruption named")
     return names
 
 
@@ -272,9 +273,9 @@ def parse_levels(spec: str) -> list[int]:
             lo, _, hi = part.partition("-")
             levels.update(range(int(lo), int(hi or lo) + 1))
     except ValueError:
-        raise ValueError(f"bad severity list {spec!r}; expected e.g. '1-5' or '1,3,5'") from None
+        raise ConfigError(f"bad severity list {spec!r}; expected e.g. '1-5' or '1,3,5'") from None
     if not levels or not levels <= set(SEVERITIES):
-        raise ValueError(f"severities must be within {SEVERITIES[0]}-{SEVERITIES[-1]}, got {spec!r}")
+        raise ConfigError(f"severities must be within {SEVERITIES[0]}-{SEVERITIES[-1]}, got {spec!r}")
     return sorted(levels)
 
 

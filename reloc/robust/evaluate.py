@@ -3,11 +3,11 @@ on every corruption and level of a test split.
 
 Methods (keys of ``results``):
   * ``posenet``: one centre crop per frame, one frame at a time (as in streaming);
-  * ``posenet_kalman``: the same predictions through reloc.filter's Kalman filter set up as
+  * ``posenet_kalman``: the same predictions through reloc.stream.pose_filter's Kalman filter set up as
     ``reloc.run`` sets it up (incl. PoseNet's per-frame confidence), run along the test split's
     sequential stretches (restarted at each);
   * ``sift``: the structure-based peer: each frame on its own localised against the model's map
-    (reloc.refine.MapLocalizer: SIFT, retrieval by PoseNet's feature, PnP); its time per query includes
+    (reloc.stream.refine.MapLocalizer: SIFT, retrieval by PoseNet's feature, PnP); its time per query includes
     the PoseNet forward pass. A query it cannot register counts as a failure with infinite error;
   * ``posenet_map``: PoseNet + map, as reloc.run refines a frame it has no track for: the map's pose
     where the frame registers, PoseNet's where it does not.
@@ -29,17 +29,18 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from reloc.checkpoint import Checkpoint, load_checkpoint
 from reloc.datasets import open_dataset
-from reloc.filter import posenet_noise
+from reloc.datasets.lens import Camera
 from reloc.geometry import Pose, pose_errors
-from reloc.map import Camera, Map, build_map_for_model, folder_bytes, map_folder_for
-from reloc.predict import Prediction, Predictor
-from reloc.preprocess import load_rgb
-from reloc.refine import MapLocalizer
+from reloc.posenet.checkpoint import Checkpoint, load_checkpoint
+from reloc.posenet.predict import Prediction, Predictor
+from reloc.posenet.preprocess import load_rgb
 from reloc.robust.corruptions import SEVERITIES
 from reloc.robust.make import CLEAN, corrupt_clip
 from reloc.robust.sequences import frame_numbers, stretches
+from reloc.stream.map_store import Map, build_map_for_model, folder_bytes, map_folder_for
+from reloc.stream.pose_filter import posenet_noise
+from reloc.stream.refine import MapLocalizer
 
 SUCCESS = (1.0, 10.0)  # (position in dataset units, rotation in degrees)
 
@@ -54,7 +55,7 @@ class RobustConfig:
     kalman: bool = True
     fps: float = 10.0  # the rate the filter assumes between consecutive frames
     bf16: bool = False
-    backend: str = "auto"  # reloc.predict.BACKENDS
+    backend: str = "auto"  # reloc.posenet.predict.BACKENDS
 
 
 # ----------------------------------------------------------------------------- statistics
@@ -114,7 +115,7 @@ def kalman_poses(
     (wall, CPU) seconds per frame."""
     from types import SimpleNamespace
 
-    from reloc.run import make_confidence, make_filter
+    from reloc.stream.relocalize import make_confidence, make_filter
 
     numbers = frame_numbers(names)
     out: list[Pose] = []

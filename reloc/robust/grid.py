@@ -7,6 +7,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from reloc.errors import output_error
 from reloc.robust.corruptions import CORRUPTIONS, SEVERITIES, corrupt, frame_rng
 
 LABEL_HEIGHT = 22
@@ -45,5 +46,5 @@ def save_grid(image: np.ndarray, path: str | Path, names: list[str] | None = Non
     path.parent.mkdir(parents=True, exist_ok=True)
     grid = corruption_grid(image, names, seed)
     if not cv2.imwrite(str(path), cv2.cvtColor(grid, cv2.COLOR_RGB2BGR)):
-        raise OSError(f"cannot write {path}")
+        raise output_error(path, RuntimeError("cv2.imwrite failed"))
     return path

@@ -19,13 +19,15 @@ import numpy as np
 from tqdm import tqdm
 
 from reloc.datasets import Dataset, Intrinsics
+from reloc.datasets.lens import dataset_camera
+from reloc.errors import output_error
 from reloc.geometry import pose_to_nerfstudio
-from reloc.map import dataset_camera
-from reloc.preprocess import load_rgb
+from reloc.outputs import write_text_atomic
+from reloc.posenet.preprocess import load_rgb
 from reloc.robust.corruptions import corrupt, frame_rng
 from reloc.robust.grid import save_grid
 from reloc.robust.sequences import frame_numbers
-from reloc.synth import write_video
+from reloc.synthetic.scene import write_video
 
 CLEAN = "clean"
 
@@ -84,7 +86,7 @@ def write_image_folder(
     paths = [f"images/{n}" for n in image_file_names([f.name for f in dataset.frames])]
     for path, image in zip(paths, images):
         if not cv2.imwrite(str(folder / path), cv2.cvtColor(image, cv2.COLOR_RGB2BGR)):
-            raise OSError(f"cannot write {folder / path}")
+            raise output_error(folder / path, RuntimeError("cv2.imwrite failed"))
     (folder / "transforms.json").write_text(
         json.dumps(transforms_json(dataset, paths, intrinsics, extra), indent=1)
     )
@@ -136,7 +138,7 @@ def make_clips(
         finally:
             shutil.rmtree(tmp, ignore_errors=True)
         written.append(entry)
-    (out / "clips.json").write_text(json.dumps(written, indent=1))
+    write_text_atomic(out / "clips.json", json.dumps(written, indent=1))
     return written
 
 

@@ -116,7 +116,7 @@ def markdown(result: dict) -> str:
         )
     if "posenet_kalman" in result["results"]:
         lines.append(
-            f"PoseNet + Kalman: reloc.filter along the {len(result['stretches'])} sequential "
+            f"PoseNet + Kalman: reloc.stream.pose_filter along the {len(result['stretches'])} sequential "
             "stretches of the split, restarted at each."
         )
     lines += [

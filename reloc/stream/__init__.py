@@ -1,11 +1,8 @@
-"""Streaming relocalization: frame sources, the per-frame loop and its stage timing, summaries.
+"""Streaming relocalization: a model and its map -> a pose for every frame of a source.
 
-source (sources.py) -> reader thread (prefetch.py: decode -> preprocess -> model, one frame ahead) ->
-StreamLoop (loop.py: refine -> filter -> Recorder) -> StreamResult -> summary.py (JSON summary, console
-text) and tum.py (trajectory files).
+relocalize.py (``run``, ``report``: the entry point behind ``python -m reloc.run``) wires
+sources.py (video, images, dataset split, camera) -> prefetch.py (reader thread: decode -> preprocess ->
+model, one frame ahead) -> loop.py (StreamLoop: refine.py's map localisation and tracking against
+map_store.py's map, local_features.py -> pose_filter.py's Kalman filter -> recording.py's Rerun
+recording) -> summary.py (JSON summary, console text) and tum.py (trajectory files).
 """
-
-from reloc.stream.loop import FrameRecord, StreamLoop, StreamResult
-from reloc.stream.sources import Source, SourceError, SourceFrame, open_source
-
-__all__ = ["FrameRecord", "Source", "SourceError", "SourceFrame", "StreamLoop", "StreamResult", "open_source"]

@@ -21,13 +21,13 @@ from typing import Self
 import numpy as np
 from tqdm import tqdm
 
-from reloc.filter import FeatureConfidence, FilterConfig, PoseFilter
-from reloc.filter import posenet_noise as noise_of
 from reloc.geometry import Pose, position_error, rotation_error_deg
-from reloc.predict import Prediction, Predictor
-from reloc.recording import Recorder
-from reloc.refine import Refiner
+from reloc.posenet.predict import Prediction, Predictor
+from reloc.stream.pose_filter import FeatureConfidence, FilterConfig, PoseFilter
+from reloc.stream.pose_filter import posenet_noise as noise_of
 from reloc.stream.prefetch import Prefetcher
+from reloc.stream.recording import Recorder, RecordingWriteError
+from reloc.stream.refine import Refiner
 from reloc.stream.sources import Source, SourceFrame
 from reloc.stream.timing import StageTimer
 
@@ -92,6 +92,7 @@ class StreamResult:
     dropped: list[str] = field(default_factory=list)  # one warning per skipped frame
     wall_s: float = 0.0
     interrupted: bool = False
+    write_error: str | None = None  # the recording could not be written on: the stream stopped there
     timer: StageTimer = field(default_factory=StageTimer)
 
 
@@ -122,8 +123,9 @@ class StreamLoop:
         self.progress = progress
 
     def run(self, source: Source, every: int = 1) -> StreamResult:
-        """Process every frame of ``source``. Ctrl-C ends the stream early (``result.interrupted``); any
-        other exception propagates once the source is closed (the caller closes the recorder)."""
+        """Process every frame of ``source``. Ctrl-C ends the stream early (``result.interrupted``), so does
+        a recording that cannot be written on (``result.write_error``); any other exception propagates once
+        the source is closed (the caller closes the recorder)."""
         result = StreamResult()
         self.predictor.warm_up()
         frames = Prefetcher(self._predicted(source))
@@ -150,6 +152,8 @@ class StreamLoop:
             result.interrupted = interrupt.requested
         except KeyboardInterrupt:  # a second Ctrl-C, or one outside the main thread
             result.interrupted = True
+        except RecordingWriteError as e:
+            result.write_error = str(e)
         finally:
             result.wall_s = time.perf_counter() - start
             bar.close()

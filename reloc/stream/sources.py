@@ -22,14 +22,15 @@ from pathlib import Path
 import numpy as np
 
 from reloc.datasets import DatasetError, Intrinsics, detect_format, open_dataset, parse_dataset_spec
+from reloc.errors import RelocError
 from reloc.geometry import Pose
-from reloc.preprocess import ImageReadError, load_rgb
+from reloc.posenet.preprocess import ImageReadError, load_rgb
 
 IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp"}
 DEFAULT_IMAGE_FPS = 30.0  # frame rate assumed for image sequences (their time axis and the filter's dt)
 
 
-class SourceError(ValueError):
+class SourceError(RelocError):
     """A source that cannot be opened: missing file, not a video, empty folder, no camera."""
 
 

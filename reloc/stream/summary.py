@@ -3,13 +3,12 @@
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
 from reloc.geometry import Pose, pose_errors
+from reloc.outputs import write_text_atomic
 from reloc.stream.loop import FrameRecord, StreamResult
 
 # Always present in the JSON summary (null where not applicable, e.g. errors without ground truth).
@@ -107,18 +106,6 @@ def format_summary(s: dict) -> str:
     if s.get("refine", "none") != "none":
         lines.append("pose sources: " + ", ".join(f"{k} {v:.0%}" for k, v in s["source_share"].items()))
     return "\n".join(lines)
-
-
-def write_text_atomic(path: str | Path, text: str) -> Path:
-    """Write to a temporary file and rename: an interrupted run never leaves a half-written output."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        f.write(text)
-    os.chmod(tmp, 0o644)  # mkstemp makes it private; an output file is not
-    os.replace(tmp, path)
-    return path
 
 
 def write_summary(path: str | Path, summary: dict) -> Path:

@@ -49,5 +49,5 @@ class StageTimer:
 
 def streaming_threads() -> int:
     """Torch threads for the per-frame model: all cores but one, which the decoding thread and Rerun's
-    encoder need (measured on 2 cores: 1 thread 39 fps end to end, 2 threads 15 fps)."""
+    encoder need (on 2 cores, two model threads made the stream slower end to end: docs/benchmarks.md)."""
     return max(1, (os.cpu_count() or 2) - 1)

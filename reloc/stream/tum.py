@@ -9,12 +9,11 @@ from pathlib import Path
 import numpy as np
 
 from reloc.geometry import Pose, pose_from_tum, pose_to_tum
+from reloc.outputs import write_text_atomic
 from reloc.stream.sources import Source, SourceError, SourceFrame
 
 
 def write_tum(path: str | Path, times: list[float], poses: list[Pose]) -> Path:
-    from reloc.stream.summary import write_text_atomic
-
     lines = ["# timestamp tx ty tz qx qy qz qw (camera-to-world)"]
     lines += [f"{t:.6f} " + " ".join(f"{v:.7f}" for v in pose_to_tum(p)) for t, p in zip(times, poses, strict=True)]
     return write_text_atomic(path, "\n".join(lines) + "\n")

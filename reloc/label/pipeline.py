@@ -1,0 +1,543 @@
+"""Label a place automatically: ``python -m reloc.label VIDEO --out datasets/NAME``.
+
+Structure from motion (pycolmap) on a video of the place gives every frame a camera pose; the frames and
+poses become a dataset folder that ``reloc.train`` and ``reloc.evaluate`` open directly:
+
+    VIDEO or image folder ─► sharpest frame per 1/fps window ─► SIFT ─► pairs (video neighbours +
+    loop closures by retrieval on the scene's own visual words) ─► matching ─► focal length from the
+    view graph ─► global mapping (largest model kept) ─► drop frames that jump away from their
+    neighbours ─► grow the missing frames back from their neighbours (PnP) ─► bundle adjustment ─► the
+    lens (OPENCV: k1, k2, p1, p2) refined in a last bundle adjustment
+    [--test-video ─► its frames registered into the same model, train poses fixed]
+    ─► world frame (up = +z, optional metric scale) ─► OUT/ (COLMAP model, images, poses, split)
+
+Output (written to a temporary folder beside OUT and renamed at the end, so a failure leaves nothing):
+    OUT/sparse/0/{cameras,images,points3D,...}.bin  the COLMAP model (COLMAP, pycolmap, nerfstudio read it)
+    OUT/images/                 the frames (test-video frames under images/test/)
+    OUT/train.txt, OUT/test.txt image names of each split
+    OUT/poses.txt               name x y z qw qx qy qz: camera-to-world, OpenCV camera axes
+    OUT/intrinsics.json         per camera: COLMAP model and parameters, fx fy cx cy, size, images
+    OUT/label.json              the run: inputs, options, registration, reasons, stats, timings, units
+    OUT/database.db             COLMAP features and matches (reusable for SIFT localisation)
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing
+import os
+import shutil
+import tempfile
+import time
+from collections import Counter
+from concurrent.futures import ProcessPoolExecutor
+from contextlib import contextmanager
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from reloc.colmap import camera_poses, reconstruction_stats, reset_random_state, set_colmap_logging
+from reloc.errors import RelocError, output_error
+from reloc.geometry import Pose, rotation_taking
+from reloc.label import sequence
+from reloc.label.keyframes import KeyframeError, count_distinct, keyframes, thumbnail
+from reloc.label.sfm import SfmError, SfmOptions
+from reloc.label.sfm.extract import extract_features
+from reloc.label.sfm.mapping import (
+    reconstruct,
+    refine_lens,
+    register_images,
+    register_missing,
+    store_cameras,
+    transform_model,
+    unregistered_reasons,
+)
+from reloc.label.sfm.match import match_pairs, verified_name_pairs
+from reloc.label.sfm.pairs import sequential_pairs, unique_pairs
+from reloc.label.sfm.retrieval import retrieval_pairs
+
+DEFAULT_FPS = 2.0
+TEST_FOLDER = "test"
+
+
+class LabelError(RelocError):
+    """Input that cannot become a dataset; the message says why."""
+
+
+@dataclass
+class LabelConfig:
+    fps: float = DEFAULT_FPS
+    max_size: int = 1280  # longest side of the frames written to the dataset (SfM runs on them too)
+    min_registered: float = 0.5  # fail below this fraction of frames in the largest model
+    test_block: int = 10  # without a test video: blocks of test_block frames...
+    test_every: int = 4  # ...of which every test_every-th (the 4th, 8th, ...) is test
+    align_up: bool = True
+    speed_factor: float = sequence.STEP_FACTOR  # video: a step may move/turn this x the median (0 = off)
+    allow_inconsistent: bool = False  # write the dataset even when implausible steps are left
+    # the chain model maps pairs at most this many frames apart: near enough that no look-alike is among
+    # them (a 20 s orbit of a four-fold symmetric object at 2 Hz repeats every 10 frames; a window of 10
+    # let the twins in), far enough for a connected model
+    chain_window: int = 3
+    min_consecutive_overlap: float = 0.9  # an image folder is time-ordered when this share of neighbours match
+    scale: float = 1.0
+    known_distance: tuple[str, str, float] | None = None  # two frame names and their distance
+    units: str | None = None
+    keep_database: bool = True
+    overwrite: bool = False
+    verbose: bool = False  # COLMAP's own log lines
+    rrd: str | None = None
+    sfm: SfmOptions = field(default_factory=SfmOptions)
+
+
+# ----------------------------------------------------------------------------- stages
+class Stages:
+    """Wall time and CPU time (all threads) per stage, and a progress bar for each. CPU time is the
+    number to compare across runs on a shared machine; wall time depends on the load."""
+
+    def __init__(self, quiet: bool):
+        self.quiet, self.seconds, self.cpu_seconds = quiet, {}, {}
+
+    @contextmanager
+    def stage(self, name: str, total: int | None = None, unit: str = "it"):
+        bar = tqdm(total=total, desc=f"{name:<10}", unit=unit, disable=self.quiet, leave=True,
+                   dynamic_ncols=True)
+        t0, c0 = time.perf_counter(), time.process_time()
+        try:
+            yield bar
+        finally:
+            bar.close()
+            self.seconds[name] = self.seconds.get(name, 0.0) + time.perf_counter() - t0
+            self.cpu_seconds[name] = self.cpu_seconds.get(name, 0.0) + time.process_time() - c0
+
+
+def resize_longest(rgb: np.ndarray, max_size: int) -> np.ndarray:
+    h, w = rgb.shape[:2]
+    if max(h, w) <= max_size:
+        return rgb
+    s = max_size / max(h, w)
+    return cv2.resize(rgb, (round(w * s), round(h * s)), interpolation=cv2.INTER_AREA)
+
+
+def write_frames(source: Path, images_dir: Path, prefix: str, cfg: LabelConfig, stages: Stages) -> list[str]:
+    """Write the keyframes of a video or image folder under ``images_dir/prefix``; return their names.
+    Video frames are named by their frame number; folder images keep their file name."""
+    from_video = Path(source).is_file()
+    names, thumbs, first_shape = [], [], None
+    try:
+        frames, expected = keyframes(source, cfg.fps)
+        (images_dir / prefix).mkdir(parents=True, exist_ok=True)
+        with stages.stage("frames" if not prefix else "frames/test", expected, "frame") as bar:
+            for frame in frames:
+                rgb = resize_longest(frame.rgb, cfg.max_size)
+                name = f"{prefix}frame_{frame.index:06d}.jpg" if from_video else prefix + frame.source_name
+                if thumbs and rgb.shape != first_shape:  # one camera per video: one image size
+                    raise LabelError(f"{source}: {name} is {rgb.shape[1]}x{rgb.shape[0]}, the first frame "
+                                     f"{first_shape[1]}x{first_shape[0]}; all frames of one video must "
+                                     "have the same size")
+                first_shape = rgb.shape
+                params = [cv2.IMWRITE_JPEG_QUALITY, 95] if name.lower().endswith((".jpg", ".jpeg")) else []
+                if not cv2.imwrite(str(images_dir / name), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), params):
+                    raise output_error(images_dir / name, RuntimeError("cv2.imwrite failed"))
+                names.append(name)
+                thumbs.append(thumbnail(rgb))
+                bar.update(1)
+    except KeyframeError as e:
+        raise LabelError(str(e)) from None
+    if len(names) < 3:
+        raise LabelError(f"{source}: only {len(names)} frame(s) at {cfg.fps:g} Hz; structure from motion "
+                         "needs at least 3 (use a longer video or a higher --fps)")
+    if count_distinct(thumbs) < 3:
+        raise LabelError(f"{source}: the {len(names)} frames show (nearly) the same image; the camera must "
+                         "move through the place for structure from motion to work")
+    return names
+
+
+def block_split(names: list[str], block: int, every: int) -> tuple[list[str], list[str]]:
+    """Blocks of ``block`` consecutive frames; every ``every``-th block (the last of each group) is test.
+    Like the rooftop reference: frames 31-40, 71-80, ... of a 1-based sequence are test."""
+    test = [n for i, n in enumerate(names) if (i // block) % every == every - 1]
+    test_set = set(test)
+    return [n for n in names if n not in test_set], test
+
+
+# ----------------------------------------------------------------------------- world frame
+def estimated_up(poses: list[Pose]) -> np.ndarray:
+    """World "up" from camera orientations, assuming a camera held without roll: the camera x axes are
+    then horizontal, so up is the direction most perpendicular to all of them (smallest eigenvector of
+    sum x x^T), signed like the mean camera up (-y in OpenCV axes). Falls back to the mean camera up
+    when the x axes barely vary (a camera that never turns leaves that direction undetermined)."""
+    R = np.array([p.rotation for p in poses])
+    x_axes, up_axes = R[:, :, 0], -R[:, :, 1]
+    mean_up = up_axes.mean(0)
+    values, vectors = np.linalg.eigh(x_axes.T @ x_axes / len(poses))
+    up = vectors[:, 0] if values[1] > 0.05 else mean_up
+    up = up / np.linalg.norm(up)
+    return up if up @ mean_up >= 0 else -up
+
+
+def world_transform(poses: dict[str, Pose], cfg: LabelConfig) -> tuple[float, np.ndarray, np.ndarray, dict]:
+    """Sim3 (scale, R, t) applied to the model: up -> +z, camera centroid -> origin, optional scale."""
+    centres = np.array([p.position for p in poses.values()])
+    R = np.eye(3)
+    info = {"up_axis": None}
+    if cfg.align_up:
+        up = estimated_up(list(poses.values()))
+        R = rotation_taking(up, np.array([0.0, 0.0, 1.0]))
+        info = {"up_axis": "+z", "estimated_up_in_sfm_frame": up.round(6).tolist()}
+    scale = cfg.scale
+    if cfg.known_distance:
+        a, b, metres = cfg.known_distance
+        missing = [n for n in (a, b) if n not in poses]
+        if missing:
+            raise LabelError(f"--known-distance: frame {missing[0]} is not registered "
+                             f"(registered names look like {next(iter(poses))})")
+        d = float(np.linalg.norm(poses[a].position - poses[b].position))
+        if d < 1e-9:
+            raise LabelError(f"--known-distance: frames {a} and {b} have the same camera centre")
+        scale = float(metres) / d
+        info["known_distance"] = {"frames": [a, b], "distance": float(metres), "sfm_distance": d}
+    info["scale"] = scale
+    t = -scale * R @ centres.mean(0)
+    return scale, R, t, info
+
+
+# ----------------------------------------------------------------------------- writing
+def write_pose_list(path: Path, poses: dict[str, Pose], units: str) -> None:
+    header = ("# name x y z qw qx qy qz -- camera-to-world, OpenCV camera axes (x right, y down, z forward), "
+              f"positions in {units}")
+    rows = (" ".join([n, *(f"{v:.9f}" for v in (*p.position, *p.quaternion))])
+            for n, p in sorted(poses.items()))
+    path.write_text("\n".join([header, *rows]) + "\n")
+
+
+def camera_records(rec) -> list[dict]:
+    by_camera: dict[int, list[str]] = {}
+    for im in rec.images.values():
+        if im.has_pose:
+            by_camera.setdefault(im.camera_id, []).append(im.name)
+    out = []
+    for camera_id, names in sorted(by_camera.items()):
+        cam = rec.cameras[camera_id]
+        out.append({
+            "camera_id": camera_id, "model": cam.model.name, "params": [float(v) for v in cam.params],
+            "params_info": cam.params_info, "fx": cam.focal_length_x, "fy": cam.focal_length_y,
+            "cx": cam.principal_point_x, "cy": cam.principal_point_y, "width": cam.width,
+            "height": cam.height, "num_images": len(names), "first_image": min(names),
+        })
+    return out
+
+
+# ----------------------------------------------------------------------------- the pipeline
+def has_pose(model, name: str) -> bool:
+    image = model.find_image_with_name(name)
+    return image is not None and image.has_pose
+
+
+def match_everything(db: Path, work: Path, names: list[str], test_names: list[str], cfg: LabelConfig,
+                     stages: Stages) -> dict:
+    """Video neighbours within each video, then retrieval: loop closures for every loop_period-th frame,
+    and for every test-video frame its most similar frames (which ties the two videos together)."""
+    o = cfg.sfm
+    pairs = unique_pairs(sequential_pairs(names, o.overlap, o.quadratic_overlap)
+                         + sequential_pairs(test_names, o.overlap, o.quadratic_overlap))
+    with stages.stage("matching", len(pairs), "pair") as bar:
+        match_pairs(db, pairs, work, o, progress=bar.update)
+    queries = names[:: max(1, o.loop_period)] + test_names if o.loop_candidates > 0 else []
+    loops = []
+    if queries:
+        # the nearest neighbours in time come back first; ask for enough to reach past them
+        num_images = o.loop_candidates + 2 * o.overlap
+        matched = set(pairs)
+        loops = [p for p in unique_pairs(retrieval_pairs(db, queries, num_images, o)) if p not in matched]
+        with stages.stage("loops", len(loops), "pair") as bar:
+            match_pairs(db, loops, work, o, progress=bar.update)
+    return {"sequential_pairs": len(pairs), "retrieval_queries": len(queries), "retrieval_pairs": len(loops),
+            "verified_pairs": len(verified_name_pairs(db, o.min_num_matches))}
+
+
+def map_and_repair(db: Path, images: Path, out_dir: Path, names: list[str], cfg: LabelConfig,
+                   stages: Stages, ordered: bool, checks: dict, tag: str = "", calibrate: bool = True) -> tuple:
+    """Map, then :func:`repair`. ``tag`` suffixes the stage names of a second pass; ``calibrate``:
+    estimate the focal length first. Returns (largest model, all models, {name: reason} of the frames
+    dropped)."""
+    with stages.stage(f"mapping{tag}", len(names), "image") as bar:  # SfmError: label() names the source
+        model, models = reconstruct(db, images, out_dir, cfg.sfm, names, progress=bar.update,
+                                    calibrate=calibrate)
+    return model, models, repair(db, model, names, cfg, stages, ordered, checks, tag)
+
+
+def repair(db: Path, model, names: list[str], cfg: LabelConfig, stages: Stages, ordered: bool,
+           checks: dict, tag: str = "") -> dict[str, str]:
+    """On time-ordered input drop the stretched runs and the frames that jump away from their neighbours;
+    grow every missing frame back from its registered neighbours; drop those that still jump. Returns
+    {name: reason}; ``checks`` gets the stretched runs."""
+    jumps = ordered and cfg.speed_factor > 0
+    if ordered:
+        stretched = sequence.stretched_runs(model, names)
+        checks[f"stretched_runs_regrown{tag}"] = [{"frames": [run[0], run[-1]], "count": len(run),
+                                                   "speed_ratio": round(ratio, 2)} for run, ratio in stretched]
+        for run, _ in stretched:
+            sequence.deregister(model, run)
+    rejected = sequence.reject_jumps(model, names, cfg.speed_factor) if jumps else {}
+    missing = sum(not has_pose(model, n) for n in names)
+    if missing:  # frames left out or rejected: grow them back from their registered neighbours
+        with stages.stage(f"reregister{tag}", missing, "image") as bar:
+            register_missing(db, model, names, cfg.sfm, progress=bar.update)
+        if jumps:
+            rejected = {n: r for n, r in rejected.items() if not has_pose(model, n)}
+            rejected |= sequence.reject_jumps(model, names, cfg.speed_factor)
+    return rejected
+
+
+def verify_against_chain(db: Path, images: Path, work: Path, names: list[str], cfg: LabelConfig,
+                         stages: Stages) -> tuple[dict, object, Path]:
+    """Map the sequence's near neighbours alone (the chain model) and delete the long-range pairs (loop
+    closures, far sequential steps) that it does not confirm. Returns (report, the chain models (its
+    pieces, largest first), their database)."""
+    with stages.stage("chain", len(names), "image") as bar:
+        chain_db = sequence.chain_database(db, work / "chain.db", names, cfg.chain_window)
+        _, chains = reconstruct(chain_db, images, work / "chain", cfg.sfm, names, progress=bar.update)
+    return sequence.verify_long_range_pairs(db, chains, names, cfg.chain_window), chains, chain_db
+
+
+def refold(db: Path, images: Path, work: Path, names: list[str], cfg: LabelConfig, stages: Stages, chains,
+           chain_db: Path, unverifiable: list[tuple[str, str]], checks: dict, folds: list) -> tuple:
+    """The full model folded: consecutive frames turn against the rotation their own matches give. Map
+    again with only the long-range pairs the chain confirmed (the unverifiable ones dropped): loop
+    closures that hold keep the chain from drifting. If that folds too, keep the chain model; it has no
+    loop closures and may drift, so its use counts as an inconsistency (the folds are reported).
+    Returns (model, models, rejected, steps left)."""
+    checked_db = sequence.without_pairs(db, work / "checked.db", unverifiable)
+    model, models, rejected = map_and_repair(checked_db, images, work / "models_checked", names, cfg, stages,
+                                             True, checks, "/checked", calibrate=False)
+    again = sequence.disagreements_with_neighbours(db, model, names, cfg.sfm.min_num_matches)
+    used = {"folds_in_full_model": sequence.steps_report(folds), "unverifiable_pairs_dropped": len(unverifiable),
+            "checked_pairs_model_folds": sequence.steps_report(again)}
+    if not again and model.num_reg_images() >= chains[0].num_reg_images():
+        checks["checked_pairs_model_used"] = used
+        return model, models, rejected, []
+    checks["chain_model_used"] = used
+    rejected = repair(chain_db, chains[0], names, cfg, stages, True, checks, "/chain")
+    words = "folds every model with loop closures (the neighbours' chain, which may drift, was kept) by"
+    return chains[0], chains, rejected, [replace(f, turn_words=words) for f in folds]
+
+
+def time_order(source: Path, db: Path, names: list[str], cfg: LabelConfig) -> tuple[bool, dict]:
+    """A video is time-ordered; an image folder only when its consecutive images match (the frames of a
+    walk, or photos taken in order around an object), since a folder is not assumed to be a walk."""
+    if source.is_file():
+        return True, {"time_ordered": True, "order": "video"}
+    overlap = sequence.consecutive_overlap(db, names, cfg.sfm.min_num_matches)
+    ordered = overlap >= cfg.min_consecutive_overlap
+    return ordered, {"time_ordered": ordered, "order": "image folder, name order",
+                     "consecutive_overlap": round(overlap, 3)}
+
+
+def refuse_if_inconsistent(source: Path, steps: list, cfg: LabelConfig) -> None:
+    if not steps or cfg.allow_inconsistent:
+        return
+    listed = "\n".join(f"  {s.describe()}" for s in steps[:20])
+    more = f"\n  ... and {len(steps) - 20} more" if len(steps) > 20 else ""
+    raise LabelError(f"{source}: the trajectory has {len(steps)} step(s) between consecutive frames that a "
+                     f"hand-held camera cannot make:\n{listed}{more}\nnothing was written; give the "
+                     "intrinsics (--camera-params) if you know them, record the stretch again more slowly, "
+                     "or write the dataset anyway with --allow-inconsistent (label.json then lists the steps)")
+
+
+def build_dataset(source: Path, tmp: Path, cfg: LabelConfig, test_source: Path | None,
+                  stages: Stages) -> dict:
+    images, work = tmp / "images", tmp / "work"
+    work.mkdir(parents=True)
+    names = write_frames(source, images, "", cfg, stages)
+    test_names = write_frames(test_source, images, f"{TEST_FOLDER}/", cfg, stages) if test_source else []
+    db = work / "database.db"
+    o = cfg.sfm
+    with stages.stage("features", len(names) + len(test_names), "image") as bar:
+        extract_features(db, images, names, o, progress=bar.update)
+        if test_names:  # one camera per video
+            extract_features(db, images, test_names, o, progress=bar.update)
+    matching = match_everything(db, work, names, test_names, cfg, stages)
+    ordered, checks = time_order(source, db, names, cfg)
+    if ordered:
+        checks["long_range_pairs"], chains, chain_db = verify_against_chain(db, images, work, names, cfg, stages)
+        unverifiable = checks["long_range_pairs"].pop("unverifiable_pairs")  # too many names for label.json
+    fold_steps = []
+
+    model, models, rejected = map_and_repair(db, images, work / "models", names, cfg, stages, ordered, checks)
+    if (ordered and (folds := sequence.disagreements_with_neighbours(db, model, names, o.min_num_matches))
+            and chains[0].num_reg_images() >= model.num_reg_images()):
+        model, models, rejected, fold_steps = refold(db, images, work, names, cfg, stages, chains, chain_db,
+                                                     unverifiable, checks, folds)
+    n_reg = sum(1 for im in model.images.values() if im.has_pose)
+    if n_reg < cfg.min_registered * len(names):
+        raise LabelError(f"{source}: structure from motion registered only {n_reg} of {len(names)} frames "
+                         f"in its largest model (below --min-registered {cfg.min_registered:g}); the frames "
+                         "do not overlap enough to reconstruct one scene")
+    if not o.camera_params:  # the final model's lens: k1, k2, p1, p2 where mapping had one term
+        with stages.stage("lens", None, "step") as bar:
+            refine_lens(model, o)
+            bar.update(1)
+    if test_names:
+        with stages.stage("register", len(test_names), "image") as bar:
+            model = register_images(db, images, model, test_names, work / "register", o, progress=bar.update)
+        if test_source.is_file() and cfg.speed_factor > 0:  # the test video is time-ordered too
+            rejected |= sequence.reject_jumps(model, test_names, cfg.speed_factor)
+    factor = cfg.speed_factor or sequence.STEP_FACTOR
+    steps = []
+    if ordered:
+        steps = sequence.implausible_steps(model, names, factor) + sequence.disagreements_with_neighbours(
+            db, model, names, o.min_num_matches) + fold_steps
+    if test_names and test_source.is_file():
+        steps += sequence.implausible_steps(model, test_names, factor)
+    checks["implausible_steps"] = sequence.steps_report(steps)
+    checks["consistent"] = not steps
+    refuse_if_inconsistent(source, steps, cfg)
+
+    with stages.stage("write", None, "step") as bar:
+        scale, R, t, world = world_transform(camera_poses(model), cfg)
+        transform_model(model, scale, R, t)
+        poses = camera_poses(model)
+        units = cfg.units or ("m" if cfg.known_distance else "scaled units" if cfg.scale != 1.0 else "units")
+        if test_names:
+            train, test = names, test_names
+            split_rule = "train: the frames of the main video; test: the frames of --test-video"
+        else:
+            train, test = block_split(names, cfg.test_block, cfg.test_every)
+            split_rule = (f"blocks of {cfg.test_block} consecutive frames (in input order); every "
+                          f"{cfg.test_every}th block is test")
+        train, test = [n for n in train if n in poses], [n for n in test if n in poses]
+        # drop unregistered frames from the dataset folder: every image there has a pose
+        for name in set(names + test_names) - set(poses):
+            (images / name).unlink()
+        model_dir = tmp / "sparse" / "0"
+        model_dir.mkdir(parents=True)
+        model.write(str(model_dir))
+        (tmp / "train.txt").write_text("".join(f"{n}\n" for n in train))
+        (tmp / "test.txt").write_text("".join(f"{n}\n" for n in test))
+        write_pose_list(tmp / "poses.txt", poses, units)
+        (tmp / "intrinsics.json").write_text(json.dumps(camera_records(model), indent=1) + "\n")
+        reasons = unregistered_reasons(db, names + test_names, model, models, o) | rejected
+        report = {
+            "source": str(source), "test_source": str(test_source) if test_source else None,
+            "fps": cfg.fps, "frames": len(names), "test_frames": len(test_names),
+            "registered": sum(n in poses for n in names),
+            "test_registered": sum(n in poses for n in test_names),
+            "train": len(train), "test": len(test), "split_rule": split_rule,
+            "units": units, "world": world, **reconstruction_stats(model),
+            "models_found": [r.num_reg_images() for r in models],
+            "cameras": camera_records(model), "intrinsics": "given" if o.camera_params else "estimated",
+            "matching": matching, "checks": checks, "unregistered": reasons,
+            "options": {k: v for k, v in asdict(cfg).items() if k != "sfm"} | {"sfm": asdict(o)},
+        }
+        if cfg.rrd:
+            from reloc.stream.recording import (
+                record_reconstruction,  # rerun only when a recording is asked for
+            )
+
+            record_reconstruction(model, poses, cfg.rrd, set(test_names))
+        bar.update(1)
+    if cfg.keep_database:
+        store_cameras(db, model)  # the lenses the model was refined with, for COLMAP tools that join the two
+        shutil.move(str(db), str(tmp / "database.db"))
+    shutil.rmtree(work)
+    return report
+
+
+def label(source: str | Path, out: str | Path, cfg: LabelConfig | None = None,
+          test_source: str | Path | None = None, quiet: bool = True) -> dict:
+    """Build the dataset folder ``out`` from a video or image folder; returns the report (also written to
+    ``out/label.json``). Raises LabelError; on any failure ``out`` is left as it was."""
+    cfg = cfg or LabelConfig()
+    source, out = Path(source), Path(out)
+    for path in (source, test_source):
+        if path is not None and not Path(path).exists():
+            raise LabelError(f"video or image folder not found: {path}")
+    if out.exists() and not cfg.overwrite:
+        raise LabelError(f"{out} already exists (use --overwrite to replace it)")
+    if cfg.fps <= 0:
+        raise LabelError(f"--fps must be positive, got {cfg.fps:g}")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".partial", dir=out.parent))
+    try:
+        report = build_in_a_new_process(source, tmp, cfg, Path(test_source) if test_source else None, quiet)
+        report["load_average"] = [round(v, 2) for v in os.getloadavg()]
+        (tmp / "label.json").write_text(json.dumps(report, indent=1) + "\n")
+        if out.exists():  # --overwrite: swap in the new folder, then drop the old one
+            old = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".old", dir=out.parent))
+            os.replace(out, old / out.name)
+            os.replace(tmp, out)
+            shutil.rmtree(old)
+        else:
+            os.replace(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return report
+
+
+def build_in_a_new_process(source: Path, tmp: Path, cfg: LabelConfig, test_source: Path | None,
+                           quiet: bool) -> dict:
+    """:func:`build_dataset` in a Python process of its own, so that every labelling starts from the same
+    COLMAP state: its random generators, thread pools and whatever it sets up on first use live for the
+    whole process. With AVX2 kernels the second labelling in one process gave another model (0.19 units
+    on the small walk of the tests; the retrieval chose one pair differently), while the first labelling
+    of every process agreed (docs/experiments.md). Costs a few seconds of start-up."""
+    context = multiprocessing.get_context("spawn")  # a fork would inherit the caller's COLMAP state
+    with ProcessPoolExecutor(max_workers=1, mp_context=context) as pool:
+        return pool.submit(build_and_time, source, tmp, cfg, test_source, quiet).result()
+
+
+def build_and_time(source: Path, tmp: Path, cfg: LabelConfig, test_source: Path | None, quiet: bool) -> dict:
+    """:func:`build_dataset` with the process set up for it; the report gets the stages' times."""
+    cv2.setNumThreads(max(1, cfg.sfm.threads))
+    set_colmap_logging(cfg.verbose)
+    reset_random_state(cfg.sfm.seed)
+    stages = Stages(quiet)
+    try:
+        report = build_dataset(source, tmp, cfg, test_source, stages)
+    except (SfmError, RuntimeError) as e:  # pycolmap reports its failures as RuntimeError
+        raise LabelError(f"{source}: structure from motion failed: {e}") from None
+    for key, t in (("seconds", stages.seconds), ("cpu_seconds", stages.cpu_seconds)):
+        report[key] = {k: round(v, 2) for k, v in t.items()} | {"total": round(sum(t.values()), 2)}
+    return report
+
+
+# ----------------------------------------------------------------------------- CLI
+def format_report(r: dict, out: Path) -> str:
+    lines = [f"wrote {out}",
+             f"  frames registered: {r['registered']} / {r['frames']}"
+             + (f"   test video: {r['test_registered']} / {r['test_frames']}" if r["test_frames"] else ""),
+             f"  split: {r['train']} train / {r['test']} test ({r['split_rule']})",
+             (f"  3D points: {r['points3D']}   mean reprojection error: "
+              f"{r['mean_reprojection_error_px']:.3f} px   mean track length: {r['mean_track_length']:.2f}"),
+             (f"  units: {r['units']}   up: {r['world']['up_axis'] or 'as reconstructed'}"
+              f"   models found: {r['models_found']}"),
+             *(f"  lens ({r['intrinsics']}, camera {c['camera_id']}): {c['model']} {c['params_info']} = "
+               + ", ".join(f"{v:.4g}" for v in c["params"]) for c in r["cameras"]),
+             "  wall time: " + ", ".join(f"{k} {v:.1f}s" for k, v in r["seconds"].items()),
+             "  CPU time:  " + ", ".join(f"{k} {v:.1f}s" for k, v in r["cpu_seconds"].items())
+             + f"   (load average {' '.join(map(str, r['load_average']))})"]
+    checks = r["checks"]
+    if checks["time_ordered"]:
+        pairs, steps = checks["long_range_pairs"], checks["implausible_steps"]
+        lines.append(f"  time order ({checks['order']}): of the long-range pairs, {pairs['checked']} "
+                     f"checked against the near neighbours and {pairs['contradicted']} that contradicted "
+                     f"them removed; {pairs['unverifiable_kept']} could not be checked and "
+                     f"{pairs['between_pieces_kept']} join pieces of the chain: kept")
+        if "chain_model_used" in checks:
+            lines.append("  the full model folded onto itself: the near neighbours' model (no loop closures) "
+                         "was written instead")
+        lines.append("  every step between consecutive frames is plausible" if not steps else
+                     f"  {len(steps)} implausible step(s) left (--allow-inconsistent)")
+    else:
+        lines.append("  time order: not used (an image folder is not assumed to be a walk)")
+    reasons = r["unregistered"]
+    if reasons:
+        lines.append(f"  not registered ({len(reasons)}):")
+        lines += [f"    {n} x {why}" for why, n in Counter(reasons.values()).most_common()]
+    return "\n".join(lines)
+
+

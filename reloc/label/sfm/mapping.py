@@ -1,0 +1,259 @@
+"""Stage 4: global mapping, registering more frames into a model, and why frames stayed out."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import numpy as np
+
+from reloc.colmap import TO_OPENCV, load_pycolmap, reset_random_state
+from reloc.label.sfm import SfmError, SfmOptions
+from reloc.label.sfm.extract import keypoint_counts
+from reloc.label.sfm.match import verified_name_pairs
+
+# Mapping, registration and bundle adjustment run on one thread whatever SfmOptions.threads says: with two,
+# Ceres and GLOMAP split their sums across threads as the threads come free, and the small rooftop walk of
+# the tests came out as another model on each of five runs in one process (docs/experiments.md).
+MAPPING_THREADS = 1
+
+
+def _shared_options(options, opts: SfmOptions, names: Sequence[str] | None):
+    """What the incremental (registration) and the global (mapping) pipeline options have in common."""
+    options.num_threads = MAPPING_THREADS
+    options.random_seed = opts.seed
+    options.min_num_matches = opts.min_num_matches
+    if names:
+        options.image_names = list(names)
+    return options
+
+
+def _pipeline_options(opts: SfmOptions, names: Sequence[str] | None):
+    options = _shared_options(load_pycolmap().IncrementalPipelineOptions(), opts, names)
+    options.mapper.num_threads = MAPPING_THREADS  # as in _global_options: the stages' own seeds and threads
+    options.mapper.random_seed = options.triangulation.random_seed = opts.seed
+    # COLMAP 4's fallback registers frames from 2D-2D geometry alone; on low-parallax video it let
+    # badly scaled poses into the model, so every frame here must see triangulated points.
+    options.structure_less_registration_fallback = False
+    if opts.camera_params:  # known intrinsics stay as given
+        options.ba_refine_focal_length = False
+        options.ba_refine_extra_params = False
+    return options
+
+
+def _global_options(opts: SfmOptions, names: Sequence[str] | None):
+    options = _shared_options(load_pycolmap().GlobalPipelineOptions(), opts, names)
+    # the top-level seed and thread count do not reach the stages' own options (pycolmap 4.2: all -1,
+    # i.e. a random seed and every core); set each so that reruns make the same choices
+    mapper = options.mapper
+    mapper.num_threads = mapper.bundle_adjustment.ceres.solver_options.num_threads = MAPPING_THREADS
+    for stage in (mapper, mapper.rotation_averaging, mapper.global_positioning, mapper.retriangulation):
+        stage.random_seed = opts.seed
+    options.mapper.global_positioning.use_gpu = False  # CPU build: skip the fallback warnings
+    options.mapper.bundle_adjustment.ceres.use_gpu = False
+    if opts.camera_params:  # known intrinsics stay as given
+        options.mapper.bundle_adjustment.refine_focal_length = False
+        options.mapper.bundle_adjustment.refine_extra_params = False
+    return options
+
+
+def calibrate_focal_lengths(database: Path, opts: SfmOptions) -> None:
+    """Estimate each camera's focal length from the fundamental matrices of its verified pairs (COLMAP's
+    view-graph calibrator) and upgrade the pairs to calibrated geometry. Global mapping needs a good focal
+    prior; the default guess (1.2 x the image size) broke the rooftop model (RMSE 26 % of the extent),
+    the calibrated one (412 px, true 419) did not."""
+    pycolmap = load_pycolmap()
+    options = pycolmap.ViewGraphCalibrationOptions()
+    options.random_seed = opts.seed
+    if not pycolmap.calibrate_view_graph(str(database), options):
+        raise SfmError("the focal length could not be estimated from the frame pairs (too few verified "
+                       "pairs); give the intrinsics with --camera-params")
+
+
+def reconstruct(database: Path, image_dir: Path, out_dir: Path, opts: SfmOptions,
+                names: Sequence[str] | None = None, progress: Callable[[int], None] | None = None,
+                calibrate: bool = True):
+    """Map ``names`` (default: every image of the database) by global SfM (GLOMAP: rotation averaging,
+    then all positions at once; COLMAP's incremental mapper let wrong registrations grow into broken
+    rooftop models, 81 % registered at 29 % of the extent: docs/experiments.md). Returns ``(largest,
+    models)``: the reconstruction with most registered images and all models found, largest first.
+    ``calibrate``: estimate the focal length from the view graph first (unknown intrinsics). Raises
+    SfmError when no model could be started."""
+    pycolmap = load_pycolmap()
+    out_dir.mkdir(parents=True, exist_ok=True)
+    reset_random_state(opts.seed)
+    if calibrate and not opts.camera_params:
+        calibrate_focal_lengths(database, opts)
+    models = pycolmap.global_mapping(str(database), str(image_dir), str(out_dir),
+                                     options=_global_options(opts, names))
+    if not models:
+        raise SfmError("no initial image pair could be reconstructed (too little overlap or parallax "
+                       "between the frames, or too few features)")
+    ranked = sorted(models.values(), key=lambda r: r.num_reg_images(), reverse=True)
+    if progress:
+        progress(ranked[0].num_reg_images())
+    return ranked[0], ranked
+
+
+def refine_lens(model, opts: SfmOptions) -> None:
+    """Give each camera of ``model`` the OPENCV lens (two focal lengths, k1, k2, p1, p2; the principal
+    point stays at the centre) and bundle-adjust the model with it, in place. Global mapping is steadier
+    with SIMPLE_RADIAL's one distortion term, but one term cannot take up a phone lens: on rooftop
+    (true k1 0.088, k2 -0.181) the estimated-intrinsics models kept k 0.02 and were bent by ~1.1 % of the
+    extent; this pass recovers the lens (k1 0.089, k2 -0.187) and straightens them to 0.74 / 0.68 %
+    (folder / video, docs/experiments.md)."""
+    pycolmap = load_pycolmap()
+    for camera in model.cameras.values():
+        convert = TO_OPENCV.get(camera.model.name)
+        if convert is None:  # a lens family of its own (chosen with --camera-model)
+            continue
+        params = convert(*camera.params)
+        camera.model = pycolmap.CameraModelId.OPENCV
+        camera.params = params
+        model.cameras[camera.camera_id] = camera
+    options = pycolmap.BundleAdjustmentOptions()
+    options.refine_focal_length = options.refine_extra_params = True
+    options.refine_principal_point = False
+    options.print_summary = False
+    options.ceres.solver_options.num_threads = MAPPING_THREADS
+    pycolmap.bundle_adjustment(model, options)
+
+
+def store_cameras(database: Path, model) -> None:
+    """Write ``model``'s cameras (their lens models and parameters) into the database, so that COLMAP's
+    mappers, which require the two to agree, can grow the model."""
+    with load_pycolmap().Database.open(str(database)) as db:
+        for camera in model.cameras.values():
+            db.update_camera(camera)
+
+
+def register_images(database: Path, image_dir: Path, model, new_names: Sequence[str], work_dir: Path,
+                    opts: SfmOptions, progress: Callable[[int], None] | None = None):
+    """Register ``new_names`` (images of the database) into ``model`` with the model's existing poses held
+    fixed, so they stay the ground truth frame of the first sequence. Images that cannot be registered
+    are left out; no other database image is added. Returns the extended reconstruction."""
+    pycolmap = load_pycolmap()
+    input_dir, out_dir = Path(work_dir) / "register_in", Path(work_dir) / "register_out"
+    input_dir.mkdir(parents=True, exist_ok=True)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    model.write(str(input_dir))
+    store_cameras(database, model)
+    registered = [im.name for im in model.images.values() if im.has_pose]
+    options = _pipeline_options(opts, registered + list(new_names))
+    options.fix_existing_frames = True
+    options.multiple_models = False  # grow the given model only
+    callback = (lambda: progress(1)) if progress else None
+    reset_random_state(opts.seed)
+    models = pycolmap.incremental_mapping(str(database), str(image_dir), str(out_dir), options=options,
+                                          input_path=str(input_dir), next_image_callback=callback)
+    return max(models.values(), key=lambda r: r.num_reg_images(), default=model)
+
+
+# the smallest angle a new point is triangulated under: COLMAP's default, then a second try for the frames
+# still missing (walking straight ahead, consecutive frames see the scene under less than 1.5°)
+TRIANGULATION_ANGLES_DEG = (1.5, 0.5)
+
+
+def register_missing(database: Path, model, names_in_order: Sequence[str], opts: SfmOptions,
+                     progress: Callable[[int], None] | None = None, reach: int = 2,
+                     max_sweeps: int = 3, angles_deg: Sequence[float] = TRIANGULATION_ANGLES_DEG) -> list[str]:
+    """Register the frames of one video that ``model`` lacks, growing from their registered neighbours
+    (at most ``reach`` frames away) backwards and forwards by PnP on the model's points, triangulating
+    each new frame's points for the next; then retriangulate and bundle-adjust everything. This recovers
+    frames that global mapping left out or that :func:`reject_jumps` removed (rooftop: the first 18
+    stairs frames see too few 3D points until their neighbours' points are triangulated). Frames still
+    missing get another try for each further angle of ``angles_deg``, with points triangulated under
+    angles down to it (the rooftop video's first 18 frames grew back only at 0.5°). Modifies ``model`` in
+    place; returns the names added."""
+    pycolmap = load_pycolmap()
+    ids = {im.name: im.image_id for im in model.images.values()}
+    order = [n for n in names_in_order if n in ids]
+    position = {n: k for k, n in enumerate(order)}
+    missing = [n for n in order if not model.images[ids[n]].has_pose]
+    if not missing:
+        return []
+    with pycolmap.Database.open(str(database)) as db:
+        cache_options = pycolmap.DatabaseCacheOptions()
+        cache_options.min_num_matches = opts.min_num_matches
+        cache = pycolmap.DatabaseCache.create(db, cache_options)
+    mapper = pycolmap.IncrementalMapper(cache)
+    mapper.begin_reconstruction(model)
+    reset_random_state(opts.seed)
+    options = pycolmap.IncrementalMapperOptions()
+    options.num_threads, options.random_seed = MAPPING_THREADS, opts.seed
+    options.abs_pose_min_num_inliers = opts.reregister_min_inliers
+    known = bool(opts.camera_params)
+    options.abs_pose_refine_focal_length = options.abs_pose_refine_extra_params = not known
+
+    def registered(k: int) -> bool:
+        return 0 <= k < len(order) and model.images[ids[order[k]]].has_pose
+
+    def grow(triangulation) -> list[str]:
+        for image in list(model.images.values()):  # more points for the missing frames to see
+            if image.has_pose:
+                mapper.triangulate_image(triangulation, image.image_id)
+        added: list[str] = []
+        for _ in range(max_sweeps):
+            before = len(added)
+            for name in list(reversed(missing)) + missing:  # backwards from later frames, then forwards
+                k = position[name]
+                if registered(k) or not any(registered(k + d) for d in range(-reach, reach + 1) if d):
+                    continue
+                if mapper.register_next_image(options, ids[name]):
+                    mapper.triangulate_image(triangulation, ids[name])
+                    added.append(name)
+                    if progress:
+                        progress(1)
+            if len(added) == before:
+                break
+        return added
+
+    added: list[str] = []
+    for angle in angles_deg:
+        if len(added) == len(missing):
+            break
+        triangulation = pycolmap.IncrementalTriangulatorOptions()
+        triangulation.min_angle = angle
+        added += grow(triangulation)
+    if added:
+        bundle = pycolmap.BundleAdjustmentOptions()
+        bundle.ceres.solver_options.num_threads = MAPPING_THREADS
+        bundle.refine_principal_point = False
+        bundle.refine_focal_length = bundle.refine_extra_params = not known
+        triangulation = pycolmap.IncrementalTriangulatorOptions()  # COLMAP's defaults for the whole model
+        mapper.complete_and_merge_tracks(triangulation)
+        mapper.retriangulate(triangulation)
+        mapper.iterative_global_refinement(5, 0.0005, options, bundle, triangulation, False)
+    mapper.end_reconstruction(False)
+    return added
+
+
+def unregistered_reasons(database: Path, names: Sequence[str], model, other_models: Sequence,
+                         opts: SfmOptions, min_features: int = 100) -> dict[str, str]:
+    """Why each of ``names`` is not in ``model``: the first cause that applies, in pipeline order."""
+    registered = {im.name for im in model.images.values() if im.has_pose}
+    elsewhere = {im.name: len(r.images) for r in other_models if r is not model
+                 for im in r.images.values() if im.has_pose}
+    features = keypoint_counts(database)
+    paired = {name for pair in verified_name_pairs(database, opts.min_num_matches) for name in pair}
+    reasons = {}
+    for name in names:
+        if name in registered:
+            continue
+        if features.get(name, 0) < min_features:
+            reasons[name] = f"too few SIFT features ({features.get(name, 0)}): blurred, dark or textureless"
+        elif name not in paired:
+            reasons[name] = "no verified match with any other frame"
+        elif name in elsewhere:
+            reasons[name] = (f"in a separate, smaller model ({elsewhere[name]} frames) not connected to "
+                             "the largest")
+        else:
+            reasons[name] = "its pose could not be estimated from the 3D points it sees"
+    return reasons
+
+
+def transform_model(rec, scale: float, rotation: np.ndarray, translation: np.ndarray) -> None:
+    """Apply x -> scale * R x + t to a reconstruction in place (points and camera poses)."""
+    pycolmap = load_pycolmap()
+    rec.transform(pycolmap.Sim3d(float(scale), pycolmap.Rotation3d(np.asarray(rotation, float)),
+                                 np.asarray(translation, float)))

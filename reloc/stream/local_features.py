@@ -1,0 +1,80 @@
+"""Local features and matching: the one feature code path of the package (the map, map localisation, the
+SIFT peer), and cosine retrieval over global features (the nearest-neighbour baseline, the filter's
+confidence, the map's image retrieval).
+
+SIFT (OpenCV), chosen by measurement over ORB (docs/experiments.md), is stored as RootSIFT (L1-normalised,
+square-rooted; Arandjelović & Zisserman 2012): unit vectors, so the similarity matrix of two sets is one
+matrix product and the ratio test works on it directly.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+
+@dataclass
+class LocalFeatures:
+    xy: np.ndarray  # (N, 2) float32 pixel coordinates in the image they were detected in
+    descriptors: np.ndarray  # (N, D) float32 unit rows
+
+    def __len__(self) -> int:
+        return len(self.xy)
+
+
+def grey(rgb: np.ndarray) -> np.ndarray:
+    return rgb if rgb.ndim == 2 else cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+
+
+class LocalFeatureExtractor:
+    """SIFT keypoints (at most ``max_keypoints``, the strongest) and their RootSIFT descriptors."""
+
+    def __init__(self, max_keypoints: int = 1024):
+        self._sift = cv2.SIFT_create(nfeatures=max_keypoints)
+
+    def __call__(self, rgb: np.ndarray) -> LocalFeatures:
+        keypoints, desc = self._sift.detectAndCompute(grey(rgb), None)
+        if desc is None or not keypoints:
+            return LocalFeatures(np.zeros((0, 2), np.float32), np.zeros((0, 128), np.float32))
+        return LocalFeatures(np.array([k.pt for k in keypoints], dtype=np.float32), root_sift(desc))
+
+
+def root_sift(desc: np.ndarray) -> np.ndarray:
+    d = desc.astype(np.float32)
+    d /= np.maximum(d.sum(axis=1, keepdims=True), 1e-12)
+    return np.sqrt(d)  # unit length in L2 by construction
+
+
+def match(a: np.ndarray, b: np.ndarray, ratio: float = 0.85) -> np.ndarray:
+    """(M, 2) index pairs (row of ``a``, row of ``b``): mutual nearest neighbours that pass Lowe's ratio
+    test on the descriptor distance."""
+    if len(a) == 0 or len(b) < 2:
+        return np.zeros((0, 2), np.int64)
+    sim = a @ b.T
+    rows = np.arange(len(a))
+    best = sim.argmax(axis=1)
+    s_best = sim[rows, best]
+    mutual = np.ascontiguousarray(sim.T).argmax(axis=1)[best] == rows  # column argmax, cache-friendly
+    sim[rows, best] = -np.inf
+    s_second = sim.max(axis=1)
+    d_best = np.sqrt(np.maximum(2 - 2 * s_best, 0))
+    d_second = np.sqrt(np.maximum(2 - 2 * s_second, 0))
+    keep = mutual & (d_best < ratio * d_second)
+    return np.stack([rows[keep], best[keep]], axis=1)
+
+
+def unit_rows(x: np.ndarray) -> np.ndarray:
+    x = np.asarray(x, dtype=np.float32)
+    return x / np.maximum(np.linalg.norm(x, axis=-1, keepdims=True), 1e-12)
+
+
+def nearest_by_cosine(query: np.ndarray, database: np.ndarray, k: int = 1) -> np.ndarray:
+    """Indices of the ``k`` database rows most similar (cosine) to each query row, best first:
+    (k,) for one query vector, (Q, k) for a matrix of queries."""
+    sim = unit_rows(query) @ unit_rows(database).T
+    k = min(k, sim.shape[-1])
+    top = np.argpartition(-sim, k - 1, axis=-1)[..., :k]
+    order = np.argsort(-np.take_along_axis(sim, top, axis=-1), axis=-1, kind="stable")
+    return np.take_along_axis(top, order, axis=-1)

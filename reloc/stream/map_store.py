@@ -1,0 +1,326 @@
+"""The map beside a model: local features of the training images and the 3D points they observe,
+triangulated at the KNOWN training poses (the map lives in the dataset's frame and units), plus the
+model's 2048-d feature per image for retrieval. Built by
+``python -m reloc.map`` and by ``reloc.train``.
+
+Build: features of every training image -> image pairs (neighbours in time and by retrieval feature) ->
+mutual-nearest matches -> epipolar check against the known relative pose -> tracks (connected matches)
+-> multi-view DLT triangulation -> points kept where every kept observation reprojects within a few
+pixels, in front of its camera, with enough parallax. Only observations with a 3D point are stored.
+
+On disk (``map.npz`` plain arrays, ``map.json`` metadata; no pickle): loaded with checks, and refused
+with one clear error when it was built for another model.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import tempfile
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from tqdm import tqdm
+
+from reloc.datasets import Dataset, Intrinsics, open_dataset
+from reloc.datasets.lens import Camera, dataset_camera
+from reloc.errors import RelocError, output_error
+from reloc.geometry import Pose, skew
+from reloc.posenet.preprocess import load_rgb
+from reloc.stream.local_features import LocalFeatureExtractor, LocalFeatures, match, nearest_by_cosine
+
+MAP_ARRAYS = "map.npz"
+MAP_META = "map.json"
+MAP_FORMAT = "reloc-map"
+MAP_VERSION = 1
+
+
+class MapError(RelocError):
+    """A map that is missing, unreadable, inconsistent, or built for another model."""
+
+
+@dataclass(frozen=True)
+class MapConfig:
+    max_keypoints: int = 1024  # SIFT keypoints per image
+    max_width: int = 640  # images are downscaled to at most this width before detection
+    temporal_neighbours: int = 3  # each image is matched with the next N in time ...
+    retrieval_neighbours: int = 5  # ... and with its N nearest by the model's feature
+    epipolar_px: float = 2.0  # Sampson distance to the known epipolar geometry
+    reprojection_px: float = 3.0  # observations farther than this from their triangulated point are dropped
+    min_parallax_deg: float = 1.0  # points seen under a smaller angle have no usable depth
+
+
+@dataclass
+class Map:
+    names: list[str]
+    camera: Camera
+    positions: np.ndarray  # (I, 3) camera centres of the map images
+    quaternions: np.ndarray  # (I, 4)
+    retrieval: np.ndarray  # (I, 2048) the model's feature of each image
+    offsets: np.ndarray  # (I + 1,) observations of image i are rows offsets[i]:offsets[i+1]
+    descriptors: np.ndarray  # (O, D) float16 unit rows
+    point_index: np.ndarray  # (O,) row into points3D
+    points3D: np.ndarray  # (P, 3)
+    info: dict = field(default_factory=dict)  # features, config, model hash, build statistics
+
+    def rows(self, i: int) -> np.ndarray:
+        """Indices of image ``i``'s observations (rows of ``descriptors`` and ``point_index``)."""
+        return np.arange(self.offsets[i], self.offsets[i + 1])
+
+    def save(self, folder: str | Path) -> Path:
+        """Write atomically: the whole folder appears at once or not at all."""
+        folder = Path(folder)
+        folder.parent.mkdir(parents=True, exist_ok=True)
+        staging = Path(tempfile.mkdtemp(prefix=f".{folder.name}.", dir=folder.parent))
+        try:
+            np.savez_compressed(staging / MAP_ARRAYS, positions=self.positions, quaternions=self.quaternions,
+                                retrieval=self.retrieval.astype(np.float16), offsets=self.offsets,
+                                descriptors=self.descriptors.astype(np.float16), point_index=self.point_index,
+                                points3D=self.points3D, distortion=self.camera.distortion)
+            meta = {"format": MAP_FORMAT, "version": MAP_VERSION, "names": self.names,
+                    "intrinsics": self.camera.intrinsics.to_dict(), **self.info}
+            (staging / MAP_META).write_text(json.dumps(meta, indent=1))
+            if folder.exists():
+                shutil.rmtree(folder)
+            staging.rename(folder)
+        except OSError as e:
+            raise output_error(folder, e) from e
+        finally:
+            shutil.rmtree(staging, ignore_errors=True)
+        return folder
+
+    @classmethod
+    def load(cls, folder: str | Path, model_path: str | Path | None = None) -> Map:
+        """Read a map; with ``model_path`` also check that it was built for that checkpoint."""
+        folder = Path(folder)
+        meta_path, arrays_path = folder / MAP_META, folder / MAP_ARRAYS
+        if not meta_path.is_file() or not arrays_path.is_file():
+            raise MapError(f"no map in {folder} (expected {MAP_META} and {MAP_ARRAYS}); build one with "
+                           "python -m reloc.map DATASET --model MODEL")
+        try:
+            meta = json.loads(meta_path.read_text())
+            with np.load(arrays_path, allow_pickle=False) as z:
+                arrays = {k: z[k] for k in z.files}
+        except Exception as e:  # noqa: BLE001  (bad JSON, a truncated or corrupt zip, a foreign file)
+            raise MapError(f"{folder}: the map cannot be read ({type(e).__name__}: {e})") from None
+        if meta.get("format") != MAP_FORMAT or meta.get("version") != MAP_VERSION:
+            raise MapError(f"{folder}: not a reloc map of version {MAP_VERSION}; rebuild it with python -m reloc.map")
+        if model_path is not None and meta.get("model_sha256") != checkpoint_sha256(model_path):
+            raise MapError(f"{folder} was built for another model than {model_path}; rebuild it with "
+                           f"python -m reloc.map DATASET --model {model_path}")
+        try:
+            m = cls(meta.pop("names"), Camera(Intrinsics.from_dict(meta.pop("intrinsics")), arrays["distortion"]),
+                    arrays["positions"], arrays["quaternions"], arrays["retrieval"].astype(np.float32),
+                    arrays["offsets"], arrays["descriptors"], arrays["point_index"], arrays["points3D"], meta)
+        except KeyError as e:
+            raise MapError(f"{folder}: the map lacks {e}") from None
+        m.check(folder)
+        return m
+
+    def check(self, where: Path) -> None:
+        n = len(self.names)
+        ok = (len(self.offsets) == n + 1 and self.offsets[-1] == len(self.descriptors) == len(self.point_index)
+              and len(self.positions) == len(self.quaternions) == len(self.retrieval) == n
+              and (len(self.point_index) == 0 or int(self.point_index.max()) < len(self.points3D))
+              and np.isfinite(self.points3D).all())
+        if not ok:
+            raise MapError(f"{where}: the map's arrays are inconsistent (a damaged file); rebuild it")
+
+    @property
+    def size_bytes(self) -> int:
+        return sum(a.nbytes for a in (self.retrieval, self.descriptors, self.point_index, self.points3D))
+
+
+# ----------------------------------------------------------------------------- building
+
+
+def working_size(width: int, height: int, max_width: int) -> tuple[int, int]:
+    if width <= max_width:
+        return width, height
+    return max_width, round(height * max_width / width)
+
+
+def resized(rgb: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    if rgb.shape[1] == size[0]:
+        return rgb
+    return cv2.resize(rgb, size, interpolation=cv2.INTER_AREA)
+
+
+def image_pairs(n: int, retrieval: np.ndarray, config: MapConfig) -> list[tuple[int, int]]:
+    pairs = {(i, j) for i in range(n) for j in range(i + 1, min(n, i + 1 + config.temporal_neighbours))}
+    if n > 1 and config.retrieval_neighbours:
+        nearest = nearest_by_cosine(retrieval, retrieval, config.retrieval_neighbours + 1)
+        pairs |= {(min(i, int(j)), max(i, int(j))) for i in range(n) for j in nearest[i] if j != i}
+    return sorted(pairs)
+
+
+def sampson_distance(E: np.ndarray, x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
+    """First-order distance of normalised correspondences x1 <-> x2 to the epipolar geometry E."""
+    h1 = np.c_[x1, np.ones(len(x1))]
+    h2 = np.c_[x2, np.ones(len(x2))]
+    Ex1, Etx2 = h1 @ E.T, h2 @ E
+    num = np.einsum("ij,ij->i", h2, Ex1) ** 2
+    den = Ex1[:, 0] ** 2 + Ex1[:, 1] ** 2 + Etx2[:, 0] ** 2 + Etx2[:, 1] ** 2
+    return np.sqrt(num / np.maximum(den, 1e-18))
+
+
+def verified_matches(fa: LocalFeatures, fb: LocalFeatures, na: np.ndarray, nb: np.ndarray, pose_a: Pose,
+                     pose_b: Pose, max_dist: float) -> np.ndarray:
+    """Matches of a pair consistent with the known relative pose (``max_dist`` in normalised units)."""
+    m = match(fa.descriptors, fb.descriptors)
+    if len(m) == 0:
+        return m
+    Ra, ta = pose_a.world_to_camera()
+    Rb, tb = pose_b.world_to_camera()
+    R = Rb @ Ra.T
+    E = skew(tb - R @ ta) @ R
+    return m[sampson_distance(E, na[m[:, 0]], nb[m[:, 1]]) < max_dist]
+
+
+def tracks_from_matches(offsets: np.ndarray, pair_matches: list[tuple[int, int, np.ndarray]]) -> np.ndarray:
+    """Connected components of the match graph over all keypoints: component label per keypoint."""
+    rows = [offsets[i] + m[:, 0] for i, _, m in pair_matches]
+    cols = [offsets[j] + m[:, 1] for _, j, m in pair_matches]
+    n = int(offsets[-1])
+    if not rows:
+        return np.arange(n)
+    r, c = np.concatenate(rows), np.concatenate(cols)
+    graph = coo_matrix((np.ones(len(r)), (r, c)), shape=(n, n))
+    return connected_components(graph, directed=False)[1]
+
+
+def triangulate(proj: np.ndarray, obs: np.ndarray) -> np.ndarray:
+    """Batched multi-view DLT: ``proj`` (T, V, 3, 4) world-to-camera matrices, ``obs`` (T, V, 2)
+    normalised coordinates; returns (T, 3) points."""
+    a = obs[..., 0:1] * proj[..., 2, :] - proj[..., 0, :]
+    b = obs[..., 1:2] * proj[..., 2, :] - proj[..., 1, :]
+    A = np.concatenate([a, b], axis=1)
+    X = np.linalg.svd(A)[2][:, -1]
+    return X[:, :3] / np.where(np.abs(X[:, 3:]) < 1e-12, 1e-12, X[:, 3:])
+
+
+def extrinsics(pose: Pose) -> np.ndarray:
+    """The 3x4 world-to-camera matrix [R | t]."""
+    R, t = pose.world_to_camera()
+    return np.hstack([R, t[:, None]])
+
+
+def build_points(labels: np.ndarray, image_of: np.ndarray, normalised: np.ndarray, poses: list[Pose],
+                 focal: float, config: MapConfig) -> tuple[np.ndarray, np.ndarray]:
+    """(point per keypoint or -1, points3D): each track of two or more keypoints in distinct images is
+    triangulated; observations that reproject badly are dropped, then points with fewer than two
+    observations, behind a camera or without parallax."""
+    extr = np.stack([extrinsics(p) for p in poses])
+    centres = np.stack([p.position for p in poses])
+    order = np.argsort(labels, kind="stable")
+    bounds = np.flatnonzero(np.diff(labels[order])) + 1
+    groups = [g for g in np.split(order, bounds) if len(g) >= 2 and len(np.unique(image_of[g])) == len(g)]
+    point_of = np.full(len(labels), -1, np.int64)
+    points: list[np.ndarray] = []
+    by_length: dict[int, list[np.ndarray]] = {}
+    for g in groups:
+        by_length.setdefault(len(g), []).append(g)
+    threshold = config.reprojection_px / focal
+    for length, gs in sorted(by_length.items()):
+        kp = np.stack(gs)  # (T, V) keypoint rows
+        P = extr[image_of[kp]]
+        X = triangulate(P, normalised[kp])
+        cam = np.einsum("tvij,tj->tvi", P[..., :3], X) + P[..., 3]
+        depth = cam[..., 2]
+        err = np.linalg.norm(cam[..., :2] / np.maximum(depth[..., None], 1e-12) - normalised[kp], axis=-1)
+        good = (err < threshold) & (depth > 0)
+        rays = X[:, None, :] - centres[image_of[kp]]
+        rays /= np.maximum(np.linalg.norm(rays, axis=-1, keepdims=True), 1e-12)
+        cos = np.einsum("tvi,tui->tvu", rays, rays)
+        cos = np.where(good[:, :, None] & good[:, None, :], cos, 1.0)
+        parallax = np.degrees(np.arccos(np.clip(cos.min(axis=(1, 2)), -1, 1)))
+        keep = (good.sum(1) >= 2) & (parallax >= config.min_parallax_deg)
+        for t in np.flatnonzero(keep):
+            point_of[kp[t][good[t]]] = len(points)
+            points.append(X[t])
+    return point_of, np.array(points, dtype=np.float64).reshape(-1, 3)
+
+
+def build_map(dataset: Dataset, retrieval: np.ndarray, config: MapConfig = MapConfig(), quiet: bool = False,
+              model_sha256: str = "") -> Map:
+    """Triangulate the map of ``dataset`` (its training split) at its known poses. ``retrieval``: the
+    model's 2048-d feature of each frame, in the dataset's order."""
+    t0 = time.perf_counter()
+    frames = dataset.frames
+    if len(frames) < 2:
+        raise MapError(f"{dataset.root}: a map needs at least two images, the split has {len(frames)}")
+    first = load_rgb(frames[0].image_path)
+    size = working_size(first.shape[1], first.shape[0], config.max_width)
+    camera = dataset_camera(dataset).at_size(*size)
+    extract = LocalFeatureExtractor(config.max_keypoints)
+    feats = [extract(resized(load_rgb(f.image_path), size))
+             for f in tqdm(frames, desc="map: features", disable=quiet, leave=False)]
+    normalised = [camera.normalised(f.xy) for f in feats]
+    t_features = time.perf_counter() - t0
+
+    poses = [f.pose for f in frames]
+    pairs = image_pairs(len(frames), retrieval, config)
+    focal = 0.5 * (camera.intrinsics.fx + camera.intrinsics.fy)
+    pair_matches = []
+    for i, j in tqdm(pairs, desc="map: matching", disable=quiet, leave=False):
+        m = verified_matches(feats[i], feats[j], normalised[i], normalised[j], poses[i], poses[j],
+                             config.epipolar_px / focal)
+        if len(m):
+            pair_matches.append((i, j, m))
+    t_matching = time.perf_counter() - t0 - t_features
+
+    offsets = np.concatenate([[0], np.cumsum([len(f) for f in feats])])
+    labels = tracks_from_matches(offsets, pair_matches)
+    image_of = np.repeat(np.arange(len(feats)), np.diff(offsets))
+    point_of, points = build_points(labels, image_of, np.concatenate(normalised), poses, focal, config)
+    descriptors = np.concatenate([f.descriptors for f in feats])
+    kept = point_of >= 0
+    new_offsets = np.concatenate([[0], np.cumsum(kept)])[offsets]  # kept rows before each image's first
+    info = {"model_sha256": model_sha256, "dataset": str(dataset.root), "split": dataset.split,
+            "config": asdict(config), "n_pairs": len(pairs), "n_points3D": len(points),
+            "n_observations": int(kept.sum()),
+            "seconds": {"features": round(t_features, 2), "matching": round(t_matching, 2),
+                        "triangulation": round(time.perf_counter() - t0 - t_features - t_matching, 2)}}
+    return Map([f.name for f in frames], camera, np.stack([p.position for p in poses]),
+               np.stack([p.quaternion for p in poses]), np.asarray(retrieval, np.float32), new_offsets,
+               descriptors[kept].astype(np.float16), point_of[kept].astype(np.int32), points, info)
+
+
+def checkpoint_sha256(model_path: str | Path) -> str:
+    from reloc.posenet.checkpoint import file_sha256  # torch only when a model is involved
+
+    return file_sha256(model_path)
+
+
+def map_folder_for(model_path: str | Path) -> Path:
+    """Where a model's map lives by default: ``map/`` beside ``model.pt``."""
+    return Path(model_path).parent / "map"
+
+
+def build_map_for_model(dataset_path: str | Path, model_path: str | Path, out: str | Path | None = None,
+                        config: MapConfig = MapConfig(), quiet: bool = False) -> Path:
+    """Build and save the map of the frames the checkpoint at ``model_path`` learned from."""
+    from reloc.posenet.checkpoint import load_checkpoint  # torch only when a model is involved
+    from reloc.posenet.predict import Predictor
+
+    ckpt = load_checkpoint(model_path)
+    dataset = open_dataset(dataset_path, ckpt.train_split)
+    retrieval = ckpt.train_features  # computed at the end of training, in the train split's order
+    if retrieval is None or len(retrieval) != len(dataset.frames):
+        predictor = Predictor.from_checkpoint(ckpt)
+        retrieval = np.stack([p.feature for f in tqdm(dataset.frames, desc="map: retrieval features",
+                                                      disable=quiet, leave=False)
+                              for p in predictor.predict([load_rgb(f.image_path)])])
+    the_map = build_map(dataset, retrieval, config, quiet, checkpoint_sha256(model_path))
+    return the_map.save(out or map_folder_for(model_path))
+
+
+def folder_bytes(folder: Path) -> int:
+    return sum(p.stat().st_size for p in Path(folder).rglob("*") if p.is_file())
+
+

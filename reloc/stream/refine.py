@@ -1,0 +1,420 @@
+"""Refinement of PoseNet's pose against the map: map localisation on keyframes, KLT tracking between.
+
+Per frame (:class:`Refiner.step`), given PoseNet's prediction:
+  * map localisation (the first frame of a segment, when tracking is lost or too thin, when the tracked
+    pose and PoseNet disagree beyond a gate, and every ``keyframe_every`` frames): the ``retrieve`` map
+    images nearest by the model's feature, their descriptors matched with the frame's local features,
+    then PnP + RANSAC and Levenberg-Marquardt refinement on the 2D-3D matches (and the focal length
+    estimated with the pose where that explains clearly more matches: a zoomed or unknown camera);
+  * tracking (the other frames): the last inlier keypoints followed by pyramidal Lucas-Kanade, with a
+    forward-backward check, and PnP on the tracked 2D-3D pairs, started from the last pose.
+Every result says its source (``map``, ``tracked`` or ``posenet``), its inliers and the covariance of its
+position and orientation (from the PnP Jacobian), so the filter can weigh it. When both fail the frame
+keeps PoseNet's pose: no frame is dropped.
+"""
+
+from __future__ import annotations
+
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass, replace
+
+import cv2
+import numpy as np
+from scipy.spatial import cKDTree
+
+from reloc.colmap import load_pycolmap
+from reloc.datasets import Intrinsics
+from reloc.datasets.lens import Camera
+from reloc.geometry import Pose, pose_from_world_to_camera, position_error, quat_to_rotmat, rotation_error_deg
+from reloc.stream.local_features import LocalFeatureExtractor, grey, match, nearest_by_cosine
+from reloc.stream.map_store import Map, resized, working_size
+from reloc.stream.pose_filter import MeasurementNoise
+
+MIN_POSITION_STD = 1e-3  # scene units: the map's own points are not better than this
+MIN_ROTATION_STD_DEG = 0.02
+
+
+@dataclass(frozen=True)
+class RefineConfig:
+    retrieve: int = 4  # map images matched against a keyframe
+    keyframe_every: int = 10  # frames between two map localisations while tracking holds
+    latency_frames: int = 0  # a map localisation's answer is used this many frames later (0: at once)
+    min_inliers: int = 30  # fewer PnP inliers: the pose is not trusted
+    min_tracked: int = 40  # fewer points left after tracking: localise against the map instead
+    ransac_px: float = 4.0  # RANSAC inlier threshold at the working resolution
+    ransac_iterations: int = 500
+    guided_px: float = 6.0  # guided matching: a map point is looked for this close to its projection ...
+    guided_similarity: float = 0.75  # ... among keypoints at least this similar (cosine of unit descriptors)
+    fb_px: float = 1.0  # forward-backward error above which a tracked point is dropped
+    klt_window: int = 21
+    klt_levels: int = 3
+    gate_fraction: float = 0.25  # disagreement with PoseNet beyond this fraction of the scene extent ...
+    gate_deg: float = 45.0  # ... or these many degrees: localise against the map
+    max_width: int = 640  # frames are downscaled to at most this width for matching and tracking
+    max_off_map: float = 0.25  # a map pose farther than this fraction of the map's extent from every map
+    #                            camera is refused (wrong intrinsics or wrong matches put it far outside)
+    covariance_inflation: float = 3.0  # the linearised PnP covariance is optimistic (map and match errors)
+    lens_gain: float = 1.25  # a pose with the focal length estimated (P4Pf) replaces the map lens's when it
+    #                          explains this many times the matches (a zoomed or unknown camera)
+
+
+@dataclass
+class Refined:
+    pose: Pose
+    source: str  # "map", "tracked" or "posenet"
+    inliers: int = 0
+    position_cov: np.ndarray | None = None  # (3, 3) scene units²; None for PoseNet's own pose
+    rotation_std_deg: float | None = None
+    keypoints: np.ndarray | None = None  # (N, 2) inlier pixels in the frame, for the recording
+
+    @property
+    def noise(self) -> MeasurementNoise | None:
+        """The filter's measurement noise of a geometric pose (None for PoseNet's own: the filter knows it);
+        a fresh map localisation restarts a filter that disagrees with it."""
+        if self.position_cov is None:
+            return None
+        floor = MIN_POSITION_STD**2 * np.eye(3)
+        return MeasurementNoise(self.position_cov + floor, max(self.rotation_std_deg, MIN_ROTATION_STD_DEG),
+                                trusted=self.source == "map")
+
+
+@dataclass
+class PnPSolution:
+    pose: Pose
+    inliers: np.ndarray  # indices into the correspondences
+    position_cov: np.ndarray
+    rotation_std_deg: float
+    rvec: np.ndarray
+    tvec: np.ndarray
+    camera: Camera | None = None  # the lens the pose was solved with, when not the one it was given
+
+
+def solve_pnp(xy: np.ndarray, xyz: np.ndarray, camera: Camera, config: RefineConfig,
+              guess: tuple[np.ndarray, np.ndarray] | None = None) -> PnPSolution | None:
+    """RANSAC PnP (P3P hypotheses, or iterations from ``guess``) then :func:`refine_pnp` on the inliers;
+    None below ``min_inliers``."""
+    if len(xy) < max(config.min_inliers, 6):
+        return None
+    K, dist = camera.intrinsics.matrix(), camera.distortion
+    obj, img = np.ascontiguousarray(xyz, np.float64), np.ascontiguousarray(xy, np.float64)
+    cv2.setRNGSeed(0)  # RANSAC samples repeatably: the same frames give the same poses
+    use_guess = guess is not None
+    rvec0, tvec0 = (guess[0].copy(), guess[1].copy()) if use_guess else (None, None)
+    ok, rvec, tvec, inliers = cv2.solvePnPRansac(
+        obj, img, K, dist, rvec0, tvec0, useExtrinsicGuess=use_guess, iterationsCount=config.ransac_iterations,
+        reprojectionError=config.ransac_px, confidence=0.999, flags=cv2.SOLVEPNP_ITERATIVE if use_guess
+        else cv2.SOLVEPNP_AP3P)
+    if not ok or inliers is None or len(inliers) < config.min_inliers:
+        return None
+    return refine_pnp(obj, img, camera, config, rvec, tvec, inliers[:, 0])
+
+
+def refine_pnp(obj: np.ndarray, img: np.ndarray, camera: Camera, config: RefineConfig, rvec: np.ndarray,
+               tvec: np.ndarray, inliers: np.ndarray | None = None) -> PnPSolution | None:
+    """Levenberg-Marquardt on the inliers (all correspondences if None), the inliers re-selected by the
+    refined reprojection, and the covariance of the result; None below ``min_inliers``."""
+    K, dist = camera.intrinsics.matrix(), camera.distortion
+    inliers = np.arange(len(obj)) if inliers is None else inliers
+    for _ in range(2):
+        if len(inliers) < config.min_inliers:
+            return None
+        rvec, tvec = cv2.solvePnPRefineLM(obj[inliers], img[inliers], K, dist, rvec, tvec)
+        inliers = np.flatnonzero(np.linalg.norm(reprojection(obj, rvec, tvec, K, dist) - img, axis=1)
+                                 < config.ransac_px)
+    if len(inliers) < config.min_inliers:
+        return None
+    pose = pose_from_world_to_camera(cv2.Rodrigues(rvec)[0], tvec.ravel())
+    position_cov, rotation_std = pnp_covariance(obj[inliers], img[inliers], rvec, tvec, K, dist)
+    inflation = config.covariance_inflation
+    return PnPSolution(pose, inliers, position_cov * inflation**2, rotation_std * inflation, rvec, tvec)
+
+
+def with_estimated_focal(xy: np.ndarray, xyz: np.ndarray, camera: Camera, config: RefineConfig,
+                         fixed: PnPSolution | None) -> PnPSolution | None:
+    """The pose and focal length together (COLMAP's P4Pf in LO-RANSAC, then refinement), when they
+    explain ``lens_gain`` times the matches that ``camera``'s focal length does (``fixed``): a camera
+    zoomed, or not the map's. The principal point and distortion stay the camera's. None otherwise."""
+    fixed_inliers = 0 if fixed is None else len(fixed.inliers)
+    needed = max(config.min_inliers, config.lens_gain * fixed_inliers)
+    if len(xy) < needed:  # no focal length can explain enough more matches: skip the RANSAC
+        return None
+    pycolmap = load_pycolmap()
+    k = camera.intrinsics
+    dist = np.zeros(4) if len(camera.distortion) == 0 else np.asarray(camera.distortion, float)[:4]
+    lens = pycolmap.Camera(model="OPENCV", width=k.width, height=k.height, params=[k.fx, k.fy, k.cx, k.cy, *dist])
+    estimation = pycolmap.AbsolutePoseEstimationOptions()
+    estimation.estimate_focal_length = True
+    estimation.ransac.max_error = config.ransac_px
+    estimation.ransac.random_seed = 0
+    estimation.ransac.max_num_trials = config.ransac_iterations
+    refinement = pycolmap.AbsolutePoseRefinementOptions()
+    refinement.refine_focal_length = True
+    found = pycolmap.estimate_and_refine_absolute_pose(np.asarray(xy, float), np.asarray(xyz, float), lens,
+                                                       estimation, refinement)
+    if found is None or int(np.sum(found["inlier_mask"])) < needed:
+        return None
+    scale = float(np.mean(lens.params[:2])) / float(np.mean([k.fx, k.fy]))
+    zoomed = Camera(replace(k, fx=k.fx * scale, fy=k.fy * scale), camera.distortion)
+    m = found["cam_from_world"].matrix()
+    rvec, tvec = cv2.Rodrigues(m[:, :3])[0], m[:, 3:].copy()
+    obj, img = np.ascontiguousarray(xyz, np.float64), np.ascontiguousarray(xy, np.float64)
+    solution = refine_pnp(obj, img, zoomed, config, rvec, tvec, np.flatnonzero(found["inlier_mask"]))
+    return None if solution is None else replace(solution, camera=zoomed)
+
+
+def reprojection(obj: np.ndarray, rvec, tvec, K, dist) -> np.ndarray:
+    return cv2.projectPoints(obj, rvec, tvec, K, dist)[0].reshape(-1, 2)
+
+
+def pnp_covariance(obj, img, rvec, tvec, K, dist) -> tuple[np.ndarray, float]:
+    """First-order covariance of the camera centre (3x3) and the rotation's std (degrees), from the
+    reprojection Jacobian and the residuals' variance: cov(r, t) = s² (JᵀJ)⁻¹, then through C = -Rᵀt."""
+    projected, jac = cv2.projectPoints(obj, rvec, tvec, K, dist)
+    residual = projected.reshape(-1, 2) - img
+    J = jac[:, :6]
+    dof = max(2 * len(obj) - 6, 1)
+    s2 = float((residual**2).sum()) / dof
+    cov = s2 * np.linalg.pinv(J.T @ J)
+    def centre(r, t):
+        return -cv2.Rodrigues(r)[0].T @ t
+
+    c0 = centre(rvec, tvec).ravel()
+    Jc = np.zeros((3, 6))
+    for k in range(3):  # rotation part numerically, translation part is -Rᵀ
+        dr = np.zeros((3, 1))
+        dr[k] = 1e-6
+        Jc[:, k] = (centre(rvec + dr, tvec).ravel() - c0) / 1e-6
+    Jc[:, 3:] = -cv2.Rodrigues(rvec)[0].T
+    position_cov = Jc @ cov @ Jc.T
+    rotation_std = float(np.degrees(np.sqrt(max(np.trace(cov[:3, :3]) / 3, 0.0))))
+    return position_cov, rotation_std
+
+
+NOT_LOCALISED = (None, np.zeros((0, 2)), np.zeros((0, 3)))  # MapLocalizer.localize's answer on failure
+
+
+class MapLocalizer:
+    """One frame against the map: retrieval, matching, PnP, then guided matching of every point of the
+    retrieved images that the first pose projects into the frame (more and better spread inliers: a
+    more precise pose and a longer-lived track)."""
+
+    def __init__(self, the_map: Map, config: RefineConfig = RefineConfig()):
+        self.map = the_map
+        self.config = config
+        info = the_map.info.get("config", {})
+        self.extract = LocalFeatureExtractor(info.get("max_keypoints", 1024))
+        self.descriptors = the_map.descriptors.astype(np.float32)
+        self.optical_axes = np.stack([quat_to_rotmat(q)[:, 2] for q in the_map.quaternions])
+        extent = float(np.linalg.norm(np.ptp(the_map.positions, axis=0)))
+        self.max_distance = config.max_off_map * extent
+
+    def working_view(self, rgb: np.ndarray, camera: Camera) -> tuple[np.ndarray, Camera]:
+        """The frame as matching and tracking see it: grey, at most ``max_width`` wide, with its camera."""
+        size = working_size(rgb.shape[1], rgb.shape[0], self.config.max_width)
+        return grey(resized(rgb, size)), camera.at_size(*size)
+
+    def candidate_images(self, feature: np.ndarray, prior: Pose | None) -> np.ndarray:
+        """The map images nearest by the model's feature, and with a recent pose the map cameras nearest
+        to it that look the same way (retrieval alone fails where PoseNet's feature is ambiguous)."""
+        k = self.config.retrieve
+        images = list(nearest_by_cosine(feature, self.map.retrieval, k))
+        if prior is not None:
+            same_way = self.optical_axes @ prior.rotation[:, 2] > np.cos(np.radians(45))
+            distance = np.where(same_way, np.linalg.norm(self.map.positions - prior.position, axis=1), np.inf)
+            images += [int(i) for i in np.argsort(distance)[:k] if np.isfinite(distance[i])]
+        return np.array(list(dict.fromkeys(images)))
+
+    def localize(self, grey_image: np.ndarray, camera: Camera, feature: np.ndarray,
+                 prior: Pose | None = None) -> tuple[PnPSolution | None, np.ndarray, np.ndarray]:
+        """(solution or None, its inlier keypoints, their 3D points) at the working resolution."""
+        query = self.extract(grey_image)
+        rows = np.concatenate([self.map.rows(i) for i in self.candidate_images(feature, prior)])
+        m = match(query.descriptors, self.descriptors[rows])
+        if len(m) == 0:
+            return NOT_LOCALISED
+        points = self.map.point_index[rows[m[:, 1]]]
+        # one 2D keypoint per 3D point: the same point is often matched through several map images
+        _, first = np.unique(points, return_index=True)
+        xy, xyz = query.xy[m[first, 0]], self.map.points3D[points[first]]
+        solution = solve_pnp(xy, xyz, camera, self.config)
+        other_lens = with_estimated_focal(xy, xyz, camera, self.config, solution)
+        if other_lens is not None:
+            solution, camera = other_lens, other_lens.camera
+        if solution is None:
+            return NOT_LOCALISED
+        guided = self.guided(query, rows, camera, solution)
+        if guided is None:
+            guided = solution, xy[solution.inliers], xyz[solution.inliers]
+        return guided if self.near_the_map(guided[0].pose) else NOT_LOCALISED
+
+    def near_the_map(self, pose: Pose) -> bool:
+        return float(np.min(np.linalg.norm(self.map.positions - pose.position, axis=1))) <= self.max_distance
+
+    def guided(self, query, rows: np.ndarray, camera: Camera,
+               solution: PnPSolution) -> tuple[PnPSolution, np.ndarray, np.ndarray] | None:
+        """Match each map observation projected by ``solution`` near a keypoint with that keypoint (best
+        descriptor within ``guided_px``), then refine the pose on all of them."""
+        K, dist = camera.intrinsics.matrix(), camera.distortion
+        points, first = np.unique(self.map.point_index[rows], return_index=True)
+        xyz = self.map.points3D[points]
+        proj = reprojection(xyz, solution.rvec, solution.tvec, K, dist)
+        # the 4 keypoints nearest each projection within guided_px (index len(query) where there are fewer)
+        _, near = cKDTree(query.xy).query(proj, k=4, distance_upper_bound=self.config.guided_px)
+        point_row, slot = np.nonzero(near < len(query))
+        keypoint = near[point_row, slot]
+        sim = np.einsum("ij,ij->i", self.descriptors[rows[first]][point_row], query.descriptors[keypoint])
+        good = sim > self.config.guided_similarity
+        point_row, keypoint, sim = point_row[good], keypoint[good], sim[good]
+        # greedy, most similar pairs first: a pair is kept when it is the best of its point and of its keypoint
+        order = np.argsort(-sim, kind="stable")
+        point_row, keypoint = point_row[order], keypoint[order]
+        _, first_kp = np.unique(keypoint, return_index=True)
+        _, first_pt = np.unique(point_row, return_index=True)
+        pick = np.intersect1d(first_kp, first_pt)  # ascending, as a mask of both would select
+        xy, xyz = query.xy[keypoint[pick]].astype(np.float64), xyz[point_row[pick]]
+        refined = refine_pnp(xyz, xy, camera, self.config, solution.rvec, solution.tvec)
+        if refined is None or len(refined.inliers) < len(solution.inliers):
+            return None
+        return replace(refined, camera=solution.camera), xy[refined.inliers], xyz[refined.inliers]
+
+
+class Tracker:
+    """Pyramidal Lucas-Kanade on the inlier keypoints of the last frame, keeping their 3D points."""
+
+    def __init__(self, config: RefineConfig):
+        self.config = config
+        self.reset()
+
+    def reset(self) -> None:
+        self.image: np.ndarray | None = None
+        self.xy = np.zeros((0, 2), np.float32)
+        self.xyz = np.zeros((0, 3))
+        self.rvec = self.tvec = None
+
+    @property
+    def active(self) -> bool:
+        return self.image is not None and len(self.xy) >= self.config.min_tracked
+
+    def start(self, image: np.ndarray, xy: np.ndarray, xyz: np.ndarray, solution: PnPSolution) -> None:
+        self.image = image
+        self.xy = np.asarray(xy, np.float32)
+        self.xyz = np.asarray(xyz)
+        self.rvec, self.tvec = solution.rvec, solution.tvec
+
+    def track(self, image: np.ndarray, camera: Camera) -> PnPSolution | None:
+        c = self.config
+        lk = {"winSize": (c.klt_window, c.klt_window), "maxLevel": c.klt_levels,
+              "criteria": (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 20, 0.03)}
+        prev = self.xy.reshape(-1, 1, 2)
+        moved, ok, _ = cv2.calcOpticalFlowPyrLK(self.image, image, prev, None, **lk)
+        back, ok_back, _ = cv2.calcOpticalFlowPyrLK(image, self.image, moved, None, **lk)
+        fb = np.linalg.norm((back - prev).reshape(-1, 2), axis=1)
+        keep = (ok.ravel() == 1) & (ok_back.ravel() == 1) & (fb < c.fb_px)
+        xy, xyz = moved.reshape(-1, 2)[keep], self.xyz[keep]
+        solution = solve_pnp(xy, xyz, camera, c, (self.rvec, self.tvec))
+        if solution is None:
+            self.reset()
+            return None
+        self.start(image, xy[solution.inliers], xyz[solution.inliers], solution)
+        return solution
+
+
+@dataclass
+class MapJob:
+    """A map localisation under way (in the worker, or done at once), and the frames seen since its own."""
+
+    result: Future
+    images: list[np.ndarray]  # grey working images from the job's frame on
+
+
+class Refiner:
+    """The per-frame choice between map localisation, tracking and PoseNet (see the module docstring).
+
+    By default (``latency_frames=0``, what reloc.run uses) map localisation runs in the calling thread,
+    inside the frame that asked for it. With ``latency_frames > 0`` (a library option, not yet reachable
+    from the command line) it runs in a worker thread while the stream goes on; its answer is taken up
+    exactly ``latency_frames`` frames later (waiting for it if need be) and carried to the current frame
+    by tracking through the frames in between, so poses still do not depend on the machine's speed."""
+
+    def __init__(self, the_map: Map, extent: float, config: RefineConfig = RefineConfig()):
+        self.config = config
+        self.localizer = MapLocalizer(the_map, config)
+        self.tracker = Tracker(config)
+        self.extent = extent
+        self.worker = ThreadPoolExecutor(1, thread_name_prefix="reloc-map") if config.latency_frames else None
+        self.job: MapJob | None = None
+        self.since_map = 0
+        self.last_pose: Pose | None = None  # the last geometric pose of this segment (a retrieval prior)
+        self.lens: Camera | None = None  # the focal length map localisation found, when not the frame's
+
+    def close(self) -> None:
+        if self.worker is not None:
+            self.worker.shutdown(wait=True, cancel_futures=True)
+
+    def reset(self) -> None:
+        self.tracker.reset()
+        self.job = None  # a localisation of the previous segment is not used
+        self.last_pose = None
+
+    def frame_camera(self, intrinsics: Intrinsics | None) -> Camera:
+        """The lens map localisation found, else the frame's own intrinsics with the map's distortion, else
+        the map's lens."""
+        if self.lens is not None:
+            return self.lens
+        cam = self.localizer.map.camera
+        return cam if intrinsics is None else Camera(intrinsics, cam.distortion)
+
+    def step(self, rgb: np.ndarray, posenet: Pose, feature: np.ndarray, new_segment: bool,
+             intrinsics: Intrinsics | None = None) -> Refined:
+        image, camera = self.localizer.working_view(rgb, self.frame_camera(intrinsics))
+        if new_segment:
+            self.reset()
+        solution = source = None  # source is only read once there is a solution
+        if self.job is not None:
+            self.job.images.append(image)
+            if len(self.job.images) > self.config.latency_frames:
+                solution, source = self.take_up(camera), "map"
+        if solution is None and self.tracker.active:
+            solution, source = self.tracker.track(image, camera), "tracked"
+            self.since_map += 1
+        due = self.since_map >= self.config.keyframe_every - 1
+        if self.job is None and (solution is None or due or self.disagrees(solution.pose, posenet)):
+            self.job = MapJob(self.submit(image, camera, feature), [image])
+            mapped = self.take_up(camera) if self.config.latency_frames == 0 else None
+            if mapped is not None:
+                solution, source = mapped, "map"
+        if solution is None:
+            return Refined(posenet, "posenet")
+        self.last_pose = solution.pose
+        scale = rgb.shape[1] / image.shape[1]  # keypoints are reported in the frame's own pixels
+        return Refined(solution.pose, source, len(solution.inliers), solution.position_cov,
+                       solution.rotation_std_deg, self.tracker.xy * scale)
+
+    def submit(self, image: np.ndarray, camera: Camera, feature: np.ndarray) -> Future:
+        args = (image, camera, feature, self.last_pose)
+        if self.worker is not None:
+            return self.worker.submit(self.localizer.localize, *args)
+        done: Future = Future()
+        done.set_result(self.localizer.localize(*args))
+        return done
+
+    def take_up(self, camera: Camera) -> PnPSolution | None:
+        """The finished job's pose carried to the current frame: the track restarts from the job's frame
+        and follows the frames seen since. None when the localisation or that tracking failed."""
+        job, self.job = self.job, None
+        solution, xy, xyz = job.result.result()
+        if solution is None:
+            return None
+        if solution.camera is not None:  # a zoomed or unknown camera: track with its lens from now on
+            self.lens = camera = solution.camera
+        self.tracker.start(job.images[0], xy, xyz, solution)
+        for later in job.images[1:]:
+            solution = self.tracker.track(later, camera)
+            if solution is None:
+                return None
+        self.since_map = 0
+        return solution
+
+    def disagrees(self, pose: Pose, posenet: Pose) -> bool:
+        return (position_error(pose, posenet) > self.config.gate_fraction * self.extent
+                or rotation_error_deg(pose, posenet) > self.config.gate_deg)

@@ -1,0 +1,558 @@
+"""Automatic labelling: frame selection, split, world frame, and SfM on a few real rooftop frames."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from dataclasses import replace
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from reloc.cli import run_main
+from reloc.colmap import camera_poses
+from reloc.datasets import open_dataset
+from reloc.geometry import (
+    Pose,
+    quat_to_rotmat,
+    rotation_error_deg,
+    rotation_taking,
+    rotvec_to_quat,
+    umeyama_sim3,
+)
+from reloc.label.__main__ import main
+from reloc.label.keyframes import count_distinct, sharpest_per_window, sharpness, thumbnail, video_keyframes
+from reloc.label.pipeline import LabelConfig, LabelError, block_split, estimated_up, label
+from reloc.label.sequence import (
+    chain_database,
+    consistent_chain,
+    deregister,
+    disagreements_with_neighbours,
+    off_the_path,
+    runs_faster_than_the_walk,
+    steps_beyond_bounds,
+    stretched_runs,
+    verify_long_range_pairs,
+)
+from reloc.label.sfm import SfmOptions
+from reloc.label.sfm.mapping import refine_lens, register_missing
+from reloc.label.sfm.pairs import sequential_pairs, unique_pairs
+from reloc.stream.sources import SourceFrame
+
+# 32 consecutive frames up the staircase: every fourth is held out as a separate "test walk".
+STRETCH = [f"frame_{i:05d}.png" for i in range(19, 51)]
+TEST_SUBSET = STRETCH[3::4]  # 8 frames
+SUBSET = [n for n in STRETCH if n not in TEST_SUBSET]  # 24 frames
+
+
+def encode_video(path: Path, frames: list[np.ndarray], fps: int = 10) -> Path:
+    import av
+
+    with av.open(str(path), "w") as container:
+        stream = container.add_stream("libx264", rate=fps)
+        stream.height, stream.width = frames[0].shape[:2]
+        stream.pix_fmt = "yuv420p"
+        for rgb in frames:
+            for packet in stream.encode(av.VideoFrame.from_ndarray(rgb, format="rgb24")):
+                container.mux(packet)
+        for packet in stream.encode():
+            container.mux(packet)
+    return path
+
+
+def leftovers(parent: Path) -> list[str]:
+    return [p.name for p in parent.iterdir() if p.name.startswith(".")]
+
+
+# ----------------------------------------------------------------------------- pure functions
+def test_block_split_mimics_the_rooftop_reference(rooftop):
+    names = [f"images/frame_{i:05d}.png" for i in range(1, 303)]
+    train, test = block_split(names, block=10, every=4)
+    assert test == (rooftop / "test.txt").read_text().split()
+    assert train == (rooftop / "train.txt").read_text().split()
+
+
+def test_sequential_pairs_window_and_quadratic_steps():
+    names = [f"f{i:02d}" for i in range(40)]
+    pairs = sequential_pairs(names, overlap=3, quadratic=True)
+    assert ("f00", "f01") in pairs and ("f00", "f03") in pairs and ("f00", "f04") in pairs
+    assert ("f00", "f05") not in pairs  # 5 is neither within the window nor a power of two
+    assert len(unique_pairs(pairs + [(b, a) for a, b in pairs])) == len(pairs)
+
+
+def test_estimated_up_ignores_a_constant_pitch():
+    # Cameras turning around world +z (up), all pitched 20 degrees down, no roll.
+    world_from_level = np.array([[1.0, 0, 0], [0, 0, 1], [0, -1, 0]])  # OpenCV camera looking along +y
+    pitch = Pose(np.zeros(3), rotvec_to_quat([np.radians(-20), 0, 0])).rotation
+    poses = []
+    for yaw in np.linspace(0, 2.5, 12):
+        R = Pose(np.zeros(3), rotvec_to_quat([0, 0, yaw])).rotation @ world_from_level @ pitch
+        poses.append(Pose.from_camera_to_world(np.c_[R, np.zeros(3)]))
+    np.testing.assert_allclose(estimated_up(poses), [0, 0, 1], atol=1e-6)
+    R = rotation_taking(np.array([0.0, 1, 0]), np.array([0.0, 0, 1]))
+    np.testing.assert_allclose(R @ [0, 1, 0], [0, 0, 1], atol=1e-12)
+    np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-12)
+
+
+def walk(centres, yaws_deg=None) -> list[Pose]:
+    """Cameras at ``centres`` turned about z by ``yaws_deg``."""
+    yaws = np.zeros(len(centres)) if yaws_deg is None else np.radians(yaws_deg)
+    return [Pose(np.asarray(c, float), rotvec_to_quat([0, 0, y])) for c, y in zip(centres, yaws)]
+
+
+def test_a_piece_of_the_walk_placed_far_away_is_not_joined_over_a_short_gap():
+    # 40 frames walking along x at 0.3 a frame; frames 0-9 were placed 12 units off, 10-11 are missing
+    numbers = [k for k in range(40) if k not in (10, 11)]
+    poses = walk([[0.3 * k + (12.0 if k < 10 else 0.0), 0, 0] for k in numbers])
+    chain = consistent_chain(poses, numbers, speed=0.3, turn_rate=2.0)
+    assert [numbers[i] for i in chain] == list(range(12, 40))
+
+
+def test_a_flipped_piece_of_an_orbit_is_not_joined():
+    # an orbit turning 5 degrees a frame; frames 20-27 came out turned by 150 degrees, in place
+    numbers = list(range(40))
+    yaws = [5.0 * k + (150.0 if 20 <= k < 28 else 0.0) for k in numbers]
+    angles = np.radians([5.0 * k for k in numbers])
+    poses = walk(np.c_[np.cos(angles), np.sin(angles), np.zeros(40)], yaws)
+    chain = consistent_chain(poses, numbers, speed=0.087, turn_rate=5.0)
+    assert [numbers[i] for i in chain] == [k for k in numbers if not 20 <= k < 28]
+    # left in place, the two ends of the flipped piece are the steps named in the report
+    steps = steps_beyond_bounds(list(zip(numbers, map(str, numbers), poses)))
+    turns = [(s.first, s.second) for s in steps if s.turn_words == "turns"]
+    assert turns == [("19", "20"), ("27", "28")]
+    assert all(s.rotation_deg > s.rotation_bound_deg for s in steps)
+    # and the turn changes abruptly on both sides of each end
+    reversals = {(s.first, s.second) for s in steps if s.turn_words == "changes its turn by"}
+    assert reversals == {("19", "20"), ("20", "21"), ("27", "28"), ("28", "29")}
+
+
+def test_a_steady_turn_is_plausible():
+    numbers = list(range(40))
+    angles = np.radians([9.0 * k for k in numbers])  # an orbit at 9 degrees a frame, looking inwards
+    poses = walk(np.c_[np.cos(angles), np.sin(angles), np.zeros(40)], [9.0 * k + 180 for k in numbers])
+    assert steps_beyond_bounds(list(zip(numbers, map(str, numbers), poses))) == []
+
+
+def test_a_single_frame_off_the_path_is_found_but_a_sharp_turn_is_not():
+    numbers = list(range(30))
+    path = [[0.3 * k, 0, 0] if k < 15 else [4.2, 0.3 * (k - 14), 0] for k in numbers]  # 90 degree turn
+    centres = np.array(path, float)
+    centres[22] += [1.0, 0, 0]  # 3.3 steps sideways
+    assert off_the_path(walk(centres), numbers, set(range(30)), speed=0.3) == [22]
+
+
+def test_sharpest_frame_of_each_window_is_kept(rooftop):
+    sharp = cv2.cvtColor(cv2.imread(str(rooftop / "images" / "frame_00050.png")), cv2.COLOR_BGR2RGB)
+    blurred = cv2.GaussianBlur(sharp, (9, 9), 3)
+    assert sharpness(sharp) > 3 * sharpness(blurred)
+    # 10 Hz stream, 2 Hz windows: the sharp frame sits at a different place in each window of five
+    frames = [SourceFrame(i, i / 10, f"frame {i}", sharp if i % 5 == (i // 5) % 5 else blurred)
+              for i in range(20)]
+    kept = list(sharpest_per_window(frames, fps=2))
+    assert [k.index for k in kept] == [0, 6, 12, 18]
+
+
+def test_video_keyframes_are_numbered_by_video_frame(tmp_path, rooftop):
+    rgbs = [cv2.cvtColor(cv2.imread(str(rooftop / "images" / n)), cv2.COLOR_BGR2RGB) for n in SUBSET[:10]]
+    video = encode_video(tmp_path / "walk.mp4", rgbs, fps=10)
+    frames, expected = video_keyframes(video, fps=2)
+    kept = list(frames)
+    assert expected == 2 and len(kept) == 2
+    assert kept[0].index in range(5) and kept[1].index in range(5, 10)
+    assert count_distinct([thumbnail(k.rgb) for k in kept]) == 2
+
+
+# ----------------------------------------------------------------------------- SfM on real frames
+WALK_OPTIONS = SfmOptions(overlap=6, loop_candidates=4)  # a short walk: fewer neighbours and loop candidates
+@pytest.fixture(scope="module")
+def small_walk(rooftop, tmp_path_factory):
+    """24 rooftop frames as the main "video" (a folder) and 6 others as a separate test walk."""
+    root = tmp_path_factory.mktemp("walk")
+    for folder, names in (("train", SUBSET), ("test", TEST_SUBSET)):
+        (root / folder).mkdir()
+        for n in names:
+            shutil.copy(rooftop / "images" / n, root / folder / n)
+    out = root / "datasets" / "walk"
+    cfg = LabelConfig(rrd=str(root / "walk.rrd"), sfm=WALK_OPTIONS)  # the default thread count
+    report = label(root / "train", out, cfg, test_source=root / "test")
+    return out, report
+
+
+def test_label_registers_the_walk_and_matches_the_reference(small_walk, rooftop):
+    out, report = small_walk
+    assert report["registered"] >= 0.8 * len(SUBSET)
+    assert report["test_registered"] >= 6
+    assert report["mean_reprojection_error_px"] < 1.5 and report["points3D"] > 1000
+    assert set(report["seconds"]) >= {"frames", "features", "matching", "mapping", "register"}
+    # Our camera centres, aligned by a similarity to the reference ones, lie on them.
+    ref = {Path(f.name).name: f.pose for f in open_dataset(rooftop, "all").frames}
+    ours = {Path(f.name).name: f.pose for f in open_dataset(out, "all").frames}
+    names = sorted(ours)
+    A, B = np.array([ours[n].position for n in names]), np.array([ref[n].position for n in names])
+    sim = umeyama_sim3(A, B)
+    extent = np.ptp(B, axis=0).max()
+    rmse = np.sqrt((np.linalg.norm(sim.apply_points(A) - B, axis=1) ** 2).mean())
+    assert rmse < 0.02 * extent, (rmse, extent)
+    # Rotations relative to the first frame: a similarity fitted to 26 nearly collinear centres has a
+    # rotation uncertain by about 2 degrees, which would show as the same offset on every frame.
+    first = names[0]
+    rot = [rotation_error_deg(Pose.from_camera_to_world(np.c_[ours[first].rotation.T @ ours[n].rotation,
+                                                              np.zeros(3)]),
+                              Pose.from_camera_to_world(np.c_[ref[first].rotation.T @ ref[n].rotation,
+                                                              np.zeros(3)])) for n in names[1:]]
+    assert np.median(rot) < 1.0, rot
+
+
+def test_labelling_again_in_one_process_overwrites_with_the_same_poses(small_walk, tmp_path):
+    """A second label() call in the same process replaces an existing dataset (--overwrite) and gives
+    exactly the first call's poses, with the default thread count: every stage that draws from COLMAP's
+    process-wide random generator reseeds it, and mapping runs on one thread (docs/experiments.md)."""
+    out, _ = small_walk
+    root = out.parents[1]
+    again = tmp_path / "walk"
+    shutil.copytree(out, again)
+    (again / "stale.txt").write_text("from an earlier run")
+    cfg = LabelConfig(overwrite=True, sfm=WALK_OPTIONS)
+    label(root / "train", again, cfg, test_source=root / "test")
+    assert not (again / "stale.txt").exists() and not leftovers(tmp_path)
+    first = {f.name: f.pose for f in open_dataset(out, "all").frames}
+    second = {f.name: f.pose for f in open_dataset(again, "all").frames}
+    assert sorted(second) == sorted(first)
+    for name, pose in first.items():
+        np.testing.assert_array_equal(second[name].position, pose.position)
+        np.testing.assert_array_equal(second[name].quaternion, pose.quaternion)
+
+
+def test_labelling_in_a_new_process_writes_the_same_poses(small_walk, tmp_path):
+    """``python -m reloc.label`` in a process of its own writes poses.txt byte for byte as the fixture's
+    call did in this one (the printed digits: 1e-9)."""
+    import subprocess
+    import sys
+
+    out, _ = small_walk
+    root = out.parents[1]
+    o = WALK_OPTIONS
+    subprocess.run([sys.executable, "-m", "reloc.label", str(root / "train"), "--test-video", str(root / "test"),
+                    "--out", str(tmp_path / "walk"), "--overlap", str(o.overlap), "--loop-candidates",
+                    str(o.loop_candidates), "--quiet"], check=True, capture_output=True)
+    assert (tmp_path / "walk" / "poses.txt").read_text() == (out / "poses.txt").read_text()
+
+
+# The repairs must hold when the floats change in the last bits: another CPU's kernels give another model
+# of the same frames (1.45 units off on an AMD EPYC where this Xeon's model gave 0.1). Each repair therefore
+# runs on the walk labelled with three seeds (three slightly different models) and must meet the
+# user-level bounds on every one.
+REPAIR_SEEDS = (0, 1, 2)
+
+
+@pytest.fixture(scope="module")
+def walk_models(small_walk, tmp_path_factory):
+    """seed -> the small walk's dataset folder labelled with that seed (seed 0: the fixture's)."""
+    out, _ = small_walk
+    root, made = out.parents[1], {0: out}
+
+    def labelled(seed: int) -> Path:
+        if seed not in made:
+            made[seed] = tmp_path_factory.mktemp(f"walk_seed{seed}") / "walk"
+            label(root / "train", made[seed], LabelConfig(sfm=replace(WALK_OPTIONS, seed=seed)),
+                  test_source=root / "test")
+        return made[seed]
+
+    return labelled
+
+
+def walk_model(walk_models, seed: int):
+    """The walk labelled with ``seed``: its folder, model, poses, train frames in order and options."""
+    import pycolmap
+
+    out = walk_models(seed)
+    model = pycolmap.Reconstruction(str(out / "sparse" / "0"))
+    before = camera_poses(model)
+    names = sorted(n for n in before if not n.startswith("test/"))
+    return out, model, before, names, replace(WALK_OPTIONS, seed=seed)
+
+
+def assert_grown_back(model, before, names, grown, max_fraction=0.02, max_turn_deg=1.0):
+    """Each grown-back frame within ``max_fraction`` of the extent of where it was, after a similarity fitted
+    to the frames that stayed (the final bundle adjustment moves the whole model a little), and turned by
+    less than ``max_turn_deg`` relative to the nearest frame that stayed."""
+    after = camera_poses(model)
+    kept = [n for n in names if n not in grown]
+    sim = umeyama_sim3(np.array([after[n].position for n in kept]), np.array([before[n].position for n in kept]))
+    extent = np.ptp([p.position for p in before.values()], axis=0).max()
+    for name in grown:
+        error = np.linalg.norm(sim.apply_points(after[name].position[None])[0] - before[name].position)
+        assert error < max_fraction * extent, (name, error / extent)
+        anchor = min(kept, key=lambda n: abs(names.index(n) - names.index(name)))
+        turn_before = before[anchor].rotation.T @ before[name].rotation
+        turn_after = after[anchor].rotation.T @ after[name].rotation
+        angle = np.degrees(np.arccos(np.clip((np.trace(turn_before.T @ turn_after) - 1) / 2, -1, 1)))
+        assert angle < max_turn_deg, (name, angle)
+
+
+@pytest.mark.parametrize("seed", REPAIR_SEEDS)
+def test_register_missing_grows_frames_back_from_their_neighbours(walk_models, seed):
+    out, model, before, names, options = walk_model(walk_models, seed)
+    dropped = names[10:13]  # three frames in a row, regrown from both sides
+    for name in dropped:
+        model.deregister_frame(model.find_image_with_name(name).frame_id)
+    assert sorted(register_missing(out / "database.db", model, names, options)) == dropped
+    assert_grown_back(model, before, names, dropped)
+
+
+def test_the_lens_pass_recovers_a_phone_lens_that_mapping_modelled_with_one_term():
+    """A model seen through rooftop's lens (k1 0.088, k2 -0.181) but mapped with SIMPLE_RADIAL (the
+    mapping's f and k): the OPENCV bundle adjustment finds both distortion terms and the focal length."""
+    import pycolmap
+
+    pycolmap.set_random_seed(0)
+    o = pycolmap.SyntheticDatasetOptions()
+    o.num_rigs, o.num_frames_per_rig, o.num_points3D = 1, 12, 400
+    o.camera_width, o.camera_height = 480, 270
+    o.camera_model_id = pycolmap.CameraModelId.OPENCV
+    o.camera_params = [419.0, 419.0, 240.0, 135.0, 0.088, -0.181, 0.0, 0.0]
+    model = pycolmap.synthesize_dataset(o)
+    camera = next(iter(model.cameras.values()))
+    camera.model, camera.params = pycolmap.CameraModelId.SIMPLE_RADIAL, [421.0, 240.0, 135.0, 0.02]
+    model.cameras[camera.camera_id] = camera
+    refine_lens(model, SfmOptions())
+    camera = next(iter(model.cameras.values()))
+    assert camera.model.name == "OPENCV"
+    fx, fy, cx, cy, k1, k2, p1, p2 = camera.params
+    assert abs(fx - 419) < 1 and abs(fy - 419) < 1 and (cx, cy) == (240, 135)
+    assert abs(k1 - 0.088) < 0.005 and abs(k2 + 0.181) < 0.01 and max(abs(p1), abs(p2)) < 1e-3
+
+
+@pytest.mark.parametrize("seed", REPAIR_SEEDS)
+def test_frames_whose_points_are_gone_grow_back_from_low_parallax_points(walk_models, seed):
+    """The first six frames taken out with every 3D point they saw: no point is left for them, and new
+    ones between the kept frames must be triangulated. Under a 60° minimum none is (nothing grows back);
+    the second try at 0.5° triangulates them and all six grow back, near where they were."""
+    for angles, grows_back in (((60.0,), False), ((60.0, 0.5), True)):
+        out, model, before, names, options = walk_model(walk_models, seed)
+        dropped = names[:6]
+        seen = {p.point3D_id for n in dropped for p in model.find_image_with_name(n).points2D if p.has_point3D()}
+        for point in seen:
+            model.delete_point3D(point)
+        for name in dropped:
+            model.deregister_frame(model.find_image_with_name(name).frame_id)
+        added = register_missing(out / "database.db", model, names, options, angles_deg=angles)
+        assert sorted(added) == (dropped if grows_back else [])
+    assert_grown_back(model, before, names, dropped)
+
+
+def moved_to(rec, name: str, centre: np.ndarray) -> None:
+    """Move image ``name`` of a reconstruction to camera centre ``centre``, keeping its orientation."""
+    import pycolmap
+
+    frame = rec.frames[rec.find_image_with_name(name).frame_id]
+    R = frame.rig_from_world.matrix()[:, :3]
+    frame.rig_from_world = pycolmap.Rigid3d(pycolmap.Rotation3d(R), -R @ centre)
+
+
+def test_a_long_run_faster_than_the_walk_is_found_but_a_short_spurt_is_not():
+    # 80 frames along x at 0.3 a frame, faster for 3 steps at 30-33 (a real spurt); frames 0-14 placed 3x
+    # farther apart (global mapping stretched them)
+    steps = np.full(79, 0.3)
+    steps[30:33] = 0.6
+    steps[:14] *= 3.0
+    numbers = list(range(80))
+    poses = walk(np.c_[np.r_[0.0, np.cumsum(steps)], np.zeros(80), np.zeros(80)])
+    runs = runs_faster_than_the_walk(list(zip(numbers, map(str, numbers), poses)))
+    assert [run for run, _ in runs] == [[str(k) for k in range(15)]]
+    assert runs[0][1] == pytest.approx(3.0)
+
+
+@pytest.mark.parametrize("seed", REPAIR_SEEDS)
+def test_a_stretched_run_grows_back_to_scale(walk_models, seed):
+    """The first 12 frames placed 2.5x farther apart (as global mapping did to rooftop's first stairs),
+    deregistered and grown back from the rest, from one side only: back at their places."""
+    out, model, before, names, options = walk_model(walk_models, seed)
+    assert json.loads((out / "label.json").read_text())["checks"]["stretched_runs_regrown"] == []
+    assert stretched_runs(model, names) == []
+    anchor = before[names[11]].position
+    for name in names[:11]:
+        moved_to(model, name, anchor + 2.5 * (before[name].position - anchor))
+    deregister(model, names[:11])
+    assert sorted(register_missing(out / "database.db", model, names, options)) == names[:11]
+    assert_grown_back(model, before, names, names[:11])
+
+
+def turned_in_place(rec, name: str, degrees: float) -> None:
+    """Turn image ``name`` of a reconstruction about its own centre (about the camera's x axis)."""
+    import pycolmap
+
+    image = next(im for im in rec.images.values() if im.name == name)
+    frame = rec.frames[image.frame_id]
+    m = frame.rig_from_world.matrix()
+    turn = quat_to_rotmat(rotvec_to_quat(np.radians(degrees) * np.array([1.0, 0, 0])))
+    frame.rig_from_world = pycolmap.Rigid3d(pycolmap.Rotation3d(turn @ m[:, :3]), turn @ m[:, 3])
+
+
+def test_long_range_pairs_that_contradict_the_chain_are_removed(small_walk, tmp_path):
+    """The chain (here the walk's own model) says frame b looks a quarter turn away from where its
+    long-range pairs place it, as when the look-alikes of a four-fold symmetric object matched: placed by
+    their matches, b turns 90° from its chain pose, so b's long-range pairs are deleted; every other
+    long-range pair is checked and stays."""
+    import pycolmap
+
+    out, _ = small_walk
+    database = shutil.copy(out / "database.db", tmp_path / "database.db")
+    chain = pycolmap.Reconstruction(str(out / "sparse" / "0"))
+    order = sorted(n for n in camera_poses(chain) if not n.startswith("test/"))
+    before = verify_long_range_pairs(shutil.copy(database, tmp_path / "copy.db"), [chain], order, window=6)
+    assert before["removed_pairs"] == [] and before["checked"] >= 5  # the true pairs agree with the chain
+    with pycolmap.Database.open(str(database)) as db:
+        ids = {im.name: im.image_id for im in db.read_all_images()}
+        far = [pycolmap.pair_id_to_image_pair(p) for p in db.read_two_view_geometries()[0]]
+    name = {i: n for n, i in ids.items()}
+    position = {n: k for k, n in enumerate(order)}
+    far = [(name[i], name[j]) for i, j in far if name[i] in position and name[j] in position
+           and abs(position[name[i]] - position[name[j]]) > 6]
+    b = max(order, key=lambda n: sum(n in pair for pair in far))  # the frame with most long-range pairs
+    turned_in_place(chain, b, 90.0)
+    result = verify_long_range_pairs(database, [chain], order, window=6)
+    removed = [r["pair"] for r in result["removed_pairs"]]
+    assert removed and all(b in pair for pair in removed)
+    assert all(r["rotation_deg"] == pytest.approx(90, abs=5) for r in result["removed_pairs"])
+    with pycolmap.Database.open(str(database)) as db:
+        for a, c in removed:
+            assert not db.exists_two_view_geometry(ids[a], ids[c])
+        kept = [pair for pair in far if b not in pair]
+        assert kept and all(db.exists_two_view_geometry(ids[a], ids[c]) for a, c in kept)
+
+
+def test_a_frame_turned_against_its_neighbours_own_matches_is_named(small_walk):
+    """The walk's model agrees with the rotation each pair of consecutive frames gives by itself; a frame
+    turned 30° in place (a fold's step) contradicts both of its neighbours, and nothing else does."""
+    import pycolmap
+
+    out, _ = small_walk
+    model = pycolmap.Reconstruction(str(out / "sparse" / "0"))
+    order = sorted(n for n in camera_poses(model) if not n.startswith("test/"))
+    assert disagreements_with_neighbours(out / "database.db", model, order, min_inliers=15) == []
+    b = order[len(order) // 2]
+    turned_in_place(model, b, 30.0)
+    steps = disagreements_with_neighbours(out / "database.db", model, order, min_inliers=15)
+    k = order.index(b)
+    assert {(s.first, s.second) for s in steps} == {(order[k - 1], b), (b, order[k + 1])}
+    assert all(s.rotation_deg == pytest.approx(30, abs=3) for s in steps)
+    assert "its own matches" in steps[0].describe()
+
+
+def test_the_chain_database_keeps_only_neighbours(small_walk, tmp_path):
+    import pycolmap
+
+    out, _ = small_walk
+    order = sorted(f.name for f in open_dataset(out, "train").frames)
+    chain = chain_database(out / "database.db", tmp_path / "chain.db", order, window=3)
+    position = {n: k for k, n in enumerate(order)}
+    with pycolmap.Database.open(str(chain)) as db:
+        names = {im.image_id: im.name for im in db.read_all_images()}
+        pair_ids, _ = db.read_two_view_geometry_num_inliers()
+    gaps = [abs(position[names[i]] - position[names[j]]) for i, j in map(pycolmap.pair_id_to_image_pair, pair_ids)
+            if names[i] in position and names[j] in position]
+    assert gaps and max(gaps) <= 3
+
+
+def test_label_output_is_a_dataset_folder(small_walk):
+    out, report = small_walk
+    train, test = open_dataset(out, "train"), open_dataset(out, "test")
+    assert train.format == "colmap"
+    assert {f.name for f in test.frames} <= {f"test/{n}" for n in TEST_SUBSET}
+    assert len(train) == report["registered"] and len(test) == report["test_registered"]
+    assert train.intrinsics.width == 480 and 300 < train.intrinsics.fx < 550  # estimated; truth ~419
+    # the pose list says the same as the COLMAP model
+    rows = [line.split() for line in (out / "poses.txt").read_text().splitlines() if not line.startswith("#")]
+    listed = {r[0]: Pose(np.array(r[1:4], float), np.array(r[4:8], float)) for r in rows}
+    for f in train.frames + test.frames:
+        np.testing.assert_allclose(listed[f.name].position, f.pose.position, atol=1e-6)
+        assert rotation_error_deg(listed[f.name], f.pose) < 1e-3
+    cameras = json.loads((out / "intrinsics.json").read_text())
+    assert len(cameras) == 2  # one camera per video
+    # up is +z: the camera y axes (down in the image) point down on average
+    down = np.mean([f.pose.rotation[:, 1] for f in train.frames], axis=0)
+    assert down[2] < -0.8
+    assert not leftovers(out.parent)
+    assert (out.parent.parent / "walk.rrd").stat().st_size > 10_000  # points and camera frustums
+
+
+# ----------------------------------------------------------------------------- bad input
+def test_missing_input_is_one_clear_error(tmp_path, capsys):
+    assert run_main(main, [str(tmp_path / "nope.mp4"), "--out", str(tmp_path / "out"), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error:") and "not found" in err and "Traceback" not in err
+    assert not (tmp_path / "out").exists()
+
+
+def test_video_of_one_repeated_frame_is_refused(tmp_path, rooftop, capsys):
+    rgb = cv2.cvtColor(cv2.imread(str(rooftop / "images" / "frame_00050.png")), cv2.COLOR_BGR2RGB)
+    video = encode_video(tmp_path / "still.mp4", [rgb] * 30, fps=10)
+    out = tmp_path / "datasets" / "still"
+    assert run_main(main, [str(video), "--out", str(out), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "same image" in err and err.count("\n") == 1
+    assert not out.exists() and not leftovers(out.parent)
+
+
+def test_unrelated_images_are_refused(tmp_path, sevenscenes, capsys):
+    folder = tmp_path / "unrelated"
+    folder.mkdir()
+    rng = np.random.default_rng(0)
+    for i, src in enumerate(sorted(sevenscenes.glob("seq-*/frame-*.color.jpg"))[::3]):
+        cv2.imwrite(str(folder / f"a{i}.png"), cv2.resize(cv2.imread(str(src)), (320, 240)))
+    for i in range(3):  # and some noise
+        cv2.imwrite(str(folder / f"n{i}.png"), rng.integers(0, 255, (240, 320, 3), dtype=np.uint8))
+    out = tmp_path / "datasets" / "unrelated"
+    assert run_main(main, [str(folder), "--out", str(out), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error:") and "structure from motion" in err
+    assert not out.exists() and not leftovers(out.parent)
+
+
+def test_existing_output_is_not_overwritten(tmp_path, rooftop):
+    out = tmp_path / "exists"
+    out.mkdir()
+    with pytest.raises(LabelError, match="already exists"):
+        label(rooftop / "images", out)
+
+
+# ----------------------------------------------------------------------------- look-alikes
+def test_an_orbit_of_a_symmetric_object_is_refused_naming_the_folded_steps(tmp_path):
+    """A four-fold symmetric object on a repeated floor (reloc/synthetic/orbit.py): views 90° apart match
+    better than neighbours, and structure from motion folds the orbit by about a quarter turn (written
+    anyway with --allow-inconsistent, the poses are off by up to half the extent and 98°). reloc.label
+    refuses: it lists the steps between consecutive frames that break a hand-held camera's bounds (each one
+    beyond its stated bound, the fold a near quarter turn), says how to go on, and writes nothing."""
+    import re
+
+    from reloc.synthetic import orbit as synth_orbit
+
+    synth_orbit.write_orbit_video(tmp_path / "orbit.mp4", 240, size=(320, 240))
+    out = tmp_path / "orbit"
+    with pytest.raises(LabelError) as refused:
+        label(tmp_path / "orbit.mp4", out, LabelConfig(sfm=SfmOptions(threads=1)))
+    header, *lines = str(refused.value).splitlines()
+    n_steps = int(re.fullmatch(r".*orbit\.mp4: the trajectory has (\d+) step\(s\) between consecutive frames "
+                               r"that a hand-held camera cannot make:", header)[1])
+    assert lines[-1].startswith("nothing was written") and "--allow-inconsistent" in lines[-1]
+    steps = lines[:-1]
+    if n_steps > 20:  # the first 20 are listed
+        assert steps.pop() == f"  ... and {n_steps - 20} more"
+    assert n_steps >= 1 and len(steps) == min(n_steps, 20), steps
+    turns = []
+    for step in steps:
+        m = re.fullmatch(r"  frame_(\d{6})\.jpg -> frame_(\d{6})\.jpg: (.+)", step)
+        assert m and int(m[1]) < int(m[2]) < 240, step  # two frames of the video, in time order
+        for reason in m[3].split(" and "):
+            angle = re.fullmatch(r"[a-z' ,()]+ (\d+)° \(bound (\d+)°\)", reason)
+            moved = re.fullmatch(r"moves ([\d.e+-]+) \(bound ([\d.e+-]+)\)", reason)
+            assert angle or moved, reason
+            value, bound = (angle or moved).groups()
+            assert float(value) > float(bound), step
+            if angle:
+                turns.append(float(value))
+    assert any(abs(t - 90) < 20 for t in turns), turns  # the fold: views a quarter turn apart confused
+    assert not out.exists() and not leftovers(tmp_path)

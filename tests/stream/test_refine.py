@@ -1,0 +1,241 @@
+"""Map building, map localisation, tracking and the refiner, on a textured plane rendered exactly
+(a homography per camera), so every pose and every 3D point is known."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from reloc.datasets import Dataset, Frame, Intrinsics
+from reloc.datasets.lens import Camera
+from reloc.geometry import Pose, position_error, rotation_error_deg, rotmat_to_quat
+from reloc.stream.local_features import LocalFeatureExtractor, match, nearest_by_cosine
+from reloc.stream.map_store import Map, MapConfig, MapError, build_map
+from reloc.stream.refine import RefineConfig, Refiner, Tracker, solve_pnp, with_estimated_focal
+
+W, H = 320, 240
+K = Intrinsics(260.0, 260.0, 160.0, 120.0, W, H)
+PLANE_Z = 5.0  # the textured plane z = 5 (world), cameras near the origin looking along +z
+TEXTURE_PX_PER_UNIT = 120.0
+
+
+def texture(seed: int = 0) -> np.ndarray:
+    """Blobs at several scales plus shapes: plenty of SIFT keypoints, none repeated."""
+    rng = np.random.default_rng(seed)
+    img = np.zeros((1200, 1200), np.float32)
+    for cells in (12, 40, 120):
+        img += cv2.resize(rng.random((cells, cells)).astype(np.float32), (1200, 1200), interpolation=cv2.INTER_CUBIC)
+    img = cv2.normalize(img, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
+    for _ in range(150):
+        x, y = (int(v) for v in rng.integers(0, 1200, 2))
+        cv2.circle(img, (x, y), int(rng.integers(4, 20)), int(rng.integers(0, 255)), -1)
+    return img
+
+
+def camera_pose(x: float, y: float = 0.0, yaw_deg: float = 0.0) -> Pose:
+    a = np.radians(yaw_deg)
+    R_cw = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+    return Pose(np.array([x, y, 0.0]), rotmat_to_quat(R_cw))
+
+
+def render(tex: np.ndarray, pose: Pose, intrinsics: Intrinsics = K) -> np.ndarray:
+    """The plane seen by ``pose``: texture -> image homography K [r1 r2 r3*z + t] A."""
+    R, t = pose.world_to_camera()
+    plane_to_image = intrinsics.matrix() @ np.column_stack([R[:, 0], R[:, 1], R[:, 2] * PLANE_Z + t])
+    half = tex.shape[0] / 2
+    s = TEXTURE_PX_PER_UNIT
+    texture_to_plane = np.array([[1 / s, 0, -half / s], [0, 1 / s, -half / s], [0, 0, 1]])
+    grey = cv2.warpPerspective(tex, plane_to_image @ texture_to_plane, (W, H), flags=cv2.INTER_LINEAR)
+    return cv2.cvtColor(grey, cv2.COLOR_GRAY2RGB)
+
+
+@pytest.fixture(scope="module")
+def plane_map(tmp_path_factory) -> Map:
+    """A map of 8 views along x, triangulated at their known poses."""
+    folder = tmp_path_factory.mktemp("plane")
+    tex = texture()
+    frames = []
+    for i, x in enumerate(np.linspace(-0.8, 0.8, 8)):
+        pose = camera_pose(x, 0.1 * np.sin(i), 3 * np.cos(i))
+        path = folder / f"view_{i:02d}.png"
+        cv2.imwrite(str(path), cv2.cvtColor(render(tex, pose), cv2.COLOR_RGB2BGR))
+        frames.append(Frame(path, pose, path.name, K))
+    retrieval = np.eye(8, 16, dtype=np.float32)  # retrieval by image index (each image its own direction)
+    return build_map(Dataset(folder, "synthetic", "train", frames), retrieval, MapConfig(), quiet=True,
+                     model_sha256="0" * 64)
+
+
+def test_features_match_a_shifted_view_to_itself():
+    tex = texture(1)
+    a, b = render(tex, camera_pose(0.0)), render(tex, camera_pose(0.05))
+    extract = LocalFeatureExtractor(500)
+    fa, fb = extract(a), extract(b)
+    m = match(fa.descriptors, fb.descriptors)
+    assert len(m) > 100
+    shift = np.median(fb.xy[m[:, 1]] - fa.xy[m[:, 0]], axis=0)
+    assert shift[0] == pytest.approx(-260 * 0.05 / PLANE_Z, abs=0.5)  # the plane moves left by f*dx/z px
+    assert abs(shift[1]) < 0.5
+
+
+def test_nearest_by_cosine_ranks_by_direction_not_length():
+    db = np.array([[1.0, 0, 0], [0, 10.0, 0], [0.7, 0.7, 0]])
+    assert nearest_by_cosine(np.array([0.0, 1.0, 0.1]), db, 2).tolist() == [1, 2]
+    assert nearest_by_cosine(np.array([[2.0, 0.1, 0], [0, 0, 1.0]]), db, 1).shape == (2, 1)
+
+
+def test_map_points_lie_on_the_plane(plane_map):
+    assert len(plane_map.points3D) > 300
+    z = plane_map.points3D[:, 2]
+    assert np.median(np.abs(z - PLANE_Z)) < 0.01
+    assert np.mean(np.abs(z - PLANE_Z) < 0.05) > 0.95
+
+
+def test_map_save_load_round_trip_and_refusals(plane_map, tmp_path):
+    model = tmp_path / "model.pt"
+    model.write_bytes(b"a model")
+    plane_map.info["model_sha256"] = hashlib.sha256(b"a model").hexdigest()
+    folder = plane_map.save(tmp_path / "map")
+    loaded = Map.load(folder, model)
+    assert loaded.names == plane_map.names
+    np.testing.assert_array_equal(loaded.points3D, plane_map.points3D)
+    np.testing.assert_array_equal(loaded.offsets, plane_map.offsets)
+    assert loaded.camera.intrinsics == plane_map.camera.intrinsics
+
+    other = tmp_path / "other.pt"
+    other.write_bytes(b"another model")
+    with pytest.raises(MapError, match="built for another model"):
+        Map.load(folder, other)
+    with pytest.raises(MapError, match="no map in"):
+        Map.load(tmp_path / "nowhere")
+    (folder / "map.npz").write_bytes(b"not a zip")
+    with pytest.raises(MapError, match="cannot be read"):
+        Map.load(folder)
+
+
+def test_map_with_inconsistent_arrays_is_refused(plane_map, tmp_path):
+    folder = plane_map.save(tmp_path / "map")
+    meta = json.loads((folder / "map.json").read_text())
+    meta["names"] = meta["names"][:-1]
+    (folder / "map.json").write_text(json.dumps(meta))
+    with pytest.raises(MapError, match="inconsistent"):
+        Map.load(folder)
+
+
+def test_pnp_recovers_a_known_pose_from_noisy_correspondences_with_outliers():
+    rng = np.random.default_rng(0)
+    truth = camera_pose(0.3, -0.2, 10.0)
+    xyz = np.c_[rng.uniform(-2, 2, (200, 2)), rng.uniform(4, 8, 200)]
+    R, t = truth.world_to_camera()
+    xy = cv2.projectPoints(xyz, cv2.Rodrigues(R)[0], t, K.matrix(), None)[0].reshape(-1, 2)
+    xy += rng.normal(0, 0.5, xy.shape)
+    xy[:40] = rng.uniform(0, W, (40, 2))  # 20 % outliers
+    solution = solve_pnp(xy, xyz, Camera(K), RefineConfig())
+    assert solution is not None
+    assert position_error(solution.pose, truth) < 0.02
+    assert rotation_error_deg(solution.pose, truth) < 0.2
+    assert np.sum(solution.inliers < 40) <= 1  # a random outlier may land within the threshold by chance
+    assert np.all(np.linalg.eigvalsh(solution.position_cov) > 0)
+
+
+def test_a_zoomed_camera_is_localised_with_its_own_focal_length():
+    """Points seen through a lens 1.4x longer than the map's: PnP with the map's focal length explains few
+    of them; estimating the focal length too recovers the lens and the pose. With the right lens it is not
+    taken (no gain)."""
+    rng = np.random.default_rng(1)
+    truth = camera_pose(0.3, -0.2, 10.0)
+    xyz = np.c_[rng.uniform(-2, 2, (300, 2)), rng.uniform(4, 9, 300)]
+    R, t = truth.world_to_camera()
+    zoomed = Intrinsics(K.fx * 1.4, K.fy * 1.4, K.cx, K.cy, W, H)
+    xy = cv2.projectPoints(xyz, cv2.Rodrigues(R)[0], t, zoomed.matrix(), None)[0].reshape(-1, 2)
+    xy += rng.normal(0, 0.5, xy.shape)
+    xy[:60] = rng.uniform(0, W, (60, 2))  # 20 % outliers
+    config = RefineConfig()
+    fixed = solve_pnp(xy, xyz, Camera(K), config)
+    found = with_estimated_focal(xy, xyz, Camera(K), config, fixed)
+    assert found is not None and found.camera.intrinsics.fx == pytest.approx(zoomed.fx, rel=0.02)
+    assert found.camera.intrinsics.cx == K.cx  # only the focal length is estimated
+    assert position_error(found.pose, truth) < 0.05 and rotation_error_deg(found.pose, truth) < 0.3
+    assert fixed is None or len(found.inliers) >= config.lens_gain * len(fixed.inliers)
+    right = solve_pnp(xy, xyz, Camera(zoomed), config)
+    assert with_estimated_focal(xy, xyz, Camera(zoomed), config, right) is None
+
+
+def test_tracking_keeps_the_pose_through_shifted_frames(plane_map):
+    tex = texture()
+    refiner = Refiner(plane_map, extent=10.0, config=RefineConfig(latency_frames=0))
+    poses = [camera_pose(-0.3 + 0.02 * k, 0.0, 0.5 * k) for k in range(6)]
+    feature = np.eye(1, 16, 3, dtype=np.float32)[0]  # retrieves map image 3
+    sources = []
+    for k, truth in enumerate(poses):
+        posenet = Pose(truth.position + 0.5, truth.quaternion)  # PoseNet half a unit off
+        out = refiner.step(render(tex, truth), posenet, feature, new_segment=k == 0, intrinsics=K)
+        sources.append(out.source)
+        assert position_error(out.pose, truth) < 0.02, (k, out.source)
+        assert rotation_error_deg(out.pose, truth) < 0.3
+        assert out.inliers >= RefineConfig().min_inliers
+    assert sources[0] == "map" and "tracked" in sources[1:]
+
+
+def test_tracker_gives_up_on_a_blank_frame(plane_map):
+    tex = texture()
+    refiner = Refiner(plane_map, extent=10.0, config=RefineConfig(latency_frames=0))
+    feature = np.eye(1, 16, 3, dtype=np.float32)[0]
+    refiner.step(render(tex, camera_pose(0.0)), camera_pose(0.0), feature, True, K)
+    assert refiner.tracker.active
+    blank = np.full((H, W, 3), 128, np.uint8)
+    posenet = camera_pose(0.4, 0.1, 7.0)
+    out = refiner.step(blank, posenet, feature, False, K)
+    assert out.source == "posenet" and out.pose is posenet  # no match: PoseNet's pose, untouched
+    assert not refiner.tracker.active
+
+
+def test_delayed_map_localisation_gives_the_same_poses_every_run(plane_map):
+    """With a worker thread the map's answer is taken up a fixed number of frames later: the poses do not
+    depend on how fast the worker was."""
+    tex = texture()
+    poses = [camera_pose(-0.2 + 0.01 * k, 0.0, 0.3 * k) for k in range(8)]
+    feature = np.eye(1, 16, 3, dtype=np.float32)[0]
+
+    def run() -> list[tuple[str, np.ndarray]]:
+        refiner = Refiner(plane_map, extent=10.0, config=RefineConfig(latency_frames=2))
+        try:
+            return [(o.source, o.pose.position) for o in
+                    (refiner.step(render(tex, p), Pose(p.position + 0.5, p.quaternion), feature, k == 0, K)
+                     for k, p in enumerate(poses))]
+        finally:
+            refiner.close()
+
+    first, second = run(), run()
+    assert [s for s, _ in first] == [s for s, _ in second]
+    assert [s for s, _ in first][:2] == ["posenet", "posenet"] and first[2][0] == "map"
+    for (_, a), (_, b), truth in zip(first, second, poses):
+        np.testing.assert_array_equal(a, b)
+    assert all(position_error(Pose(a, p.quaternion), p) < 0.02 for (s, a), p in zip(first, poses) if s != "posenet")
+
+
+def test_tracker_alone_follows_points_with_their_3d_positions(plane_map):
+    tex = texture()
+    truth0, truth1 = camera_pose(0.0), camera_pose(0.03, 0.0, 0.5)
+    refiner = Refiner(plane_map, extent=10.0, config=RefineConfig(latency_frames=0))
+    image0 = cv2.cvtColor(render(tex, truth0), cv2.COLOR_RGB2GRAY)
+    solution, xy, xyz = refiner.localizer.localize(image0, Camera(K), np.eye(1, 16, 4, dtype=np.float32)[0])
+    tracker = Tracker(RefineConfig())
+    tracker.start(image0, xy, xyz, solution)
+    moved = tracker.track(cv2.cvtColor(render(tex, truth1), cv2.COLOR_RGB2GRAY), Camera(K))
+    assert moved is not None and position_error(moved.pose, truth1) < 0.01
+
+
+def test_a_frame_seen_through_another_lens_is_refused_not_placed_far_away(plane_map):
+    """Zoomed 1.5x but localised with the map's focal length, PnP explains the frame by a camera much closer
+    to the plane than any map camera: refused, so PoseNet's pose is kept instead of a wrong one."""
+    tex, truth = texture(), camera_pose(0.0)
+    zoomed = render(tex, truth, Intrinsics(K.fx * 1.5, K.fy * 1.5, K.cx, K.cy, W, H))
+    refiner = Refiner(plane_map, extent=10.0, config=RefineConfig(latency_frames=0))
+    feature = np.eye(1, 16, 3, dtype=np.float32)[0]
+    out = refiner.step(zoomed, truth, feature, True, K)
+    assert out.source == "posenet"
+    assert refiner.step(render(tex, truth), truth, feature, True, K).source == "map"  # the right lens works
