@@ -28,6 +28,10 @@ bench-run:
 bench-filter:
     {{py}} pipelines/rooftop_filter.py
 
+# the refiner's choices re-checked on rooftop's validation split (docs/experiments.md)
+bench-choices:
+    {{py}} pipelines/rooftop_choices.py
+
 # label the rooftop frames with pycolmap and compare to the reference poses
 # (just bench-label video, just bench-label folder --known-intrinsics)
 bench-label MODE="folder" *ARGS:

@@ -20,7 +20,6 @@ from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
-from scipy.spatial import cKDTree
 
 from reloc.colmap import load_pycolmap
 from reloc.datasets import Intrinsics
@@ -43,8 +42,6 @@ class RefineConfig:
     min_tracked: int = 40  # fewer points left after tracking: localise against the map instead
     ransac_px: float = 4.0  # RANSAC inlier threshold at the working resolution
     ransac_iterations: int = 500
-    guided_px: float = 6.0  # guided matching: a map point is looked for this close to its projection ...
-    guided_similarity: float = 0.75  # ... among keypoints at least this similar (cosine of unit descriptors)
     fb_px: float = 1.0  # forward-backward error above which a tracked point is dropped
     klt_window: int = 21
     klt_levels: int = 3
@@ -194,9 +191,8 @@ NOT_LOCALISED = (None, np.zeros((0, 2)), np.zeros((0, 3)))  # MapLocalizer.local
 
 
 class MapLocalizer:
-    """One frame against the map: retrieval, matching, PnP, then guided matching of every point of the
-    retrieved images that the first pose projects into the frame (more and better spread inliers: a
-    more precise pose and a longer-lived track)."""
+    """One frame against the map: retrieval (by the model's feature and near PoseNet's pose), matching of
+    the frame's local features with the retrieved images', PnP on the 2D-3D matches."""
 
     def __init__(self, the_map: Map, config: RefineConfig = RefineConfig()):
         self.map = the_map
@@ -240,42 +236,12 @@ class MapLocalizer:
         other_lens = with_estimated_focal(xy, xyz, camera, self.config, solution)
         if other_lens is not None:
             solution, camera = other_lens, other_lens.camera
-        if solution is None:
+        if solution is None or not self.near_the_map(solution.pose):
             return NOT_LOCALISED
-        guided = self.guided(query, rows, camera, solution)
-        if guided is None:
-            guided = solution, xy[solution.inliers], xyz[solution.inliers]
-        return guided if self.near_the_map(guided[0].pose) else NOT_LOCALISED
+        return solution, xy[solution.inliers], xyz[solution.inliers]
 
     def near_the_map(self, pose: Pose) -> bool:
         return float(np.min(np.linalg.norm(self.map.positions - pose.position, axis=1))) <= self.max_distance
-
-    def guided(self, query, rows: np.ndarray, camera: Camera,
-               solution: PnPSolution) -> tuple[PnPSolution, np.ndarray, np.ndarray] | None:
-        """Match each map observation projected by ``solution`` near a keypoint with that keypoint (best
-        descriptor within ``guided_px``), then refine the pose on all of them."""
-        K, dist = camera.intrinsics.matrix(), camera.distortion
-        points, first = np.unique(self.map.point_index[rows], return_index=True)
-        xyz = self.map.points3D[points]
-        proj = reprojection(xyz, solution.rvec, solution.tvec, K, dist)
-        # the 4 keypoints nearest each projection within guided_px (index len(query) where there are fewer)
-        _, near = cKDTree(query.xy).query(proj, k=4, distance_upper_bound=self.config.guided_px)
-        point_row, slot = np.nonzero(near < len(query))
-        keypoint = near[point_row, slot]
-        sim = np.einsum("ij,ij->i", self.descriptors[rows[first]][point_row], query.descriptors[keypoint])
-        good = sim > self.config.guided_similarity
-        point_row, keypoint, sim = point_row[good], keypoint[good], sim[good]
-        # greedy, most similar pairs first: a pair is kept when it is the best of its point and of its keypoint
-        order = np.argsort(-sim, kind="stable")
-        point_row, keypoint = point_row[order], keypoint[order]
-        _, first_kp = np.unique(keypoint, return_index=True)
-        _, first_pt = np.unique(point_row, return_index=True)
-        pick = np.intersect1d(first_kp, first_pt)  # ascending, as a mask of both would select
-        xy, xyz = query.xy[keypoint[pick]].astype(np.float64), xyz[point_row[pick]]
-        refined = refine_pnp(xyz, xy, camera, self.config, solution.rvec, solution.tvec)
-        if refined is None or len(refined.inliers) < len(solution.inliers):
-            return None
-        return replace(refined, camera=solution.camera), xy[refined.inliers], xyz[refined.inliers]
 
 
 class Tracker:
