@@ -102,13 +102,14 @@ def main(argv: list[str] | None = None) -> int:
     if not args.model:
         print("error: --model is required with a SOURCE (python -m reloc.run alone runs the demo)", file=sys.stderr)
         return 2
+    viewer = live_viewer(args)  # before the slow loading: a wrong flag is said at once
     ckpt = load_checkpoint(args.model)
     relocalization_map = load_map(args.model, args.map, args.refine)
     source = open_source(args.source, args.camera, args.every, args.max_frames, args.fps)
     if args.ground_truth:
         source = WithGroundTruth(source, *read_tum(args.ground_truth))
     out = None if args.no_recording else Path(args.save) if args.save else default_output(args.source, args.camera)
-    opts = RunOptions(filter=args.filter, out=out, viewer=live_viewer(args), viewer_url=args.url,
+    opts = RunOptions(filter=args.filter, out=out, viewer=viewer, viewer_url=args.url,
                       trajectory=Path(args.trajectory) if args.trajectory else None,
                       summary=Path(args.summary) if args.summary else None, every=args.every, bf16=args.bf16,
                       jpeg_quality=args.jpeg_quality, quiet=args.quiet, filter_overrides=filter_overrides(args),
