@@ -98,7 +98,7 @@ def stream_once(ckpt, model: Path, video: Path, truth: Path, folder: Path, varia
     backend, bf16 = BACKENDS[variant]
     rrd = folder / f"bench_{variant}.rrd"
     source = WithGroundTruth(VideoSource(video), *read_tum(truth))
-    summary, _ = run(ckpt, source, RunOptions(out=rrd, bf16=bf16, jpeg_quality=jpeg_quality, quiet=True,
+    summary, _ = run(ckpt, source, RunOptions(out=rrd, bf16=bf16, jpeg_quality=jpeg_quality,
                                               threads=threads, backend=backend, map=the_map), str(model))
     summary["rrd_bytes"] = rrd.stat().st_size
     summary["rrd_bytes_per_frame"] = rrd.stat().st_size / max(summary["frames"], 1)
@@ -111,7 +111,7 @@ def bench_variant(ckpt, model: Path, image: np.ndarray, video: Path, truth: Path
     ``threads`` threads."""
     backend, bf16 = BACKENDS[variant]
     torch.set_num_threads(threads)
-    predictor = Predictor.from_checkpoint(ckpt, bf16, backend, model, threads, quiet=True)
+    predictor = Predictor.from_checkpoint(ckpt, bf16, backend, model, threads)
     alone = model_only(predictor, image)
     maps = {"PoseNet only": None, **({"refined": the_map} if the_map is not None else {})}
     return {mode: {"model_only_ms": alone, **stream_once(ckpt, model, video, truth, folder, variant, threads,
@@ -168,4 +168,7 @@ def main() -> int:
 
 
 if __name__ == "__main__":
+    from reloc.log import configure
+
+    configure(quiet=True)  # the measurements only, no progress bars
     sys.exit(main())

@@ -187,4 +187,7 @@ def main() -> int:
 
 
 if __name__ == "__main__":
+    from reloc.log import configure
+
+    configure()  # progress bars and messages on stderr
     sys.exit(main())

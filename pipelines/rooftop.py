@@ -114,4 +114,7 @@ def main() -> None:
 
 
 if __name__ == "__main__":
+    from reloc.log import configure
+
+    configure()  # progress bars and messages on stderr
     main()

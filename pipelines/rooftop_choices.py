@@ -56,7 +56,7 @@ def main() -> int:
     for name, change in VARIANTS.items():
         if args.only and name not in args.only:
             continue
-        options = RunOptions(quiet=True, map=the_map, **change)
+        options = RunOptions(map=the_map, **change)
         summary, _ = run(ckpt, open_source(f"{args.data}:{args.split}"), options, str(model))
         summaries[name] = summary
         shares = " / ".join(f"{100 * summary['source_share'][k]:.0f}" for k in ("map", "tracked", "posenet"))
@@ -68,4 +68,7 @@ def main() -> int:
 
 
 if __name__ == "__main__":
+    from reloc.log import configure
+
+    configure(quiet=True)  # the measurements only, no progress bars
     sys.exit(main())

@@ -37,7 +37,7 @@ def main() -> int:
     p.add_argument("--json", type=Path, help="also write the summary here")
     args = p.parse_args()
     model = args.model or default_model()
-    options = RunOptions(quiet=True, map=load_map(str(model), None, "map"))
+    options = RunOptions(map=load_map(str(model), None, "map"))
     summary, _ = run(load_checkpoint(model), open_source(f"{args.data}:test"), options, str(model))
     u = summary["units"]
     print(f"{model}: {summary['frames']} test frames, {summary['fps']:.1f} frames/s")
@@ -56,4 +56,7 @@ def main() -> int:
 
 
 if __name__ == "__main__":
+    from reloc.log import configure
+
+    configure(quiet=True)  # the measurements only, no progress bars
     sys.exit(main())

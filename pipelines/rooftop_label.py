@@ -153,7 +153,7 @@ def print_result(mode: str, result: dict, report: dict | None) -> None:
 
 def label_once(source: Path, out: Path, cfg: LabelConfig, errors) -> None:
     try:
-        label(source, out, cfg, quiet=False)
+        label(source, out, cfg)
     except LabelError as e:
         errors.put(str(e))
 
@@ -234,4 +234,7 @@ def main() -> int:
 
 
 if __name__ == "__main__":
+    from reloc.log import configure
+
+    configure()  # progress bars and messages on stderr
     sys.exit(main())

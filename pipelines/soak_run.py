@@ -156,7 +156,7 @@ def main() -> int:
               f"{video.stat().st_size / 1e6:.0f} MB, made in {time.perf_counter() - t0:.0f} s")
         source = Sampler(VideoSource(video), 60.0 if args.minutes >= 6 else 10.0)
         rrd = Path(tmp) / "soak.rrd"
-        opts = RunOptions(filter="kalman", out=rrd, quiet=True, backend=args.backend, record_size=args.record_size,
+        opts = RunOptions(filter="kalman", out=rrd, backend=args.backend, record_size=args.record_size,
                           jpeg_quality=args.jpeg_quality)
         summary, _ = run(ckpt, source, opts, str(model))
         verified, message = verify(rrd)
@@ -183,4 +183,7 @@ def main() -> int:
 
 
 if __name__ == "__main__":
+    from reloc.log import configure
+
+    configure(quiet=True)  # the measurements only, no progress bars
     sys.exit(main())

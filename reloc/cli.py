@@ -7,7 +7,7 @@
 option; an ``OSError``: a missing file, an output that cannot be written, a full disk) into one
 ``error: ...`` line and exit code 2; anything else (a bug, e.g. a numpy ValueError) into one line naming
 the log file that holds the traceback; Ctrl-C into a quiet exit 130. This module imports only the
-standard library and reloc.errors: it is loaded before torch so that Ctrl-C during start-up is quiet too
+standard library and reloc.errors (reloc.log when a command starts): it is loaded before torch so that Ctrl-C during start-up is quiet too
 (see ``quiet_interrupts_until_main``).
 """
 
@@ -80,6 +80,19 @@ def int_range(low: int, high: int) -> Callable[[str], int]:
     return in_range
 
 
+def add_quiet(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--quiet", action="store_true", help="warnings and errors only: no progress bars or messages")
+
+
+def parse(p: argparse.ArgumentParser, argv: Sequence[str] | None) -> argparse.Namespace:
+    """``p.parse_args(argv)``, then messages and progress bars as ``--quiet`` says (``reloc.log``)."""
+    args = p.parse_args(argv)
+    from reloc import log
+
+    log.configure(quiet=getattr(args, "quiet", False))
+    return args
+
+
 # ----------------------------------------------------------------------------- the main wrapper
 def describe(error: BaseException) -> str:
     """One line for an expected error; OSErrors as 'what: path' instead of '[Errno 13] ...'."""
@@ -125,6 +138,9 @@ def run_main(main: Callable[[list[str] | None], int], argv: list[str] | None = N
     if threading.current_thread() is threading.main_thread():  # signal handlers can only be set there
         signal.signal(signal.SIGINT, signal.default_int_handler)  # from here on Ctrl-C is a KeyboardInterrupt
     try:
+        from reloc import log  # inside the try: Ctrl-C while it imports is an interrupt like any other
+
+        log.configure()  # a command shows its messages and progress bars unless it is given --quiet
         return main(argv)
     except SystemExit as e:  # argparse: its usage and one error line are already printed
         return e.code if isinstance(e.code, int) else (0 if e.code is None else EXIT_ERROR)

@@ -13,10 +13,10 @@ from __future__ import annotations
 
 import os
 import shutil
-import sys
 import time
 from pathlib import Path
 
+from reloc.log import logger
 from reloc.posenet.checkpoint import CheckpointError, load_checkpoint
 from reloc.posenet.trainer import TrainConfig, train
 from reloc.stream.map_store import MAP_META, build_map_for_model, map_folder_for
@@ -30,6 +30,7 @@ from reloc.synthetic import scene as synth
 DEMO_TRAIN = TrainConfig(epochs=25, batch_size=16, short_side=128, crop_size=112, freeze=8,
                          val_every=0, jitter=0.1, head="affine", view_rotation=0.0)
 DEMO_RECORDING = Path("recordings/demo.rrd")
+log = logger(__name__)
 
 
 def cache_dir() -> Path:
@@ -44,26 +45,26 @@ def demo_dir() -> Path:
     return cache_dir() / f"demo-v{synth.VERSION}"
 
 
-def prepare(config: TrainConfig = DEMO_TRAIN, quiet: bool = False, scene_step: int = 1,
+def prepare(config: TrainConfig = DEMO_TRAIN, scene_step: int = 1,
             scene_size: tuple[int, int] = (synth.WIDTH, synth.HEIGHT)) -> tuple[Path, Path]:
     """The demo's dataset folder and model, made (once) under the cache directory
     (``config``, ``scene_step`` / ``scene_size``: a smaller model and scene, for tests)."""
     folder = demo_dir()
     scene, model = folder / "scene", folder / "model" / "model.pt"
     if not (scene / "transforms.json").is_file() or not (scene / "test_groundtruth.txt").is_file():
-        say(quiet, f"rendering the synthetic scene into {scene} ...")
+        log.info(f"rendering the synthetic scene into {scene} ...")
         tmp = folder / "scene.partial"
         shutil.rmtree(tmp, ignore_errors=True)
         synth.write_demo_dataset(tmp, scene_step, scene_size)
         shutil.rmtree(scene, ignore_errors=True)
         tmp.rename(scene)
     if not _usable(model):
-        say(quiet, f"training the demo model into {model.parent} (once; a few minutes on a CPU) ...")
+        log.info(f"training the demo model into {model.parent} (once; a few minutes on a CPU) ...")
         t0 = time.perf_counter()
-        train(scene, model.parent, config, val_split=None, quiet=quiet)
-        say(quiet, f"trained in {time.perf_counter() - t0:.0f} s")
+        train(scene, model.parent, config, val_split=None)
+        log.info(f"trained in {time.perf_counter() - t0:.0f} s")
     if not (map_folder_for(model) / MAP_META).is_file():  # a cache from before maps were built
-        build_map_for_model(scene, model, quiet=quiet)
+        build_map_for_model(scene, model)
     return scene, model
 
 
@@ -75,20 +76,15 @@ def _usable(model: Path) -> bool:
     return ckpt.train_features is not None  # written only when training finished
 
 
-def say(quiet: bool, message: str) -> None:
-    if not quiet:
-        print(message, flush=True)
-
-
 def run_demo() -> int:
     from reloc.stream.relocalize import RunOptions, load_map, report
 
     scene, model = prepare()
     source = WithGroundTruth(VideoSource(scene / "test.mp4"), *read_tum(scene / "test_groundtruth.txt"))
-    print(f"streaming {scene / 'test.mp4'} through {model} ...", flush=True)
+    log.info(f"streaming {scene / 'test.mp4'} through {model} ...")
     options = RunOptions(out=DEMO_RECORDING, map=load_map(str(model), None, None))
     code = report(load_checkpoint(model), source, options, str(model))
     if code == 0:
-        print(f"(demo inputs cached in {demo_dir()}; try also: python -m reloc.run {scene}:test "
-              f"--model {model} --filter none)", file=sys.stderr)
+        log.info(f"(demo inputs cached in {demo_dir()}; try also: python -m reloc.run {scene}:test "
+                 f"--model {model} --filter none)")
     return code

@@ -29,15 +29,31 @@ def output_error(path: str | Path, error: BaseException) -> OutputError:
     return OutputError(f"cannot write {path}: {why_unwritable(Path(path), error)}")
 
 
+# Below this much free space a writer's failure is taken for a full disk (writers such as torch.save and
+# Rerun's file writer raise a RuntimeError without the OSError's reason).
+NEARLY_FULL_BYTES = 2**20
+
+
+def free_bytes(path: str | Path) -> int | None:
+    """Bytes free to this user on the disk of ``path`` (its nearest existing folder); None if unknown."""
+    path = Path(path)
+    folder = next((p for p in (path, *path.parents) if p.exists()), None)
+    if folder is None:
+        return None
+    with contextlib.suppress(OSError):
+        return shutil.disk_usage(folder).free
+    return None
+
+
+def disk_nearly_full(path: str | Path) -> bool:
+    free = free_bytes(path)
+    return free is not None and free < NEARLY_FULL_BYTES
+
+
 def why_unwritable(path: Path, error: BaseException) -> str:
-    """An OSError's own reason, or for writers that hide it (torch.save raises a RuntimeError when the disk
-    fills) the disk's state."""
+    """An OSError's own reason, or for writers that hide it the disk's state."""
     if isinstance(error, OSError) and error.strerror:
         return error.strerror[0].lower() + error.strerror[1:]
-    folder = next((p for p in (path, *path.parents) if p.exists()), None)
-    if folder is not None:
-        with contextlib.suppress(OSError):
-            free = shutil.disk_usage(folder).free
-            if free < 2**20:
-                return f"no space left on device ({free / 2**10:.0f} KiB free)"
+    if disk_nearly_full(path):
+        return f"no space left on device ({free_bytes(path) / 2**10:.0f} KiB free)"
     return f"{type(error).__name__}: {str(error).splitlines()[0] if str(error) else ''}".rstrip(": ")

@@ -12,7 +12,7 @@ import argparse
 import json
 import sys
 
-from reloc.cli import positive_int, run_main
+from reloc.cli import add_quiet, parse, positive_int, run_main
 from reloc.datasets import SPLITS
 from reloc.outputs import write_text_atomic
 from reloc.posenet.evaluate import evaluate, format_table, plot_cumulative
@@ -32,7 +32,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--backend", choices=BACKENDS, default="auto", help=BACKEND_HELP)
     p.add_argument("--json", help="write the numbers (and per-frame errors) to this file")
     p.add_argument("--plot", help="save cumulative error histograms to this PNG")
-    args = p.parse_args(argv)
+    add_quiet(p)
+    args = parse(p, argv)
     result = evaluate(args.model, args.dataset, args.split, args.crops, args.n_crops, args.baseline, args.bf16,
                       backend=args.backend)
     print(format_table(result))

@@ -14,7 +14,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from reloc.cli import run_main
+from reloc.cli import add_quiet, parse, run_main
 from reloc.posenet.export import export_checkpoint
 
 
@@ -23,7 +23,8 @@ def main(argv: list[str] | None = None) -> int:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("model", help="checkpoint written by reloc.train (model.pt)")
     p.add_argument("--out", help="ONNX file to write (default: MODEL with the suffix .onnx)")
-    args = p.parse_args(argv)
+    add_quiet(p)
+    args = parse(p, argv)
     out = export_checkpoint(args.model, args.out)
     print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB)")
     return 0

@@ -12,7 +12,7 @@ import json
 import sys
 import time
 
-from reloc.cli import positive_int, run_main
+from reloc.cli import add_quiet, parse, positive_int, run_main
 from reloc.stream.map_store import MAP_META, MapConfig, build_map_for_model, folder_bytes
 
 
@@ -25,17 +25,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--model", required=True, help="checkpoint (model.pt) the map belongs to")
     p.add_argument("--out", help="map folder (default: map/ beside the model)")
     p.add_argument("--max-keypoints", type=positive_int, default=d.max_keypoints, help="SIFT keypoints per image")
-    p.add_argument("--quiet", action="store_true")
+    add_quiet(p)
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
     """Errors (a bad dataset, checkpoint or image) become one line in ``run_main``; the map is written
     atomically, so an interrupted build leaves none."""
-    args = build_parser().parse_args(argv)
+    args = parse(build_parser(), argv)
     t0 = time.perf_counter()
-    folder = build_map_for_model(args.dataset, args.model, args.out, MapConfig(max_keypoints=args.max_keypoints),
-                                 args.quiet)
+    folder = build_map_for_model(args.dataset, args.model, args.out, MapConfig(max_keypoints=args.max_keypoints))
     info = json.loads((folder / MAP_META).read_text())
     print(f"wrote {folder}: {info['n_points3D']} points, {info['n_observations']} observations, "
           f"{folder_bytes(folder) / 2**20:.1f} MiB, {time.perf_counter() - t0:.0f} s")

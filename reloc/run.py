@@ -19,7 +19,7 @@ from pathlib import Path
 
 import rerun as rr
 
-from reloc.cli import int_range, non_negative_int, positive_float, positive_int, run_main
+from reloc.cli import add_quiet, int_range, non_negative_int, parse, positive_float, positive_int, run_main
 from reloc.errors import ConfigError
 from reloc.posenet.checkpoint import load_checkpoint
 from reloc.posenet.predict import BACKEND_HELP, BACKENDS
@@ -80,7 +80,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--acceleration-noise", type=positive_float,
                    help="filter: std of the camera's acceleration, scene "
                    "units/s² (default: the training walk's median speed per second)")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_quiet(p)
     return p
 
 
@@ -91,7 +91,7 @@ def filter_overrides(args: argparse.Namespace) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    args = parse(build_parser(), argv)
     if args.source is None and args.camera is None:
         if args.model:
             print("error: --model needs a SOURCE (or --camera N)", file=sys.stderr)
@@ -112,7 +112,7 @@ def main(argv: list[str] | None = None) -> int:
     opts = RunOptions(filter=args.filter, out=out, viewer=viewer, viewer_url=args.url,
                       trajectory=Path(args.trajectory) if args.trajectory else None,
                       summary=Path(args.summary) if args.summary else None, every=args.every, bf16=args.bf16,
-                      jpeg_quality=args.jpeg_quality, quiet=args.quiet, filter_overrides=filter_overrides(args),
+                      jpeg_quality=args.jpeg_quality, filter_overrides=filter_overrides(args),
                       threads=args.threads, backend=args.backend, record_size=args.record_size,
                       map=relocalization_map)
     return report(ckpt, source, opts, args.model)

@@ -11,7 +11,7 @@ import time
 from dataclasses import fields
 from pathlib import Path
 
-from reloc.cli import run_main
+from reloc.cli import add_quiet, parse, run_main
 from reloc.posenet.trainer import TrainConfig, train
 
 
@@ -36,11 +36,12 @@ def build_parser() -> argparse.ArgumentParser:
                    "training frame is learned from: a final model); monitoring only, never used to pick a "
                    "checkpoint")
     p.add_argument("--resume", action="store_true", help="continue OUT/model.pt")
+    add_quiet(p)
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = vars(build_parser().parse_args(argv))
+    args = vars(parse(build_parser(), argv))
     cfg = TrainConfig(**{f.name: args[f.name] for f in fields(TrainConfig)})
     t0 = time.perf_counter()
     try:

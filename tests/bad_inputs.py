@@ -7,25 +7,19 @@ import json
 import os
 from pathlib import Path
 
-import av
 import cv2
 import numpy as np
 import torch
 
 from reloc.geometry import Pose, pose_to_cambridge, pose_to_nerfstudio, rotvec_to_quat
+from tests.inputs import grey_frames, write_colmap_model, write_image, write_video
 
 W, H = 32, 24
+SIZE = (W, H)
 NAMES = [f"images/frame_{i:03d}.png" for i in range(3)]
 
 
 # ----------------------------------------------------------------------------- images and videos
-def good_image(path: Path, seed: int = 0) -> Path:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    rgb = np.random.default_rng(seed).integers(0, 255, (H, W, 3), dtype=np.uint8)
-    cv2.imwrite(str(path), rgb)
-    return path
-
-
 def unusual_image(path: Path, kind: str) -> Path:
     """Images a camera or a tool may well write: grey, 16-bit, with alpha, a 40:1 strip."""
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -42,20 +36,9 @@ def unusual_image(path: Path, kind: str) -> Path:
 
 def folder_with_a_corrupt_image(root: Path) -> Path:
     for i in range(4):
-        good_image(root / f"frame_{i:03d}.png", i)
+        write_image(root / f"frame_{i:03d}.png", i, SIZE)
     (root / "frame_002.png").write_bytes(b"\x89PNG\r\n\x1a\n" + os.urandom(200))  # a PNG header, then noise
     return root
-
-
-def write_video(path: Path, frames: int = 12) -> Path:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with av.open(str(path), "w") as c:
-        s = c.add_stream("mpeg4", rate=10)
-        s.width, s.height, s.pix_fmt = W, H, "yuv420p"
-        for i in range(frames):
-            c.mux(s.encode(av.VideoFrame.from_ndarray(np.full((H, W, 3), 20 * i, np.uint8), format="rgb24")))
-        c.mux(s.encode())
-    return path
 
 
 def bad_video(path: Path, kind: str) -> Path:
@@ -63,7 +46,7 @@ def bad_video(path: Path, kind: str) -> Path:
     if kind == "empty":
         path.write_bytes(b"")
     elif kind == "truncated":
-        data = write_video(path.with_name("whole.mp4")).read_bytes()
+        data = write_video(path.with_name("whole.mp4"), grey_frames(12, SIZE), codec="mpeg4").read_bytes()
         path.write_bytes(data[: len(data) // 3])
     elif kind == "corrupted":  # not a container at all: random bytes named .mp4
         path.write_bytes(os.urandom(4096))
@@ -101,7 +84,7 @@ def _poses() -> list[Pose]:
 def nerfstudio(root: Path, break_it=None) -> Path:
     """A 3-frame nerfstudio dataset (2 train, 1 test); ``break_it(meta)`` damages transforms.json."""
     for i, name in enumerate(NAMES):
-        good_image(root / name, i)
+        write_image(root / name, i, SIZE)
     frames = [{"file_path": name, "transform_matrix": pose_to_nerfstudio(pose).tolist()}
               for name, pose in zip(NAMES, _poses())]
     meta = {"fl_x": 30.0, "fl_y": 30.0, "cx": 16.0, "cy": 12.0, "w": W, "h": H, "frames": frames,
@@ -147,7 +130,7 @@ def nerfstudio_invalid_json(root: Path) -> Path:
 def sevenscenes(root: Path, pose_text: str | None = None) -> Path:
     """seq-01 (two frames, train), seq-02 (one, test); ``pose_text`` replaces the test frame's pose file."""
     for (seq, frame), pose in zip((("seq-01", 0), ("seq-01", 1), ("seq-02", 0)), _poses()):
-        good_image(root / seq / f"frame-{frame:06d}.color.png")
+        write_image(root / seq / f"frame-{frame:06d}.color.png", 0, SIZE)
         (root / seq / f"frame-{frame:06d}.pose.txt").write_text(
             "\n".join(" ".join(f"{v:.9f}" for v in row) for row in pose.camera_to_world()) + "\n")
     (root / "TrainSplit.txt").write_text("sequence1\n")
@@ -170,7 +153,7 @@ def cambridge(root: Path, test_line: str | None = None) -> Path:
     lines = []
     for i, pose in enumerate(_poses()):
         name = f"seq1/frame{i:05d}.png"
-        good_image(root / name, i)
+        write_image(root / name, i, SIZE)
         c, q = pose_to_cambridge(pose)
         lines.append(f"{name} " + " ".join(f"{v:.9f}" for v in (*c, *q)))
     listings = {"train": lines[:2], "test": [test_line or lines[2]]}
@@ -189,21 +172,9 @@ CAMBRIDGE_DAMAGE = {
 
 def colmap(root: Path, principal_point_x: float = 16.0, test_names: str = "images/frame_002.png") -> Path:
     """A 3-image COLMAP text model; a principal point or a split name can be made wrong."""
-    import pycolmap
-
-    rec = pycolmap.Reconstruction()
-    rec.add_camera_with_trivial_rig(pycolmap.Camera(model="PINHOLE", width=W, height=H, camera_id=1,
-                                                    params=[30.0, 30.0, principal_point_x, 12.0]))
-    for i, (name, pose) in enumerate(zip(NAMES, _poses()), start=1):
-        good_image(root / name, i)
-        R_wc, t = pose.world_to_camera()
-        image = pycolmap.Image(name=Path(name).name, camera_id=1, image_id=i)
-        rec.add_image_with_trivial_frame(image, pycolmap.Rigid3d(pycolmap.Rotation3d(R_wc), t))
-    (root / "sparse").mkdir(parents=True)
-    rec.write_text(str(root / "sparse"))
-    (root / "train.txt").write_text("frame_000.png\nframe_001.png\n")
-    (root / "test.txt").write_text(Path(test_names).name + "\n")
-    return root
+    names = [Path(n).name for n in NAMES]
+    return write_colmap_model(root, _poses(), names, params=[30.0, 30.0, principal_point_x, 12.0], size=SIZE,
+                              train=names[:2], test=[Path(test_names).name], first_seed=1)
 
 
 # ----------------------------------------------------------------------------- outputs

@@ -44,6 +44,36 @@ def rooftop_frames(rooftop):
     return data, [pre.resize(load_rgb(f.image_path)) for f in data.frames[:8]], pre
 
 
+# ----------------------------------------------------------------------------- inputs written by tests
+# One writer per kind of input, in tests/inputs.py (where plain code such as tests/bad_inputs.py imports it);
+# these fixtures hand it to tests.
+@pytest.fixture(scope="session")
+def make_image():
+    """``make_image(path, seed=0, size=(64, 48)) -> path``: a PNG of noise drawn from ``seed``."""
+    from tests.inputs import write_image
+
+    return write_image
+
+
+@pytest.fixture(scope="session")
+def make_video():
+    """``make_video(path, frames_or_count, fps=10, codec="libx264", size=(64, 48)) -> path``: RGB frames
+    (or a count of ``tests.inputs.frame_image`` frames) encoded with pts 0, 1, ..."""
+    from tests.inputs import write_video
+
+    return write_video
+
+
+@pytest.fixture(scope="session")
+def make_colmap_model():
+    """``make_colmap_model(root, poses, names=None, camera_model="PINHOLE", params=..., size=(64, 48),
+    train=None, test=None, first_seed=0) -> root``: a COLMAP dataset folder with images, text model and
+    split files."""
+    from tests.inputs import write_colmap_model
+
+    return write_colmap_model
+
+
 # ----------------------------------------------------------------------------- bad-input corpus (issue 16)
 # One tiny synthetic scene and one checkpoint trained on it for a single step, shared by the whole session.
 @pytest.fixture(scope="session")
@@ -55,7 +85,10 @@ def tiny_scene(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="session")
 def tiny_model(tiny_scene, tmp_path_factory) -> Path:
-    from reloc.posenet.trainer import TrainConfig, train
+    from dataclasses import replace
 
-    cfg = TrainConfig(epochs=1, max_steps=1, batch_size=4, short_side=64, crop_size=56, freeze=12, map=False)
-    return train(tiny_scene, tmp_path_factory.mktemp("tiny_model"), cfg, val_split=None, quiet=True)
+    from reloc.posenet.trainer import train
+    from tests.inputs import TINY_TRAIN
+
+    cfg = replace(TINY_TRAIN, max_steps=1, map=False)  # one step, no map: all the corpus needs of a model
+    return train(tiny_scene, tmp_path_factory.mktemp("tiny_model"), cfg, val_split=None)

@@ -28,6 +28,7 @@ from reloc.robust import __main__ as robust
 from reloc.stream import recording
 from reloc.stream.tum import read_tum
 from tests import bad_inputs as bad
+from tests.inputs import grey_frames
 from tests.recordings import read_back, verify
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -215,9 +216,9 @@ def test_fps_zero_is_rejected_by_the_source_too(tiny_scene):
 
 
 # ----------------------------------------------------------------------------- outputs that cannot be written
-def test_outputs_below_a_file_are_one_error(tiny_model, tiny_scene, tmp_path, capsys):
+def test_outputs_below_a_file_are_one_error(tiny_model, tiny_scene, tmp_path, capsys, make_video):
     out = bad.unwritable_folder(tmp_path)
-    video = bad.write_video(tmp_path / "in" / "v.mp4")
+    video = make_video(tmp_path / "in" / "v.mp4", grey_frames(12, bad.SIZE), codec="mpeg4")
     before = files_in(tmp_path)
     cases = {
         "run": (run, [video, "--model", tiny_model, "--out", out / "r.rrd", "--quiet"], 2),
@@ -234,13 +235,14 @@ def test_outputs_below_a_file_are_one_error(tiny_model, tiny_scene, tmp_path, ca
 
 
 @pytest.mark.parametrize("failure", [errno.EACCES, errno.ENOSPC])
-def test_label_into_an_unwritable_or_full_folder_is_one_error(failure, tmp_path, capsys, monkeypatch):
+def test_label_into_an_unwritable_or_full_folder_is_one_error(failure, tmp_path, capsys, monkeypatch,
+                                                               make_video):
     """As root every folder is writable, so the temporary folder's failure is simulated."""
     def refuse(*args, dir=None, **kwargs):
         raise OSError(failure, os.strerror(failure), str(dir))
 
     monkeypatch.setattr(tempfile, "mkdtemp", refuse)
-    video = bad.write_video(tmp_path / "v.mp4")
+    video = make_video(tmp_path / "v.mp4", grey_frames(12, bad.SIZE), codec="mpeg4")
     code, _, err = call(label, [video, "--out", tmp_path / "ds", "--quiet"], capsys)
     line = assert_one_error(code, err)
     assert os.strerror(failure) in line and str(tmp_path) in line
@@ -316,13 +318,13 @@ def test_ctrl_c_mid_stream_closes_the_recording(tiny_model, tiny_scene, tmp_path
     assert '"interrupted": true' in summary.read_text()
 
 
-def test_ctrl_c_mid_label_leaves_nothing(tmp_path, capsys, monkeypatch):
+def test_ctrl_c_mid_label_leaves_nothing(tmp_path, capsys, monkeypatch, make_video):
     def interrupted(source, tmp, *args, **kwargs):
         (tmp / "half_written.txt").write_text("x")
         raise KeyboardInterrupt
 
     monkeypatch.setattr(pipeline, "build_in_a_new_process", interrupted)
-    video = bad.write_video(tmp_path / "v.mp4")
+    video = make_video(tmp_path / "v.mp4", grey_frames(12, bad.SIZE), codec="mpeg4")
     code, _, err = call(label, [video, "--out", tmp_path / "ds", "--quiet"], capsys)
     assert_one_error(code, err, 130, mentions="interrupted")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["v.mp4"]
@@ -340,14 +342,13 @@ def test_a_full_disk_stops_the_stream_and_keeps_what_was_recorded(tmp_path, caps
                                                                    tiny_model):
     """The disk of the recording fills after a few frames: one error line naming the file and the cause,
     the frames before it in a complete recording under the final name, their poses in the trajectory."""
-    real_statvfs, checks = os.statvfs, []
+    real_free_bytes, checks = recording.free_bytes, []
 
     def filling_up(path):
         checks.append(path)
-        stats = real_statvfs(path)
-        return stats if len(checks) <= 4 else os.statvfs_result((*stats[:4], 0, *stats[5:]))  # f_bavail = 0
+        return real_free_bytes(path) if len(checks) <= 4 else 0
 
-    monkeypatch.setattr(recording.os, "statvfs", filling_up)
+    monkeypatch.setattr(recording, "free_bytes", filling_up)
     rrd, trajectory = tmp_path / "r.rrd", tmp_path / "t.txt"
     code, _, err = call(run, [f"{tiny_scene}:test", "--model", tiny_model, "--out", rrd, "--trajectory",
                               trajectory, "--quiet"], capsys)

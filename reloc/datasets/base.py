@@ -61,6 +61,11 @@ class Dataset:
     split: str
     frames: list[Frame] = field(default_factory=list)
     units: str = "units"
+    # The lens beyond the intrinsics: OpenCV distortion (k1, k2, p1, p2), as the dataset's own files give
+    # it (nerfstudio's transforms.json, a COLMAP model's first camera); None for a lens outside OpenCV's
+    # pinhole family, which ``lens`` then names.
+    distortion: np.ndarray | None = field(default_factory=lambda: np.zeros(4))
+    lens: str = "PINHOLE"
 
     def __len__(self) -> int:
         return len(self.frames)

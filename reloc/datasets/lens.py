@@ -1,19 +1,16 @@
-"""A dataset's lens: pinhole intrinsics plus OpenCV distortion, read from the dataset's own files
-(nerfstudio's transforms.json, a COLMAP model's first camera).
+"""A dataset's lens as the map and the corruptions use it: pinhole intrinsics plus OpenCV distortion
+(both read with the dataset, ``reloc.datasets.readers``).
 """
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import cv2
 import numpy as np
 
-from reloc.colmap import TO_OPENCV, load_pycolmap
+from reloc.colmap import TO_OPENCV
 from reloc.datasets.base import Dataset, DatasetError, Intrinsics
-from reloc.datasets.readers import find_colmap_model
 
 
 @dataclass
@@ -37,27 +34,10 @@ class Camera:
 
 
 def dataset_camera(dataset: Dataset) -> Camera:
-    """The training camera: the dataset's intrinsics and, for nerfstudio and COLMAP datasets (what
-    ``reloc.label`` writes), their lens distortion."""
+    """The training camera: the dataset's intrinsics and lens distortion (read with the dataset)."""
     if dataset.intrinsics is None:
         raise DatasetError(f"{dataset.root}: a map needs camera intrinsics and this dataset has none")
-    distortion = np.zeros(4)
-    if dataset.format == "nerfstudio":
-        meta = json.loads((dataset.root / "transforms.json").read_text())
-        distortion = np.array([float(meta.get(k, 0.0)) for k in ("k1", "k2", "p1", "p2")])
-    elif dataset.format == "colmap":
-        distortion = colmap_distortion(dataset.root)
-    return Camera(dataset.intrinsics, distortion)
-
-
-def colmap_distortion(root: Path) -> np.ndarray:
-    """The distortion of a COLMAP dataset's first camera (its datasets hold one camera per video)."""
-    pycolmap = load_pycolmap()
-
-    rec = pycolmap.Reconstruction(str(find_colmap_model(root)))
-    camera = rec.cameras[min(rec.cameras)]
-    to_opencv = TO_OPENCV.get(camera.model.name)
-    if to_opencv is None:
-        raise DatasetError(f"{root}: a map needs a lens of the pinhole family ({', '.join(TO_OPENCV)}); "
-                       f"this dataset's camera is {camera.model.name}")
-    return np.array(to_opencv(*camera.params)[4:8], dtype=float)
+    if dataset.distortion is None:
+        raise DatasetError(f"{dataset.root}: a map needs a lens of the pinhole family ({', '.join(TO_OPENCV)}); "
+                           f"this dataset's camera is {dataset.lens}")
+    return Camera(dataset.intrinsics, dataset.distortion)

@@ -185,7 +185,15 @@ def read_nerfstudio(root: Path, split: str) -> Dataset:
     if wanted is not None and not frames:
         raise DatasetError(f"{source}: the {split!r} split names no frame of transforms.json")
     frames.sort(key=lambda f: f.name)  # transforms.json order is arbitrary; video order is by name
-    return Dataset(root, "nerfstudio", split, frames)
+    return Dataset(root, "nerfstudio", split, frames, distortion=_nerfstudio_distortion(meta, source),
+                   lens=str(meta.get("camera_model", "OPENCV")))
+
+
+def _nerfstudio_distortion(meta: dict, source: Path) -> np.ndarray:
+    try:
+        return np.array([float(meta.get(k, 0.0)) for k in ("k1", "k2", "p1", "p2")])
+    except (TypeError, ValueError):
+        raise DatasetError(f"{source}: distortion k1, k2, p1, p2 must be numbers") from None
 
 
 # ----------------------------------------------------------------------------- COLMAP sparse model
@@ -199,7 +207,7 @@ def find_colmap_model(root: Path) -> Path | None:
 def read_colmap(root: Path, split: str) -> Dataset:
     """A COLMAP model (``cameras/images/points3D`` as .bin or .txt) read with pycolmap; images under
     ``root/images``; split from ``train.txt`` / ``test.txt`` (image names) at ``root``."""
-    from reloc.colmap import load_pycolmap
+    from reloc.colmap import TO_OPENCV, load_pycolmap
 
     pycolmap = load_pycolmap()
     model_dir = find_colmap_model(root)  # open_dataset found it there
@@ -225,4 +233,7 @@ def read_colmap(root: Path, split: str) -> Dataset:
     check_images_exist(frames, model_dir)
     if not frames:
         raise DatasetError(f"{model_dir}: no registered image in the {split!r} split")
-    return Dataset(root, "colmap", split, frames)
+    camera = rec.cameras[min(rec.cameras)]  # reloc.label writes one camera per video
+    to_opencv = TO_OPENCV.get(camera.model.name)
+    distortion = None if to_opencv is None else np.array(to_opencv(*camera.params)[4:8], dtype=float)
+    return Dataset(root, "colmap", split, frames, distortion=distortion, lens=camera.model.name)

@@ -61,7 +61,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-database", dest="keep_database", action="store_false",
                    help="do not keep OUT/database.db (features and matches)")
     p.add_argument("--overwrite", action="store_true", help="replace OUT if it exists")
-    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    cli.add_quiet(p)
     p.add_argument("--verbose", action="store_true", help="show COLMAP's log")
     return p
 
@@ -86,10 +86,10 @@ def config_from_args(args) -> LabelConfig:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    args = cli.parse(build_parser(), argv)
     cfg = config_from_args(args)
     try:
-        report = label(args.source, args.out, cfg, args.test_video, quiet=args.quiet)
+        report = label(args.source, args.out, cfg, args.test_video)
     except KeyboardInterrupt:
         print("error: interrupted; nothing was written", file=sys.stderr)
         return 130

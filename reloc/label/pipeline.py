@@ -4,12 +4,20 @@ Structure from motion (pycolmap) on a video of the place gives every frame a cam
 poses become a dataset folder that ``reloc.train`` and ``reloc.evaluate`` open directly:
 
     VIDEO or image folder ─► sharpest frame per 1/fps window ─► SIFT ─► pairs (video neighbours +
-    loop closures by retrieval on the scene's own visual words) ─► matching ─► focal length from the
-    view graph ─► global mapping (largest model kept) ─► drop frames that jump away from their
-    neighbours ─► grow the missing frames back from their neighbours (PnP) ─► bundle adjustment ─► the
-    lens (OPENCV: k1, k2, p1, p2) refined in a last bundle adjustment
+    loop closures by retrieval on the scene's own visual words) ─► matching
+    [time-ordered: the chain model (frames <= chain_window apart mapped alone) ─► the long-range pairs
+     it contradicts deleted]
+    ─► focal length from the view graph ─► global mapping (largest model kept)
+    [time-ordered: stretched runs and frames that jump away from their neighbours dropped ─► grown back
+     from their neighbours (PnP) ─► bundle adjustment; a model that folds (neighbours turn against
+     their own matches) ─► mapped again with the checked pairs only, else the chain model kept]
+    ─► the lens (OPENCV: k1, k2, p1, p2) refined in a last bundle adjustment
     [--test-video ─► its frames registered into the same model, train poses fixed]
+    ─► implausible steps left: refused (unless --allow-inconsistent)
     ─► world frame (up = +z, optional metric scale) ─► OUT/ (COLMAP model, images, poses, split)
+
+The checks of the time order live in ``reloc.label.sequence`` (poses) and ``reloc.label.neighbours``
+(poses against matches); what they found is ``Checks``.
 
 Output (written to a temporary folder beside OUT and renamed at the end, so a failure leaves nothing):
     OUT/sparse/0/{cameras,images,points3D,...}.bin  the COLMAP model (COLMAP, pycolmap, nerfstudio read it)
@@ -37,14 +45,14 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from tqdm import tqdm
 
+from reloc import log
 from reloc.colmap import camera_poses, reconstruction_stats, reset_random_state, set_colmap_logging
 from reloc.errors import RelocError, output_error
 from reloc.geometry import Pose, rotation_taking
-from reloc.label import sequence
+from reloc.label import neighbours, sequence
 from reloc.label.keyframes import KeyframeError, count_distinct, keyframes, thumbnail
-from reloc.label.sfm import SfmError, SfmOptions
+from reloc.label.sfm import SfmError, SfmOptions, database
 from reloc.label.sfm.extract import extract_features
 from reloc.label.sfm.mapping import (
     reconstruct,
@@ -97,13 +105,12 @@ class Stages:
     """Wall time and CPU time (all threads) per stage, and a progress bar for each. CPU time is the
     number to compare across runs on a shared machine; wall time depends on the load."""
 
-    def __init__(self, quiet: bool):
-        self.quiet, self.seconds, self.cpu_seconds = quiet, {}, {}
+    def __init__(self):
+        self.seconds, self.cpu_seconds = {}, {}
 
     @contextmanager
     def stage(self, name: str, total: int | None = None, unit: str = "it"):
-        bar = tqdm(total=total, desc=f"{name:<10}", unit=unit, disable=self.quiet, leave=True,
-                   dynamic_ncols=True)
+        bar = log.progress(total=total, desc=f"{name:<10}", unit=unit, leave=True)
         t0, c0 = time.perf_counter(), time.process_time()
         try:
             yield bar
@@ -258,33 +265,87 @@ def match_everything(db: Path, work: Path, names: list[str], test_names: list[st
             "verified_pairs": len(verified_name_pairs(db, o.min_num_matches))}
 
 
-def map_and_repair(db: Path, images: Path, out_dir: Path, names: list[str], cfg: LabelConfig,
-                   stages: Stages, ordered: bool, checks: dict, tag: str = "", calibrate: bool = True) -> tuple:
+@dataclass
+class Checks:
+    """What the time order said about the poses: ``label.json`` → ``checks`` (docs/labelling.md)."""
+
+    time_ordered: bool
+    order: str  # "video" or "image folder, name order"
+    consecutive_overlap: float | None = None  # image folder: share of consecutive images that match
+    long_range_pairs: dict | None = None  # the chain model's verdict on the loop closures
+    stretched_runs_regrown: dict[str, list[dict]] = field(default_factory=dict)  # by mapping pass
+    checked_pairs_model_used: dict | None = None  # the full model folded; the checked pairs' did not
+    chain_model_used: dict | None = None  # every model with loop closures folded; the chain was kept
+    implausible_steps: list[dict] = field(default_factory=list)
+    consistent: bool = True
+
+    def as_report(self) -> dict:
+        report = {"time_ordered": self.time_ordered, "order": self.order}
+        optional = {"consecutive_overlap": self.consecutive_overlap, "long_range_pairs": self.long_range_pairs,
+                    "checked_pairs_model_used": self.checked_pairs_model_used,
+                    "chain_model_used": self.chain_model_used}
+        report |= {k: v for k, v in optional.items() if v is not None}
+        report |= {f"stretched_runs_regrown{tag}": runs for tag, runs in self.stretched_runs_regrown.items()}
+        return report | {"implausible_steps": self.implausible_steps, "consistent": self.consistent}
+
+
+@dataclass
+class Labelling:
+    """What every stage of one labelling shares."""
+
+    images: Path
+    work: Path
+    names: list[str]  # the main video's frames, in time order
+    cfg: LabelConfig
+    stages: Stages
+    checks: Checks
+
+
+@dataclass
+class Mapped:
+    """A mapping pass: its largest model, every model it found, and the frames it dropped (name: why)."""
+
+    model: object
+    models: list
+    rejected: dict[str, str]
+
+
+@dataclass
+class ChainModel:
+    """The near neighbours mapped alone: its pieces (largest first), their database, and the long-range
+    pairs it could not place (kept in the full database, dropped from the checked one)."""
+
+    models: list
+    database: Path
+    unverifiable: list[tuple[str, str]]
+
+
+def map_and_repair(run: Labelling, db: Path, out_dir: Path, ordered: bool, tag: str = "",
+                   calibrate: bool = True) -> Mapped:
     """Map, then :func:`repair`. ``tag`` suffixes the stage names of a second pass; ``calibrate``:
-    estimate the focal length first. Returns (largest model, all models, {name: reason} of the frames
-    dropped)."""
-    with stages.stage(f"mapping{tag}", len(names), "image") as bar:  # SfmError: label() names the source
-        model, models = reconstruct(db, images, out_dir, cfg.sfm, names, progress=bar.update,
+    estimate the focal length first."""
+    with run.stages.stage(f"mapping{tag}", len(run.names), "image") as bar:  # SfmError: label() names the source
+        model, models = reconstruct(db, run.images, out_dir, run.cfg.sfm, run.names, progress=bar.update,
                                     calibrate=calibrate)
-    return model, models, repair(db, model, names, cfg, stages, ordered, checks, tag)
+    return Mapped(model, models, repair(run, db, model, ordered, tag))
 
 
-def repair(db: Path, model, names: list[str], cfg: LabelConfig, stages: Stages, ordered: bool,
-           checks: dict, tag: str = "") -> dict[str, str]:
+def repair(run: Labelling, db: Path, model, ordered: bool, tag: str = "") -> dict[str, str]:
     """On time-ordered input drop the stretched runs and the frames that jump away from their neighbours;
     grow every missing frame back from its registered neighbours; drop those that still jump. Returns
-    {name: reason}; ``checks`` gets the stretched runs."""
+    {name: reason}; the checks get the stretched runs."""
+    names, cfg = run.names, run.cfg
     jumps = ordered and cfg.speed_factor > 0
     if ordered:
         stretched = sequence.stretched_runs(model, names)
-        checks[f"stretched_runs_regrown{tag}"] = [{"frames": [run[0], run[-1]], "count": len(run),
-                                                   "speed_ratio": round(ratio, 2)} for run, ratio in stretched]
-        for run, _ in stretched:
-            sequence.deregister(model, run)
+        run.checks.stretched_runs_regrown[tag] = [{"frames": [r[0], r[-1]], "count": len(r),
+                                                   "speed_ratio": round(ratio, 2)} for r, ratio in stretched]
+        for r, _ in stretched:
+            sequence.deregister(model, r)
     rejected = sequence.reject_jumps(model, names, cfg.speed_factor) if jumps else {}
     missing = sum(not has_pose(model, n) for n in names)
     if missing:  # frames left out or rejected: grow them back from their registered neighbours
-        with stages.stage(f"reregister{tag}", missing, "image") as bar:
+        with run.stages.stage(f"reregister{tag}", missing, "image") as bar:
             register_missing(db, model, names, cfg.sfm, progress=bar.update)
         if jumps:
             rejected = {n: r for n, r in rejected.items() if not has_pose(model, n)}
@@ -292,48 +353,47 @@ def repair(db: Path, model, names: list[str], cfg: LabelConfig, stages: Stages, 
     return rejected
 
 
-def verify_against_chain(db: Path, images: Path, work: Path, names: list[str], cfg: LabelConfig,
-                         stages: Stages) -> tuple[dict, object, Path]:
+def verify_against_chain(run: Labelling, db: Path) -> ChainModel:
     """Map the sequence's near neighbours alone (the chain model) and delete the long-range pairs (loop
-    closures, far sequential steps) that it does not confirm. Returns (report, the chain models (its
-    pieces, largest first), their database)."""
-    with stages.stage("chain", len(names), "image") as bar:
-        chain_db = sequence.chain_database(db, work / "chain.db", names, cfg.chain_window)
-        _, chains = reconstruct(chain_db, images, work / "chain", cfg.sfm, names, progress=bar.update)
-    return sequence.verify_long_range_pairs(db, chains, names, cfg.chain_window), chains, chain_db
+    closures, far sequential steps) that it does not confirm; the checks get the verdict."""
+    with run.stages.stage("chain", len(run.names), "image") as bar:
+        chain_db = database.chain_database(db, run.work / "chain.db", run.names, run.cfg.chain_window)
+        _, chains = reconstruct(chain_db, run.images, run.work / "chain", run.cfg.sfm, run.names,
+                                progress=bar.update)
+    verdict = neighbours.verify_long_range_pairs(db, chains, run.names, run.cfg.chain_window)
+    unverifiable = verdict.pop("unverifiable_pairs")  # too many names for label.json
+    run.checks.long_range_pairs = verdict
+    return ChainModel(chains, chain_db, unverifiable)
 
 
-def refold(db: Path, images: Path, work: Path, names: list[str], cfg: LabelConfig, stages: Stages, chains,
-           chain_db: Path, unverifiable: list[tuple[str, str]], checks: dict, folds: list) -> tuple:
+def refold(run: Labelling, db: Path, chain: ChainModel, folds: list) -> tuple[Mapped, list]:
     """The full model folded: consecutive frames turn against the rotation their own matches give. Map
     again with only the long-range pairs the chain confirmed (the unverifiable ones dropped): loop
     closures that hold keep the chain from drifting. If that folds too, keep the chain model; it has no
-    loop closures and may drift, so its use counts as an inconsistency (the folds are reported).
-    Returns (model, models, rejected, steps left)."""
-    checked_db = sequence.without_pairs(db, work / "checked.db", unverifiable)
-    model, models, rejected = map_and_repair(checked_db, images, work / "models_checked", names, cfg, stages,
-                                             True, checks, "/checked", calibrate=False)
-    again = sequence.disagreements_with_neighbours(db, model, names, cfg.sfm.min_num_matches)
-    used = {"folds_in_full_model": sequence.steps_report(folds), "unverifiable_pairs_dropped": len(unverifiable),
+    loop closures and may drift, so its use counts as an inconsistency (the folds are returned as steps)."""
+    checked_db = database.without_pairs(db, run.work / "checked.db", chain.unverifiable)
+    checked = map_and_repair(run, checked_db, run.work / "models_checked", True, "/checked", calibrate=False)
+    again = neighbours.disagreements_with_neighbours(db, checked.model, run.names, run.cfg.sfm.min_num_matches)
+    used = {"folds_in_full_model": sequence.steps_report(folds),
+            "unverifiable_pairs_dropped": len(chain.unverifiable),
             "checked_pairs_model_folds": sequence.steps_report(again)}
-    if not again and model.num_reg_images() >= chains[0].num_reg_images():
-        checks["checked_pairs_model_used"] = used
-        return model, models, rejected, []
-    checks["chain_model_used"] = used
-    rejected = repair(chain_db, chains[0], names, cfg, stages, True, checks, "/chain")
+    if not again and checked.model.num_reg_images() >= chain.models[0].num_reg_images():
+        run.checks.checked_pairs_model_used = used
+        return checked, []
+    run.checks.chain_model_used = used
+    rejected = repair(run, chain.database, chain.models[0], True, "/chain")
     words = "folds every model with loop closures (the neighbours' chain, which may drift, was kept) by"
-    return chains[0], chains, rejected, [replace(f, turn_words=words) for f in folds]
+    return Mapped(chain.models[0], chain.models, rejected), [replace(f, turn_words=words) for f in folds]
 
 
-def time_order(source: Path, db: Path, names: list[str], cfg: LabelConfig) -> tuple[bool, dict]:
+def time_order(source: Path, db: Path, names: list[str], cfg: LabelConfig) -> Checks:
     """A video is time-ordered; an image folder only when its consecutive images match (the frames of a
     walk, or photos taken in order around an object), since a folder is not assumed to be a walk."""
     if source.is_file():
-        return True, {"time_ordered": True, "order": "video"}
-    overlap = sequence.consecutive_overlap(db, names, cfg.sfm.min_num_matches)
-    ordered = overlap >= cfg.min_consecutive_overlap
-    return ordered, {"time_ordered": ordered, "order": "image folder, name order",
-                     "consecutive_overlap": round(overlap, 3)}
+        return Checks(time_ordered=True, order="video")
+    overlap = neighbours.consecutive_overlap(db, names, cfg.sfm.min_num_matches)
+    return Checks(time_ordered=overlap >= cfg.min_consecutive_overlap, order="image folder, name order",
+                  consecutive_overlap=round(overlap, 3))
 
 
 def refuse_if_inconsistent(source: Path, steps: list, cfg: LabelConfig) -> None:
@@ -360,17 +420,17 @@ def build_dataset(source: Path, tmp: Path, cfg: LabelConfig, test_source: Path |
         if test_names:  # one camera per video
             extract_features(db, images, test_names, o, progress=bar.update)
     matching = match_everything(db, work, names, test_names, cfg, stages)
-    ordered, checks = time_order(source, db, names, cfg)
-    if ordered:
-        checks["long_range_pairs"], chains, chain_db = verify_against_chain(db, images, work, names, cfg, stages)
-        unverifiable = checks["long_range_pairs"].pop("unverifiable_pairs")  # too many names for label.json
+    checks = time_order(source, db, names, cfg)
+    ordered = checks.time_ordered
+    run = Labelling(images, work, names, cfg, stages, checks)
+    chain = verify_against_chain(run, db) if ordered else None
     fold_steps = []
 
-    model, models, rejected = map_and_repair(db, images, work / "models", names, cfg, stages, ordered, checks)
-    if (ordered and (folds := sequence.disagreements_with_neighbours(db, model, names, o.min_num_matches))
-            and chains[0].num_reg_images() >= model.num_reg_images()):
-        model, models, rejected, fold_steps = refold(db, images, work, names, cfg, stages, chains, chain_db,
-                                                     unverifiable, checks, folds)
+    mapped = map_and_repair(run, db, work / "models", ordered)
+    if (ordered and (folds := neighbours.disagreements_with_neighbours(db, mapped.model, names, o.min_num_matches))
+            and chain.models[0].num_reg_images() >= mapped.model.num_reg_images()):
+        mapped, fold_steps = refold(run, db, chain, folds)
+    model, models, rejected = mapped.model, mapped.models, mapped.rejected
     n_reg = sum(1 for im in model.images.values() if im.has_pose)
     if n_reg < cfg.min_registered * len(names):
         raise LabelError(f"{source}: structure from motion registered only {n_reg} of {len(names)} frames "
@@ -388,12 +448,12 @@ def build_dataset(source: Path, tmp: Path, cfg: LabelConfig, test_source: Path |
     factor = cfg.speed_factor or sequence.STEP_FACTOR
     steps = []
     if ordered:
-        steps = sequence.implausible_steps(model, names, factor) + sequence.disagreements_with_neighbours(
+        steps = sequence.implausible_steps(model, names, factor) + neighbours.disagreements_with_neighbours(
             db, model, names, o.min_num_matches) + fold_steps
     if test_names and test_source.is_file():
         steps += sequence.implausible_steps(model, test_names, factor)
-    checks["implausible_steps"] = sequence.steps_report(steps)
-    checks["consistent"] = not steps
+    checks.implausible_steps = sequence.steps_report(steps)
+    checks.consistent = not steps
     refuse_if_inconsistent(source, steps, cfg)
 
     with stages.stage("write", None, "step") as bar:
@@ -429,7 +489,7 @@ def build_dataset(source: Path, tmp: Path, cfg: LabelConfig, test_source: Path |
             "units": units, "world": world, **reconstruction_stats(model),
             "models_found": [r.num_reg_images() for r in models],
             "cameras": camera_records(model), "intrinsics": "given" if o.camera_params else "estimated",
-            "matching": matching, "checks": checks, "unregistered": reasons,
+            "matching": matching, "checks": checks.as_report(), "unregistered": reasons,
             "options": {k: v for k, v in asdict(cfg).items() if k != "sfm"} | {"sfm": asdict(o)},
         }
         if cfg.rrd:
@@ -447,7 +507,7 @@ def build_dataset(source: Path, tmp: Path, cfg: LabelConfig, test_source: Path |
 
 
 def label(source: str | Path, out: str | Path, cfg: LabelConfig | None = None,
-          test_source: str | Path | None = None, quiet: bool = True) -> dict:
+          test_source: str | Path | None = None) -> dict:
     """Build the dataset folder ``out`` from a video or image folder; returns the report (also written to
     ``out/label.json``). Raises LabelError; on any failure ``out`` is left as it was."""
     cfg = cfg or LabelConfig()
@@ -462,7 +522,7 @@ def label(source: str | Path, out: str | Path, cfg: LabelConfig | None = None,
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".partial", dir=out.parent))
     try:
-        report = build_in_a_new_process(source, tmp, cfg, Path(test_source) if test_source else None, quiet)
+        report = build_in_a_new_process(source, tmp, cfg, Path(test_source) if test_source else None)
         report["load_average"] = [round(v, 2) for v in os.getloadavg()]
         (tmp / "label.json").write_text(json.dumps(report, indent=1) + "\n")
         if out.exists():  # --overwrite: swap in the new folder, then drop the old one
@@ -478,24 +538,26 @@ def label(source: str | Path, out: str | Path, cfg: LabelConfig | None = None,
     return report
 
 
-def build_in_a_new_process(source: Path, tmp: Path, cfg: LabelConfig, test_source: Path | None,
-                           quiet: bool) -> dict:
+def build_in_a_new_process(source: Path, tmp: Path, cfg: LabelConfig, test_source: Path | None) -> dict:
     """:func:`build_dataset` in a Python process of its own, so that every labelling starts from the same
     COLMAP state: its random generators, thread pools and whatever it sets up on first use live for the
     whole process. With AVX2 kernels the second labelling in one process gave another model (0.19 units
     on the small walk of the tests; the retrieval chose one pair differently), while the first labelling
-    of every process agreed (docs/experiments.md). Costs a few seconds of start-up."""
+    of every process agreed (docs/experiments.md). Costs a few seconds of start-up. The new process
+    shows progress bars when this one would (a spawned process starts with logging unconfigured)."""
     context = multiprocessing.get_context("spawn")  # a fork would inherit the caller's COLMAP state
     with ProcessPoolExecutor(max_workers=1, mp_context=context) as pool:
-        return pool.submit(build_and_time, source, tmp, cfg, test_source, quiet).result()
+        return pool.submit(build_and_time, source, tmp, cfg, test_source, log.showing_progress()).result()
 
 
-def build_and_time(source: Path, tmp: Path, cfg: LabelConfig, test_source: Path | None, quiet: bool) -> dict:
+def build_and_time(source: Path, tmp: Path, cfg: LabelConfig, test_source: Path | None,
+                   show_progress: bool = False) -> dict:
     """:func:`build_dataset` with the process set up for it; the report gets the stages' times."""
     cv2.setNumThreads(max(1, cfg.sfm.threads))
     set_colmap_logging(cfg.verbose)
+    log.configure(quiet=not show_progress)
     reset_random_state(cfg.sfm.seed)
-    stages = Stages(quiet)
+    stages = Stages()
     try:
         report = build_dataset(source, tmp, cfg, test_source, stages)
     except (SfmError, RuntimeError) as e:  # pycolmap reports its failures as RuntimeError

@@ -15,7 +15,7 @@ import torch
 
 import reloc
 from reloc.datasets import Intrinsics
-from reloc.errors import RelocError, output_error
+from reloc.errors import RelocError, disk_nearly_full, output_error
 from reloc.posenet.network import ModelConfig, PoseNet
 from reloc.posenet.preprocess import PreprocessConfig, Preprocessor
 
@@ -87,7 +87,11 @@ def save_checkpoint(ckpt: Checkpoint, path: str | Path, extra: dict | None = Non
     try:
         torch.save(payload, tmp)
         os.replace(tmp, path)
-    except (OSError, RuntimeError) as e:  # torch.save reports a full disk as a RuntimeError
+    except OSError as e:
+        raise output_error(path, e) from e
+    except RuntimeError as e:  # torch.save reports a full disk as a RuntimeError; anything else is a bug
+        if not disk_nearly_full(path):
+            raise
         raise output_error(path, e) from e
     finally:
         if os.path.exists(tmp):

@@ -10,23 +10,24 @@ import time
 from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
 
 from reloc.datasets import Dataset, open_dataset
 from reloc.geometry import Pose, pose_errors
+from reloc.log import progress
 from reloc.metrics import THRESHOLDS, error_summary, threshold_key
+from reloc.outputs import save_figure
 from reloc.posenet.checkpoint import Checkpoint, load_checkpoint
 from reloc.posenet.predict import Prediction, Predictor
 from reloc.posenet.preprocess import load_rgb
 
 
 def predict_dataset(predictor: Predictor, dataset: Dataset, crops: str, n_crops: int,
-                    batch_size: int = 16, quiet: bool = False) -> tuple[list[Prediction], float]:
+                    batch_size: int = 16) -> tuple[list[Prediction], float]:
     """Predictions for every frame and the model's throughput (frames/s, image decoding excluded)."""
     preds: list[Prediction] = []
     seconds = 0.0
     step = batch_size if crops == "center" else 1
-    for i in tqdm(range(0, len(dataset), step), desc=f"evaluating ({crops})", disable=quiet, leave=False):
+    for i in progress(range(0, len(dataset), step), desc=f"evaluating ({crops})", leave=False):
         images = [load_rgb(f.image_path) for f in dataset.frames[i:i + step]]
         t0 = time.perf_counter()
         preds += predictor.predict(images, crops, n_crops)
@@ -44,23 +45,23 @@ def nearest_neighbour_poses(query_features: np.ndarray, train_features: np.ndarr
     return [Pose(train_positions[j], train_quaternions[j]) for j in nearest]
 
 
-def train_features_of(ckpt: Checkpoint, predictor: Predictor, dataset_path: Path, quiet: bool):
+def train_features_of(ckpt: Checkpoint, predictor: Predictor, dataset_path: Path):
     """Training features stored in the checkpoint, or computed from the frames it learned from."""
     if ckpt.train_features is not None:
         return ckpt.train_features, ckpt.train_positions, ckpt.train_quaternions
     train_set = open_dataset(dataset_path, ckpt.train_split)
-    preds, _ = predict_dataset(predictor, train_set, "center", 1, quiet=quiet)
+    preds, _ = predict_dataset(predictor, train_set, "center", 1)
     return np.stack([p.feature for p in preds]), train_set.positions, train_set.quaternions
 
 
 def evaluate(model_path: str | Path, dataset_path: str | Path, split: str = "test", crops: str = "center",
-             n_crops: int = 128, baseline: str | None = None, bf16: bool = False, quiet: bool = False,
+             n_crops: int = 128, baseline: str | None = None, bf16: bool = False,
              backend: str = "auto") -> dict:
     ckpt = load_checkpoint(model_path)
     dataset = open_dataset(dataset_path, split)
-    predictor = Predictor.from_checkpoint(ckpt, bf16, backend, model_path, quiet=quiet)
+    predictor = Predictor.from_checkpoint(ckpt, bf16, backend, model_path)
     truth = [f.pose for f in dataset.frames]
-    preds, fps = predict_dataset(predictor, dataset, crops, n_crops, quiet=quiet)
+    preds, fps = predict_dataset(predictor, dataset, crops, n_crops)
     pos, rot = pose_errors([p.pose for p in preds], truth)
     result = {
         "model": str(model_path), "dataset": str(dataset_path), "split": split, "crops": crops,
@@ -71,7 +72,7 @@ def evaluate(model_path: str | Path, dataset_path: str | Path, split: str = "tes
                    for f, p, r in zip(dataset.frames, pos, rot)],
     }
     if baseline == "nn":
-        feats, tpos, tquat = train_features_of(ckpt, predictor, Path(dataset_path), quiet)
+        feats, tpos, tquat = train_features_of(ckpt, predictor, Path(dataset_path))
         nn_poses = nearest_neighbour_poses(np.stack([p.feature for p in preds]), feats, tpos, tquat)
         npos, nrot = pose_errors(nn_poses, truth)
         result["baseline_nn"] = {**error_summary(npos, nrot),
@@ -119,10 +120,6 @@ def plot_cumulative(results: dict[str, tuple[np.ndarray, np.ndarray]], path: str
         ax.grid(alpha=0.3)
         ax.legend(loc="lower right")
     fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=120)
 
 

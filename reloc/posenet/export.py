@@ -13,7 +13,6 @@ from __future__ import annotations
 import io
 import json
 import os
-import sys
 import warnings
 from pathlib import Path
 
@@ -22,6 +21,7 @@ from torch import nn
 
 import reloc
 from reloc.errors import RelocError, output_error
+from reloc.log import logger
 from reloc.posenet.checkpoint import file_sha256, load_checkpoint
 from reloc.posenet.network import OUTPUTS
 
@@ -128,17 +128,15 @@ def onnx_matches(path: Path, sha256: str) -> bool:
             and meta.get("checkpoint_sha256") == sha256)
 
 
-def cached_onnx(checkpoint: str | Path, ckpt=None, quiet: bool = False) -> Path:
+def cached_onnx(checkpoint: str | Path, ckpt=None) -> Path:
     """``model.onnx`` beside ``model.pt``, exported on first use; a graph of another checkpoint (stale or
     foreign: its stored hash differs) is replaced, so a changed checkpoint never runs an old graph."""
     checkpoint = Path(checkpoint)
     path = checkpoint.with_suffix(".onnx")
     if path.exists() and onnx_matches(path, file_sha256(checkpoint)):
         return path
-    if not quiet:
-        why = ("is not this checkpoint's graph of this reloc version" if path.exists()
-               else "does not exist yet")
-        print(f"exporting {checkpoint} to {path} ({path.name} {why})", file=sys.stderr)
+    why = "is not this checkpoint's graph of this reloc version" if path.exists() else "does not exist yet"
+    logger(__name__).info(f"exporting {checkpoint} to {path} ({path.name} {why})")
     return export_checkpoint(checkpoint, path, ckpt)
 
 

@@ -9,7 +9,6 @@ voting, confidence) is computed here from those outputs alone, so both backends 
 from __future__ import annotations
 
 import importlib.util
-import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -19,6 +18,7 @@ import torch
 
 from reloc.errors import ConfigError, OutputError
 from reloc.geometry import Pose, average_quaternions
+from reloc.log import logger
 from reloc.posenet.network import OUTPUTS, autocast
 from reloc.posenet.preprocess import Preprocessor
 
@@ -115,7 +115,7 @@ class Predictor:
 
     @classmethod
     def from_checkpoint(cls, ckpt, bf16: bool = False, backend: str = "torch", path: str | Path | None = None,
-                        threads: int | None = None, quiet: bool = False) -> Predictor:
+                        threads: int | None = None) -> Predictor:
         """``backend`` onnxruntime (or auto, where it is installed) runs the graph exported beside the
         checkpoint file ``path`` (exported on first use, rebuilt when the checkpoint changes) on ``threads``
         intra-op threads (default: torch's thread count)."""
@@ -126,11 +126,11 @@ class Predictor:
         from reloc.posenet.export import ExportError, cached_onnx
 
         try:
-            graph = cached_onnx(path, ckpt, quiet=quiet)
+            graph = cached_onnx(path, ckpt)
         except (OSError, OutputError, ExportError) as e:  # e.g. a read-only model folder: auto runs on torch
             if backend != "auto":
                 raise
-            print(f"warning: running the model with torch: no ONNX graph ({e})", file=sys.stderr)
+            logger(__name__).warning(f"running the model with torch: no ONNX graph ({e})")
             return cls(ckpt.model, ckpt.preprocessor(), bf16)
         return cls(OnnxRuntimeBackend(graph, threads or torch.get_num_threads()), ckpt.preprocessor())
 

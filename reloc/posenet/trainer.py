@@ -9,7 +9,6 @@ the position loss of the chosen head (losses.pose_loss) -> optimiser. The checkp
 from __future__ import annotations
 
 import json
-import sys
 import time
 from dataclasses import MISSING, asdict, dataclass, field
 from functools import partial
@@ -17,13 +16,13 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
 import reloc
 from reloc.cli import non_negative_float, non_negative_int, positive_float, positive_int, unit_interval
 from reloc.datasets import Dataset, DatasetError, MissingSplitError, open_dataset
 from reloc.errors import ConfigError
 from reloc.geometry import pose_errors
+from reloc.log import logger, progress
 from reloc.posenet.augment import ViewRotation, augmented_batch
 from reloc.posenet.checkpoint import (
     Checkpoint,
@@ -144,7 +143,7 @@ def open_splits(dataset_path: str | Path, val_split: str | None) -> tuple[Datase
 
 def load_images(dataset: Dataset, preprocessor: Preprocessor, desc: str) -> list[np.ndarray]:
     """Resize once and keep the uint8 images in memory."""
-    return [preprocessor.resize(load_rgb(f.image_path)) for f in tqdm(dataset.frames, desc=desc, leave=False)]
+    return [preprocessor.resize(load_rgb(f.image_path)) for f in progress(dataset.frames, desc=desc, leave=False)]
 
 
 def scene_statistics(positions: np.ndarray) -> dict:
@@ -230,10 +229,10 @@ class Trainer:
     epoch by epoch and rewrites OUT/model.pt (and the optimiser state, for ``resume``) after each."""
 
     def __init__(self, dataset_path: str | Path, out_dir: str | Path, cfg: TrainConfig,
-                 val_split: str | None = "val", resume: bool = False, quiet: bool = False):
+                 val_split: str | None = "val", resume: bool = False):
         if cfg.threads:
             torch.set_num_threads(cfg.threads)
-        self.cfg, self.quiet = cfg, quiet
+        self.cfg = cfg
         self.out_dir = Path(out_dir)
         self.ckpt_path, self.state_path = self.out_dir / "model.pt", self.out_dir / "train_state.pt"
         train_set, self.val_set = open_splits(dataset_path, val_split)
@@ -254,18 +253,18 @@ class Trainer:
         self.loss_fn = make_loss(cfg.loss, beta, float(np.mean(stats["scale"])))
         self.optimizer = make_optimizer(self.model, self.loss_fn, cfg)
         self.scheduler = torch.optim.lr_scheduler.MultiStepLR(self.optimizer, lr_milestones(cfg), gamma=0.1)
-        progress = {"epoch": 0, "history": [], "train_seconds": 0.0}
+        resumed = {"epoch": 0, "history": [], "train_seconds": 0.0}
         if resume:
-            progress = restore(self.ckpt_path, self.state_path, self.model, self.optimizer, self.scheduler,
-                               self.loss_fn)
+            resumed = restore(self.ckpt_path, self.state_path, self.model, self.optimizer, self.scheduler,
+                              self.loss_fn)
         self.meta = {"config": asdict(cfg), "beta": beta, "units": train_set.units, "dataset": str(dataset_path),
                      "dataset_format": train_set.format, "train_split": train_set.split,
                      "val_split": self.val_set.split if self.val_set else None, "n_train": len(train_set), "scene": stats,
-                     "reloc_version": reloc.__version__, **progress}
+                     "reloc_version": reloc.__version__, **resumed}
         self.ckpt = Checkpoint(self.model, self.preprocessor.config, self.meta, train_set.positions,
                                train_set.quaternions, train_set.intrinsics, mean_img)
         self.steps_per_epoch = int(np.ceil(len(self.images) / cfg.batch_size))
-        self.n_steps = progress["epoch"] * self.steps_per_epoch
+        self.n_steps = resumed["epoch"] * self.steps_per_epoch
 
     def out_of_steps(self) -> bool:
         return bool(self.cfg.max_steps and self.n_steps >= self.cfg.max_steps)
@@ -299,7 +298,7 @@ class Trainer:
 
     def run(self) -> Path:
         self.model.train()
-        bar = tqdm(range(self.meta["epoch"], self.cfg.epochs), desc="epochs", disable=self.quiet, dynamic_ncols=True)
+        bar = progress(range(self.meta["epoch"], self.cfg.epochs), desc="epochs")
         for _ in bar:
             record = self.run_epoch()
             last = self.meta["epoch"] == self.cfg.epochs or self.out_of_steps()
@@ -322,21 +321,21 @@ class Trainer:
 
 
 def train(dataset_path: str | Path, out_dir: str | Path, cfg: TrainConfig | None = None,
-          val_split: str | None = "val", resume: bool = False, quiet: bool = False) -> Path:
+          val_split: str | None = "val", resume: bool = False) -> Path:
     """Train and return the path of the checkpoint (and with ``cfg.map`` build its map beside it).
     Raises DatasetError/CheckpointError on bad input."""
     cfg = cfg or TrainConfig()
-    ckpt_path = Trainer(dataset_path, out_dir, cfg, val_split, resume, quiet).run()
+    ckpt_path = Trainer(dataset_path, out_dir, cfg, val_split, resume).run()
     if cfg.map:
-        build_map_beside(dataset_path, ckpt_path, quiet)
+        build_map_beside(dataset_path, ckpt_path)
     return ckpt_path
 
 
-def build_map_beside(dataset_path: str | Path, ckpt_path: Path, quiet: bool) -> None:
+def build_map_beside(dataset_path: str | Path, ckpt_path: Path) -> None:
     """The model's map; a dataset the map cannot be built for (no intrinsics) leaves the model PoseNet-only."""
     from reloc.stream.map_store import MapError, build_map_for_model
 
     try:
-        build_map_for_model(dataset_path, ckpt_path, quiet=quiet)
+        build_map_for_model(dataset_path, ckpt_path)
     except MapError as e:
-        print(f"warning: no map built ({e}); reloc.run will use PoseNet alone", file=sys.stderr)
+        logger(__name__).warning(f"no map built ({e}); reloc.run will use PoseNet alone")

@@ -14,7 +14,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from reloc.cli import non_negative_int, positive_float, positive_int, run_main
+from reloc.cli import add_quiet, non_negative_int, parse, positive_float, positive_int, run_main
 from reloc.errors import ConfigError
 from reloc.outputs import write_text_atomic
 from reloc.robust.corruptions import parse_levels, resolve_corruptions
@@ -28,7 +28,7 @@ def _add_common(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--levels", default="1-5", help="severities, e.g. '1-5' (default) or '1,3,5'")
     p.add_argument("--seed", type=int, default=0, help="seed of the corruptions (default 0)")
-    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    add_quiet(p)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -119,7 +119,6 @@ def cmd_make(args) -> int:
         video=not args.no_video,
         images=not args.no_images,
         clean=args.clean,
-        quiet=args.quiet,
     )
     for c in clips:
         print(f"{c['name']}: " + ", ".join(c[k] for k in ("video", "images") if k in c))
@@ -149,7 +148,7 @@ def cmd_eval(args) -> int:
     path, split = parse_dataset_spec(args.dataset)
     if not Path(args.model).is_file():
         raise FileNotFoundError(f"checkpoint not found: {args.model}")
-    result = run_robustness(args.model, path, split, config, args.map, args.quiet)
+    result = run_robustness(args.model, path, split, config, args.map)
     out = Path(args.out) if args.out else Path(args.model).parent / "robust"
     out.mkdir(parents=True, exist_ok=True)
     text = markdown(result)
@@ -182,7 +181,7 @@ def cmd_grid(args) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    args = parse(build_parser(), argv)
     try:
         return {"make": cmd_make, "eval": cmd_eval, "grid": cmd_grid}[args.command](args)
     except KeyboardInterrupt:

@@ -27,11 +27,11 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
 from reloc.datasets import open_dataset
 from reloc.datasets.lens import Camera
 from reloc.geometry import Pose, pose_errors
+from reloc.log import progress
 from reloc.posenet.checkpoint import Checkpoint, load_checkpoint
 from reloc.posenet.predict import Prediction, Predictor
 from reloc.posenet.preprocess import load_rgb
@@ -150,13 +150,12 @@ def run_robustness(
     split: str,
     config: RobustConfig,
     map_dir: str | Path | None = None,
-    quiet: bool = False,
 ) -> dict:
     model_path, dataset_path = Path(model_path), Path(dataset_path)
     load_at_start, t_start = os.getloadavg()[0], time.perf_counter()
     ckpt = load_checkpoint(model_path)
     test = open_dataset(dataset_path, split)
-    predictor = Predictor.from_checkpoint(ckpt, config.bf16, config.backend, model_path, quiet=quiet)
+    predictor = Predictor.from_checkpoint(ckpt, config.bf16, config.backend, model_path)
     names = [f.name for f in test.frames]
     truth = [f.pose for f in test.frames]
     clean_images = [load_rgb(f.image_path) for f in test.frames]
@@ -167,7 +166,7 @@ def run_robustness(
         build = {"reused": map_dir.exists()}
         if not map_dir.exists():
             t0 = time.perf_counter()
-            build_map_for_model(dataset_path, model_path, map_dir, quiet=quiet)
+            build_map_for_model(dataset_path, model_path, map_dir)
             build["seconds"] = time.perf_counter() - t0
         the_map = Map.load(map_dir, model_path)
         localizer = MapLocalizer(the_map)
@@ -181,7 +180,7 @@ def run_robustness(
     results: dict = {}  # method (in the order of ``cells``) -> corruption -> level -> summary
     per_frame: dict = {}
     conditions = [(CLEAN, 0)] + [(c, s) for c in config.corruptions for s in config.levels]
-    for corruption, level in tqdm(conditions, desc="robustness", disable=quiet):
+    for corruption, level in progress(conditions, desc="robustness"):
         images, _ = corrupt_clip(clean_images, corruption, level, config.seed, test.intrinsics)
         preds, net_times = posenet_predictions(predictor, images)
         cells = {"posenet": (errors_with_failures([p.pose for p in preds], truth), net_times, None)}

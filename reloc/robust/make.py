@@ -16,12 +16,12 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from tqdm import tqdm
 
 from reloc.datasets import Dataset, Intrinsics
 from reloc.datasets.lens import dataset_camera
 from reloc.errors import output_error
 from reloc.geometry import pose_to_nerfstudio
+from reloc.log import progress
 from reloc.outputs import write_text_atomic
 from reloc.posenet.preprocess import load_rgb
 from reloc.robust.corruptions import corrupt, frame_rng
@@ -102,7 +102,6 @@ def make_clips(
     video: bool = True,
     images: bool = True,
     clean: bool = False,
-    quiet: bool = False,
 ) -> list[dict]:
     """Write the clips; each appears whole (written to a temporary name, then renamed)."""
     out = Path(out)
@@ -113,7 +112,7 @@ def make_clips(
         save_grid(source[len(source) // 2], out / "grid.png", corruptions, seed)
     jobs = ([(CLEAN, 0)] if clean else []) + [(c, s) for c in corruptions for s in levels]
     written = []
-    for corruption, level in tqdm(jobs, desc="clips", disable=quiet):
+    for corruption, level in progress(jobs, desc="clips"):
         frames, intr = corrupt_clip(source, corruption, level, seed, dataset.intrinsics)
         name = CLEAN if corruption == CLEAN else f"{corruption}_{level}"
         extra = {

@@ -6,6 +6,8 @@ from pathlib import Path
 
 import numpy as np
 
+from reloc.outputs import save_figure
+
 LABELS = {"posenet": "PoseNet", "posenet_kalman": "PoseNet + Kalman", "sift": "SIFT + PnP",
           "posenet_map": "PoseNet + map"}
 COLOURS = {"posenet": "tab:blue", "posenet_kalman": "tab:green", "sift": "tab:red", "posenet_map": "tab:orange"}
@@ -183,8 +185,4 @@ def plot_severity(result: dict, path: str | Path) -> Path:
         fontsize=9,
     )
     fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=110)

@@ -12,16 +12,15 @@ cores the model overlaps the refinement). Each frame's result does not depend on
 from __future__ import annotations
 
 import signal
-import sys
 import threading
 import time
 from dataclasses import dataclass, field
 from typing import Self
 
 import numpy as np
-from tqdm import tqdm
 
 from reloc.geometry import Pose, position_error, rotation_error_deg
+from reloc.log import logger, progress
 from reloc.posenet.predict import Prediction, Predictor
 from reloc.stream.pose_filter import FeatureConfidence, FilterConfig, PoseFilter
 from reloc.stream.pose_filter import posenet_noise as noise_of
@@ -110,7 +109,7 @@ def frame_errors(truth: Pose | None, **poses: Pose | None) -> dict[str, float]:
 
 class StreamLoop:
     def __init__(self, predictor: Predictor, pose_filter: PoseFilter | None = None, recorder: Recorder | None = None,
-                 progress: bool = True, confidence: FeatureConfidence | None = None, refiner: Refiner | None = None,
+                 confidence: FeatureConfidence | None = None, refiner: Refiner | None = None,
                  posenet_filter: PoseFilter | None = None):
         """``refiner``: map localisation and tracking after the model; ``posenet_filter``: with it, a second
         filter that sees PoseNet alone, so one run reports the fused and the PoseNet-only output."""
@@ -120,7 +119,6 @@ class StreamLoop:
         self.posenet_filter = posenet_filter
         self.confidence = confidence  # scales the filter's measurement noise per frame
         self.recorder = recorder
-        self.progress = progress
 
     def run(self, source: Source, every: int = 1) -> StreamResult:
         """Process every frame of ``source``. Ctrl-C ends the stream early (``result.interrupted``), so does
@@ -129,7 +127,7 @@ class StreamLoop:
         result = StreamResult()
         self.predictor.warm_up()
         frames = Prefetcher(self._predicted(source))
-        bar = tqdm(total=source.length, desc="streaming", unit="frame", disable=not self.progress, leave=False)
+        bar = progress(total=source.length, desc="streaming", unit="frame", leave=False)
         gap_s = FilterConfig.max_gap_frames * every / source.fps
         previous_time = None
         start = time.perf_counter()
@@ -167,7 +165,7 @@ class StreamLoop:
             yield frame, None if frame.rgb is None else self.predictor.predict_center([frame.rgb])[0]
 
     def _warn(self, message: str, frame: SourceFrame) -> None:
-        tqdm.write(f"warning: {message}", file=sys.stderr)
+        logger(__name__).warning(message)
         if self.recorder is not None:
             self.recorder.warn(message, frame.index, frame.time_s)
 

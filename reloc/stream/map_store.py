@@ -25,12 +25,12 @@ import cv2
 import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
-from tqdm import tqdm
 
 from reloc.datasets import Dataset, Intrinsics, open_dataset
 from reloc.datasets.lens import Camera, dataset_camera
 from reloc.errors import RelocError, output_error
 from reloc.geometry import Pose, skew
+from reloc.log import progress
 from reloc.posenet.preprocess import load_rgb
 from reloc.stream.local_features import LocalFeatureExtractor, LocalFeatures, match, nearest_by_cosine
 
@@ -246,7 +246,7 @@ def build_points(labels: np.ndarray, image_of: np.ndarray, normalised: np.ndarra
     return point_of, np.array(points, dtype=np.float64).reshape(-1, 3)
 
 
-def build_map(dataset: Dataset, retrieval: np.ndarray, config: MapConfig = MapConfig(), quiet: bool = False,
+def build_map(dataset: Dataset, retrieval: np.ndarray, config: MapConfig = MapConfig(),
               model_sha256: str = "") -> Map:
     """Triangulate the map of ``dataset`` (its training split) at its known poses. ``retrieval``: the
     model's 2048-d feature of each frame, in the dataset's order."""
@@ -259,7 +259,7 @@ def build_map(dataset: Dataset, retrieval: np.ndarray, config: MapConfig = MapCo
     camera = dataset_camera(dataset).at_size(*size)
     extract = LocalFeatureExtractor(config.max_keypoints)
     feats = [extract(resized(load_rgb(f.image_path), size))
-             for f in tqdm(frames, desc="map: features", disable=quiet, leave=False)]
+             for f in progress(frames, desc="map: features", leave=False)]
     normalised = [camera.normalised(f.xy) for f in feats]
     t_features = time.perf_counter() - t0
 
@@ -267,7 +267,7 @@ def build_map(dataset: Dataset, retrieval: np.ndarray, config: MapConfig = MapCo
     pairs = image_pairs(len(frames), retrieval, config)
     focal = 0.5 * (camera.intrinsics.fx + camera.intrinsics.fy)
     pair_matches = []
-    for i, j in tqdm(pairs, desc="map: matching", disable=quiet, leave=False):
+    for i, j in progress(pairs, desc="map: matching", leave=False):
         m = verified_matches(feats[i], feats[j], normalised[i], normalised[j], poses[i], poses[j],
                              config.epipolar_px / focal)
         if len(m):
@@ -303,7 +303,7 @@ def map_folder_for(model_path: str | Path) -> Path:
 
 
 def build_map_for_model(dataset_path: str | Path, model_path: str | Path, out: str | Path | None = None,
-                        config: MapConfig = MapConfig(), quiet: bool = False) -> Path:
+                        config: MapConfig = MapConfig()) -> Path:
     """Build and save the map of the frames the checkpoint at ``model_path`` learned from."""
     from reloc.posenet.checkpoint import load_checkpoint  # torch only when a model is involved
     from reloc.posenet.predict import Predictor
@@ -313,10 +313,10 @@ def build_map_for_model(dataset_path: str | Path, model_path: str | Path, out: s
     retrieval = ckpt.train_features  # computed at the end of training, in the train split's order
     if retrieval is None or len(retrieval) != len(dataset.frames):
         predictor = Predictor.from_checkpoint(ckpt)
-        retrieval = np.stack([p.feature for f in tqdm(dataset.frames, desc="map: retrieval features",
-                                                      disable=quiet, leave=False)
+        retrieval = np.stack([p.feature for f in progress(dataset.frames, desc="map: retrieval features",
+                                                          leave=False)
                               for p in predictor.predict([load_rgb(f.image_path)])])
-    the_map = build_map(dataset, retrieval, config, quiet, checkpoint_sha256(model_path))
+    the_map = build_map(dataset, retrieval, config, checkpoint_sha256(model_path))
     return the_map.save(out or map_folder_for(model_path))
 
 

@@ -22,7 +22,6 @@ Timelines: ``frame`` (the frame's number in its source) and ``video_time`` (the 
 
 from __future__ import annotations
 
-import os
 import uuid
 from dataclasses import dataclass
 from pathlib import Path
@@ -33,7 +32,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from reloc.datasets import Intrinsics
-from reloc.errors import ConfigError, OutputError
+from reloc.errors import ConfigError, OutputError, free_bytes
 from reloc.geometry import Pose, quat_to_rotmat, quat_wxyz_to_xyzw
 
 APPLICATION_ID = "reloc"
@@ -321,9 +320,8 @@ class Recorder:
         if not self._partial.exists():
             raise RecordingWriteError(f"cannot write {self.path}: {folder} was removed while recording "
                                       f"(stopped at frame {frame_index})")
-        stats = os.statvfs(folder)
-        free = stats.f_bavail * stats.f_frsize
-        if free < max(MIN_FREE_BYTES, FREE_SECONDS * sum(self._recent_bytes)):
+        free = free_bytes(folder)
+        if free is not None and free < max(MIN_FREE_BYTES, FREE_SECONDS * sum(self._recent_bytes)):
             raise RecordingWriteError(f"cannot write {self.path}: no space left on its disk ({free / 2**20:.1f} MiB "
                                       f"free; stopped at frame {frame_index})")
 

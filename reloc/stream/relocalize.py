@@ -35,7 +35,6 @@ class RunOptions:
     every: int = 1
     bf16: bool = False
     jpeg_quality: int = 75
-    quiet: bool = False
     filter_overrides: dict | None = None
     threads: int = 0  # threads for the model; 0 = streaming_threads() (all cores but one)
     backend: str = "auto"  # reloc.posenet.predict.BACKENDS
@@ -69,8 +68,8 @@ def run(ckpt: Checkpoint, source: Source, opts: RunOptions, model_name: str = ""
     threads = opts.threads or streaming_threads()
     torch.set_num_threads(threads)  # also for the demo and the benchmarks
     keep_frame_buffers_out_of_the_heap()  # resident memory stays flat over hours of video
-    predictor = Predictor.from_checkpoint(ckpt, opts.bf16, opts.backend, model_name or None, threads,
-                                          quiet=opts.quiet)  # as reloc.evaluate builds it
+    predictor = Predictor.from_checkpoint(ckpt, opts.bf16, opts.backend, model_name or None,
+                                          threads)  # as reloc.evaluate builds it
     scene = scene_of(ckpt)
     kalman = opts.filter == "kalman"
     pose_filter = make_filter(ckpt, source, opts.every, opts.filter_overrides) if kalman else None
@@ -82,7 +81,7 @@ def run(ckpt: Checkpoint, source: Source, opts: RunOptions, model_name: str = ""
                             jpeg_quality=opts.jpeg_quality, name=source.description, fps=source.fps / opts.every,
                             record_size=opts.record_size, refine=refiner is not None)
     confidence = make_confidence(ckpt) if pose_filter is not None else None
-    loop = StreamLoop(predictor, pose_filter, recorder, progress=not opts.quiet, confidence=confidence,
+    loop = StreamLoop(predictor, pose_filter, recorder, confidence=confidence,
                       refiner=refiner, posenet_filter=posenet_filter)
     result, unwritable = StreamResult(), None
     try:

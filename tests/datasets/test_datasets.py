@@ -3,7 +3,6 @@
 import json
 import shutil
 
-import cv2
 import numpy as np
 import pytest
 
@@ -13,8 +12,6 @@ from reloc.geometry import (
     pose_errors,
     pose_from_nerfstudio,
     pose_to_cambridge,
-    pose_to_colmap,
-    quat_to_rotmat,
 )
 
 
@@ -78,24 +75,18 @@ def test_sevenscenes_reader(sevenscenes):
     assert train.units == "m"
 
 
-def _write_image(path, seed=0):
-    path.parent.mkdir(parents=True, exist_ok=True)
-    img = np.random.default_rng(seed).integers(0, 255, (48, 64, 3), dtype=np.uint8)
-    cv2.imwrite(str(path), img)
-
-
 def _poses(n, seed=1):
     rng = np.random.default_rng(seed)
     return [Pose(rng.normal(size=3), rng.normal(size=4)) for _ in range(n)]
 
 
 @pytest.fixture
-def cambridge_scene(tmp_path):
+def cambridge_scene(tmp_path, make_image):
     poses = _poses(4)
     lines = ["Visual Landmark Dataset V1", "ImageFile, Camera Position [X Y Z W P Q R]", ""]
     for i, pose in enumerate(poses):
         name = f"seq1/frame{i:05d}.png"
-        _write_image(tmp_path / name, i)
+        make_image(tmp_path / name, i)
         c, q = pose_to_cambridge(pose)
         lines.append(f"{name} {' '.join(f'{v:.10f}' for v in (*c, *q))}")
     (tmp_path / "dataset_train.txt").write_text("\n".join(lines[:5] + lines[6:]) + "\n")
@@ -132,30 +123,14 @@ def test_cambridge_missing_image(cambridge_scene):
         open_dataset(root, "train")
 
 
-def _colmap_dataset(root, poses, model="PINHOLE", params=(50.0, 51.0, 32.0, 24.0)) -> None:
-    """A COLMAP dataset folder: images im0.png... at ``poses``, one camera, train im0/im2, test im1."""
-    import pycolmap
-
-    names = [f"im{i}.png" for i in range(len(poses))]
-    for i, n in enumerate(names):
-        _write_image(root / "images" / n, i)
-    rec = pycolmap.Reconstruction()
-    cam = pycolmap.Camera(model=model, width=64, height=48, params=list(params), camera_id=1)
-    rec.add_camera_with_trivial_rig(cam)
-    for i, (name, pose) in enumerate(zip(names, poses), start=1):
-        q, t = pose_to_colmap(pose)
-        cam_from_world = pycolmap.Rigid3d(pycolmap.Rotation3d(quat_to_rotmat(q)), t)
-        image = pycolmap.Image(name=name, camera_id=1, image_id=i)
-        rec.add_image_with_trivial_frame(image, cam_from_world)
-    (root / "sparse").mkdir()
-    rec.write_text(str(root / "sparse"))
-    (root / "train.txt").write_text("im0.png\nim2.png\n")
-    (root / "test.txt").write_text("im1.png\n")
+# The COLMAP dataset folders of these tests: images im0.png... at the poses, one 64x48 camera, train im0/im2,
+# test im1.
+SPLITS = {"train": ["im0.png", "im2.png"], "test": ["im1.png"]}
 
 
-def test_colmap_reader_with_pycolmap_fixture(tmp_path):
+def test_colmap_reader_with_pycolmap_fixture(tmp_path, make_colmap_model):
     poses = _poses(3, seed=4)
-    _colmap_dataset(tmp_path, poses)
+    make_colmap_model(tmp_path, poses, params=(50.0, 51.0, 32.0, 24.0), **SPLITS)
     assert detect_format(tmp_path) == "colmap"
     train = open_dataset(tmp_path, "train")
     assert [f.name for f in train.frames] == ["im0.png", "im2.png"]
@@ -169,15 +144,16 @@ def test_colmap_reader_with_pycolmap_fixture(tmp_path):
         open_dataset(tmp_path, "train")
 
 
-def test_the_map_sees_a_colmap_datasets_lens(tmp_path):
+def test_the_map_sees_a_colmap_datasets_lens(tmp_path, make_colmap_model):
     """reloc.label writes an OPENCV lens; the map triangulates and localises with its distortion."""
     from reloc.datasets import DatasetError
     from reloc.datasets.lens import dataset_camera
 
     lens = (50.0, 51.0, 32.0, 24.0, 0.09, -0.19, 0.002, -0.001)
-    _colmap_dataset(tmp_path / "opencv", _poses(3, seed=4), "OPENCV", lens)
+    make_colmap_model(tmp_path / "opencv", _poses(3, seed=4), camera_model="OPENCV", params=lens, **SPLITS)
     np.testing.assert_allclose(dataset_camera(open_dataset(tmp_path / "opencv", "train")).distortion, lens[4:])
-    _colmap_dataset(tmp_path / "fisheye", _poses(3, seed=4), "OPENCV_FISHEYE", lens)
+    make_colmap_model(tmp_path / "fisheye", _poses(3, seed=4), camera_model="OPENCV_FISHEYE", params=lens,
+                      **SPLITS)
     with pytest.raises(DatasetError, match="OPENCV_FISHEYE"):
         dataset_camera(open_dataset(tmp_path / "fisheye", "train"))
 

@@ -24,19 +24,18 @@ from reloc.geometry import (
 )
 from reloc.label.__main__ import main
 from reloc.label.keyframes import count_distinct, sharpest_per_window, sharpness, thumbnail, video_keyframes
+from reloc.label.neighbours import disagreements_with_neighbours, verify_long_range_pairs
 from reloc.label.pipeline import LabelConfig, LabelError, block_split, estimated_up, label
 from reloc.label.sequence import (
-    chain_database,
     consistent_chain,
     deregister,
-    disagreements_with_neighbours,
     off_the_path,
     runs_faster_than_the_walk,
     steps_beyond_bounds,
     stretched_runs,
-    verify_long_range_pairs,
 )
 from reloc.label.sfm import SfmOptions
+from reloc.label.sfm.database import chain_database
 from reloc.label.sfm.mapping import refine_lens, register_missing
 from reloc.label.sfm.pairs import sequential_pairs, unique_pairs
 from reloc.stream.sources import SourceFrame
@@ -45,21 +44,6 @@ from reloc.stream.sources import SourceFrame
 STRETCH = [f"frame_{i:05d}.png" for i in range(19, 51)]
 TEST_SUBSET = STRETCH[3::4]  # 8 frames
 SUBSET = [n for n in STRETCH if n not in TEST_SUBSET]  # 24 frames
-
-
-def encode_video(path: Path, frames: list[np.ndarray], fps: int = 10) -> Path:
-    import av
-
-    with av.open(str(path), "w") as container:
-        stream = container.add_stream("libx264", rate=fps)
-        stream.height, stream.width = frames[0].shape[:2]
-        stream.pix_fmt = "yuv420p"
-        for rgb in frames:
-            for packet in stream.encode(av.VideoFrame.from_ndarray(rgb, format="rgb24")):
-                container.mux(packet)
-        for packet in stream.encode():
-            container.mux(packet)
-    return path
 
 
 def leftovers(parent: Path) -> list[str]:
@@ -154,9 +138,9 @@ def test_sharpest_frame_of_each_window_is_kept(rooftop):
     assert [k.index for k in kept] == [0, 6, 12, 18]
 
 
-def test_video_keyframes_are_numbered_by_video_frame(tmp_path, rooftop):
+def test_video_keyframes_are_numbered_by_video_frame(tmp_path, rooftop, make_video):
     rgbs = [cv2.cvtColor(cv2.imread(str(rooftop / "images" / n)), cv2.COLOR_BGR2RGB) for n in SUBSET[:10]]
-    video = encode_video(tmp_path / "walk.mp4", rgbs, fps=10)
+    video = make_video(tmp_path / "walk.mp4", rgbs, fps=10)
     frames, expected = video_keyframes(video, fps=2)
     kept = list(frames)
     assert expected == 2 and len(kept) == 2
@@ -487,9 +471,9 @@ def test_missing_input_is_one_clear_error(tmp_path, capsys):
     assert not (tmp_path / "out").exists()
 
 
-def test_video_of_one_repeated_frame_is_refused(tmp_path, rooftop, capsys):
+def test_video_of_one_repeated_frame_is_refused(tmp_path, rooftop, capsys, make_video):
     rgb = cv2.cvtColor(cv2.imread(str(rooftop / "images" / "frame_00050.png")), cv2.COLOR_BGR2RGB)
-    video = encode_video(tmp_path / "still.mp4", [rgb] * 30, fps=10)
+    video = make_video(tmp_path / "still.mp4", [rgb] * 30, fps=10)
     out = tmp_path / "datasets" / "still"
     assert run_main(main, [str(video), "--out", str(out), "--quiet"]) == 2
     err = capsys.readouterr().err

@@ -19,22 +19,23 @@ from reloc.posenet.checkpoint import file_sha256, load_checkpoint, save_checkpoi
 from reloc.posenet.network import ModelConfig, PoseNet
 from reloc.posenet.predict import OnnxRuntimeBackend, Predictor, TorchBackend
 from reloc.posenet.preprocess import load_rgb
-from reloc.posenet.trainer import TrainConfig, train
+from reloc.posenet.trainer import train
 from reloc.stream.tum import read_tum
+from tests.inputs import TINY_TRAIN
 
 pytest.importorskip("onnxruntime")
 
-TINY = TrainConfig(epochs=1, max_steps=2, batch_size=4, short_side=64, crop_size=56, freeze=12, map=False)
+TINY = replace(TINY_TRAIN, map=False)  # no map: these tests compare the network's poses only
 
 
 @pytest.fixture(scope="module")
 def anchor_model(rooftop, tmp_path_factory) -> Path:
-    return train(rooftop, tmp_path_factory.mktemp("anchor"), TINY, val_split=None, quiet=True)
+    return train(rooftop, tmp_path_factory.mktemp("anchor"), TINY, val_split=None)
 
 
 @pytest.fixture(scope="module")
 def affine_model(rooftop, tmp_path_factory) -> Path:
-    return train(rooftop, tmp_path_factory.mktemp("affine"), replace(TINY, head="affine"), val_split=None, quiet=True)
+    return train(rooftop, tmp_path_factory.mktemp("affine"), replace(TINY, head="affine"), val_split=None)
 
 
 @pytest.fixture(scope="module")
@@ -59,7 +60,7 @@ def test_onnxruntime_gives_torchs_poses_on_rooftop_frames(variant, test_images, 
     path = copy_of(request.getfixturevalue(variant), tmp_path)
     ckpt = load_checkpoint(path)
     eager = Predictor.from_checkpoint(ckpt, backend="torch")
-    onnx = Predictor.from_checkpoint(ckpt, backend="onnxruntime", path=path, threads=1, quiet=True)
+    onnx = Predictor.from_checkpoint(ckpt, backend="onnxruntime", path=path, threads=1)
     assert onnx.backend_name == "onnxruntime" and path.with_suffix(".onnx").is_file()
     assert_same_poses(eager.predict_center(test_images), onnx.predict_center(test_images))
     # dense crops: one batch of ~128 through the dynamic batch dimension
@@ -93,20 +94,20 @@ def test_same_padding_is_exported_inside_the_convolutions(anchor_model, tmp_path
 
 def test_a_stale_or_foreign_graph_is_rebuilt(anchor_model, affine_model, tmp_path):
     path = copy_of(anchor_model, tmp_path / "a")
-    graph = export.cached_onnx(path, quiet=True)
+    graph = export.cached_onnx(path)
     built = graph.stat().st_mtime_ns
-    assert export.cached_onnx(path, quiet=True).stat().st_mtime_ns == built  # up to date: reused
+    assert export.cached_onnx(path).stat().st_mtime_ns == built  # up to date: reused
 
     ckpt = load_checkpoint(path)
     ckpt.meta["note"] = "retrained"  # the checkpoint changes: its graph is stale
     save_checkpoint(ckpt, path)
     assert not export.onnx_matches(graph, file_sha256(path))
-    export.cached_onnx(path, quiet=True)
+    export.cached_onnx(path)
     assert export.onnx_matches(graph, file_sha256(path))
 
-    shutil.copy(export.cached_onnx(copy_of(affine_model, tmp_path / "b"), quiet=True), graph)  # another model's
+    shutil.copy(export.cached_onnx(copy_of(affine_model, tmp_path / "b")), graph)  # another model's
     assert not export.onnx_matches(graph, file_sha256(path))
-    predictor = Predictor.from_checkpoint(ckpt, backend="onnxruntime", path=path, quiet=True)
+    predictor = Predictor.from_checkpoint(ckpt, backend="onnxruntime", path=path)
     assert "anchor_logits" in predictor.infer(torch.zeros(1, 3, 56, 56))
 
     import onnx
@@ -117,10 +118,10 @@ def test_a_stale_or_foreign_graph_is_rebuilt(anchor_model, affine_model, tmp_pat
             prop.value = "1"
     onnx.save(old, str(graph))
     assert not export.onnx_matches(graph, file_sha256(path))
-    assert export.onnx_matches(export.cached_onnx(path, quiet=True), file_sha256(path))
+    assert export.onnx_matches(export.cached_onnx(path), file_sha256(path))
 
     graph.write_bytes(b"not onnx")  # truncated or foreign file
-    assert export.onnx_matches(export.cached_onnx(path, quiet=True), file_sha256(path))
+    assert export.onnx_matches(export.cached_onnx(path), file_sha256(path))
 
 
 def test_googlenet_exports_with_torchs_outputs(tmp_path):

@@ -41,7 +41,7 @@ def test_a_few_steps_lower_the_loss(rooftop_frames, head, optimizer, lr):
 def tiny_checkpoint(rooftop, tmp_path_factory):
     out = tmp_path_factory.mktemp("run")
     cfg = TrainConfig(**TINY, epochs=2, max_steps=3, val_every=1)
-    return train_mod.train(rooftop, out, cfg, quiet=True)  # validated on the held-out blocks (default)
+    return train_mod.train(rooftop, out, cfg)  # validated on the held-out blocks (default)
 
 
 def test_train_writes_a_self_contained_checkpoint(tiny_checkpoint, rooftop):
@@ -77,7 +77,7 @@ def test_resume_continues_from_the_saved_epoch(tiny_checkpoint, rooftop, tmp_pat
     shutil.copytree(tiny_checkpoint.parent, run)
     before = load_checkpoint(run / "model.pt").meta["epoch"]
     cfg = TrainConfig(**TINY, epochs=before + 1, max_steps=0, val_every=0)
-    train_mod.train(rooftop, run, cfg, resume=True, quiet=True)
+    train_mod.train(rooftop, run, cfg, resume=True)
     resumed = load_checkpoint(run / "model.pt").meta
     assert resumed["epoch"] == before + 1 and len(resumed["history"]) == before + 1
 
@@ -116,7 +116,7 @@ def test_evaluate_cli_json_baseline_and_plot(tiny_checkpoint, rooftop, tmp_path,
 
 
 def test_evaluate_dense_crops(tiny_checkpoint, sevenscenes):
-    result = evaluate_mod.evaluate(tiny_checkpoint, sevenscenes, "test", crops="dense", n_crops=4, quiet=True)
+    result = evaluate_mod.evaluate(tiny_checkpoint, sevenscenes, "test", crops="dense", n_crops=4)
     assert result["n_frames"] == 6 and result["n_crops"] == 4
 
 
@@ -193,7 +193,7 @@ def test_appearance_changes_the_pixels_not_the_labels(rooftop_frames):
 
 def test_affine_head_trains_and_predicts_without_anchors(sevenscenes, tmp_path):
     cfg = TrainConfig(**TINY, head="affine", epochs=1, max_steps=1, val_every=0)
-    ckpt = load_checkpoint(train_mod.train(sevenscenes, tmp_path, cfg, val_split=None, quiet=True))
+    ckpt = load_checkpoint(train_mod.train(sevenscenes, tmp_path, cfg, val_split=None))
     assert ckpt.meta["model"]["head"] == "affine" and ckpt.model.anchors is None
     pred = Predictor(ckpt.model, ckpt.preprocessor()).predict_dense(np.zeros((60, 80, 3), np.uint8), 4)
     assert np.isfinite(pred.pose.position).all()
@@ -203,7 +203,7 @@ def test_default_anchor_head_with_fewer_frames_than_anchors(sevenscenes, tmp_pat
     n_train = len(open_dataset(sevenscenes, "train"))
     assert n_train < TrainConfig().anchors
     path = train_mod.train(sevenscenes, tmp_path, TrainConfig(**TINY, epochs=1, max_steps=1, val_every=0),
-                           val_split=None, quiet=True)
+                           val_split=None)
     ckpt = load_checkpoint(path)
     assert ckpt.meta["model"]["anchors"] == n_train == len(ckpt.model.anchors)
     pred = Predictor(ckpt.model, ckpt.preprocessor()).predict_dense(np.zeros((60, 80, 3), np.uint8), 4)
@@ -243,5 +243,5 @@ def test_a_training_step_leaves_the_frozen_blocks_as_they_were_and_moves_the_res
 def test_googlenet_from_scratch_trains_with_the_other_defaults(sevenscenes, tmp_path):
     cfg = TrainConfig(backbone="googlenet", pretrained=False, short_side=128, crop_size=112, batch_size=4,
                       epochs=1, max_steps=1, val_every=0)
-    ckpt = load_checkpoint(train_mod.train(sevenscenes, tmp_path, cfg, val_split=None, quiet=True))
+    ckpt = load_checkpoint(train_mod.train(sevenscenes, tmp_path, cfg, val_split=None))
     assert ckpt.meta["model"]["backbone"] == "googlenet" and ckpt.meta["model"]["anchors"] > 0

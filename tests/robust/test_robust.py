@@ -153,7 +153,7 @@ def test_make_clips_writes_videos_and_datasets(tmp_path):
     from reloc.robust.make import make_clips
 
     test = _mini_split("test")
-    clips = make_clips(test, tmp_path, ["night", "zoom"], [2], seed=0, fps=10, quiet=True)
+    clips = make_clips(test, tmp_path, ["night", "zoom"], [2], seed=0, fps=10)
     assert [c["name"] for c in clips] == ["night_2", "zoom_2"]
     assert (tmp_path / "grid.png").is_file() and (tmp_path / "clips.json").is_file()
     with av.open(str(tmp_path / "night_2.mp4")) as video:
@@ -173,8 +173,9 @@ def test_make_clips_writes_videos_and_datasets(tmp_path):
 def test_eval_end_to_end_on_a_mini_dataset(tmp_path):
     """A tiny model trained with its map on a 16+4 frame dataset folder, two corruptions at one level:
     table, JSON, plot; the peer localises against the model's map, PoseNet + map falls back to PoseNet."""
-    from reloc.posenet.trainer import TrainConfig, train
+    from reloc.posenet.trainer import train
     from reloc.robust.__main__ import main
+    from tests.inputs import TINY_TRAIN
 
     data = tmp_path / "mini"
     (data / "images").mkdir(parents=True)
@@ -186,13 +187,7 @@ def test_eval_end_to_end_on_a_mini_dataset(tmp_path):
     meta["train_filenames"] = [f"images/frame_{i:05d}.png" for i in MINI_TRAIN]
     meta["test_filenames"] = [f"images/frame_{i:05d}.png" for i in MINI_TEST]
     (data / "transforms.json").write_text(json.dumps(meta))
-    model = train(
-        data,
-        tmp_path / "run",
-        TrainConfig(epochs=1, max_steps=2, batch_size=4, short_side=64, crop_size=56, freeze=12),
-        val_split=None,
-        quiet=True,
-    )
+    model = train(data, tmp_path / "run", TINY_TRAIN, val_split=None)
     out = tmp_path / "robust"
     rc = main(["eval", str(model), f"{data}:test", "--corruptions", "night,zoom", "--levels", "2",
                "--out", str(out), "--quiet"])

@@ -65,7 +65,7 @@ def plane_map(tmp_path_factory) -> Map:
         cv2.imwrite(str(path), cv2.cvtColor(render(tex, pose), cv2.COLOR_RGB2BGR))
         frames.append(Frame(path, pose, path.name, K))
     retrieval = np.eye(8, 16, dtype=np.float32)  # retrieval by image index (each image its own direction)
-    return build_map(Dataset(folder, "synthetic", "train", frames), retrieval, MapConfig(), quiet=True,
+    return build_map(Dataset(folder, "synthetic", "train", frames), retrieval, MapConfig(),
                      model_sha256="0" * 64)
 
 

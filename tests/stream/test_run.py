@@ -8,7 +8,6 @@ import sys
 import time
 from pathlib import Path
 
-import av
 import cv2
 import numpy as np
 import pytest
@@ -19,16 +18,14 @@ from reloc.datasets import open_dataset
 from reloc.posenet.checkpoint import load_checkpoint
 from reloc.posenet.evaluate import predict_dataset
 from reloc.posenet.predict import Predictor
-from reloc.posenet.trainer import TrainConfig, train
+from reloc.posenet.trainer import train
 from reloc.stream.summary import SUMMARY_KEYS
 from reloc.stream.tum import read_tum
 from reloc.synthetic import scene as synth
+from tests.inputs import TINY_TRAIN, grey_frames
 from tests.recordings import RERUN, read_back, verify
 
 ROOT = Path(__file__).resolve().parents[2]
-
-TINY = TrainConfig(epochs=1, max_steps=2, batch_size=4, short_side=64, crop_size=56, freeze=12)
-
 
 @pytest.fixture(scope="module")
 def scene(tmp_path_factory) -> Path:
@@ -38,7 +35,7 @@ def scene(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def model(scene, tmp_path_factory) -> Path:
-    return train(scene, tmp_path_factory.mktemp("model"), TINY, val_split=None, quiet=True)
+    return train(scene, tmp_path_factory.mktemp("model"), TINY_TRAIN, val_split=None)
 
 
 def cli(*args: str) -> int:
@@ -53,7 +50,7 @@ def test_run_poses_are_exactly_evaluates_poses(scene, model, tmp_path):
     _, streamed = read_tum(tmp_path / "t.txt")
     ckpt = load_checkpoint(model)
     preds, _ = predict_dataset(Predictor.from_checkpoint(ckpt), open_dataset(scene, "test"),
-                               "center", 1, quiet=True)
+                               "center", 1)
     assert len(streamed) == len(preds) == 30
     for s, p in zip(streamed, preds):
         assert np.allclose(s.position, p.pose.position, atol=1e-5)
@@ -164,15 +161,8 @@ def test_exception_mid_stream_still_leaves_a_complete_recording(scene, model, tm
     assert len(read_back(rrd)["/world/camera/image"]) == 7
 
 
-def test_ctrl_c_leaves_a_complete_verifiable_recording(model, tmp_path):
-    video = tmp_path / "long.mp4"
-    with av.open(str(video), "w") as c:
-        s = c.add_stream("mpeg4", rate=30)
-        s.width, s.height, s.pix_fmt = 64, 48, "yuv420p"
-        for i in range(3000):
-            f = av.VideoFrame.from_ndarray(np.full((48, 64, 3), i % 256, np.uint8), format="rgb24")
-            c.mux(s.encode(f))
-        c.mux(s.encode())
+def test_ctrl_c_leaves_a_complete_verifiable_recording(model, tmp_path, make_video):
+    video = make_video(tmp_path / "long.mp4", grey_frames(3000, (64, 48), step=1), fps=30, codec="mpeg4")
     rrd, summary = tmp_path / "r.rrd", tmp_path / "s.json"
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     proc = subprocess.Popen([sys.executable, "-m", "reloc.run", str(video), "--model", str(model), "--out", str(rrd),
@@ -198,7 +188,7 @@ def test_demo_with_no_arguments_uses_its_cache(tmp_path, monkeypatch, capsys):
     prepared in the cache first, as a second run finds them."""
     monkeypatch.setenv("RELOC_CACHE_DIR", str(tmp_path / "cache"))
     monkeypatch.chdir(tmp_path)
-    scene_dir, model_path = demo.prepare(config=TINY, quiet=True, scene_step=8, scene_size=(64, 48))
+    scene_dir, model_path = demo.prepare(config=TINY_TRAIN, scene_step=8, scene_size=(64, 48))
     assert model_path.is_file() and scene_dir.is_relative_to(tmp_path / "cache")
     assert run.main([]) == 0
     out = capsys.readouterr().out

@@ -15,12 +15,7 @@ from reloc.stream.sources import DEFAULT_IMAGE_FPS, SourceError, VideoSource, op
 from reloc.stream.summary import accuracy, segments, step_deviation
 from reloc.stream.timing import StageTimer
 from reloc.stream.tum import WithGroundTruth, read_tum, write_tum
-
-
-def frame_image(i: int, w: int = 64, h: int = 48) -> np.ndarray:
-    img = np.full((h, w, 3), 20 * i % 256, np.uint8)
-    img[:, (5 * i) % w:(5 * i) % w + 5] = 255
-    return img
+from tests.inputs import frame_image
 
 
 def write_images(folder: Path, numbers, ext=".png") -> list[Path]:
@@ -31,19 +26,6 @@ def write_images(folder: Path, numbers, ext=".png") -> list[Path]:
         cv2.imwrite(str(p), frame_image(i))
         paths.append(p)
     return paths
-
-
-def write_video(path: Path, n: int, codec: str = "libx264", fps: int = 10) -> Path:
-    with av.open(str(path), "w") as out:
-        s = out.add_stream(codec, rate=fps)
-        s.width, s.height = 64, 48
-        s.pix_fmt = "yuvj420p" if codec == "mjpeg" else "yuv420p"
-        for i in range(n):
-            f = av.VideoFrame.from_ndarray(frame_image(i), format="rgb24")
-            f.pts = i
-            out.mux(s.encode(f))
-        out.mux(s.encode())
-    return path
 
 
 # ----------------------------------------------------------------------------- sources
@@ -76,8 +58,8 @@ def test_corrupt_image_mid_stream_is_reported_not_fatal(tmp_path):
     assert "frame_00002.png" in frames[1].error
 
 
-def test_video_source_frames_and_timestamps(tmp_path):
-    src = open_source(str(write_video(tmp_path / "v.mp4", 12)))
+def test_video_source_frames_and_timestamps(tmp_path, make_video):
+    src = open_source(str(make_video(tmp_path / "v.mp4", 12)))
     assert isinstance(src, VideoSource) and src.fps == pytest.approx(10)
     frames = list(src)
     assert [f.index for f in frames] == list(range(12))
@@ -87,8 +69,8 @@ def test_video_source_frames_and_timestamps(tmp_path):
     assert [f.index for f in open_source(str(tmp_path / "v.mp4"), every=5)] == [0, 5, 10]
 
 
-def test_corrupt_video_packet_is_skipped_and_the_stream_goes_on(tmp_path):
-    path = write_video(tmp_path / "v.avi", 10, codec="mjpeg")
+def test_corrupt_video_packet_is_skipped_and_the_stream_goes_on(tmp_path, make_video):
+    path = make_video(tmp_path / "v.avi", 10, codec="mjpeg")
     with av.open(str(path)) as c:
         packets = [(p.pos, p.size) for p in c.demux(video=0) if p.size]
     data = bytearray(path.read_bytes())
@@ -112,8 +94,8 @@ def test_bad_sources_raise_one_clear_error(tmp_path):
         open_source(None, camera=99)
 
 
-def test_truncated_video_is_a_clear_error(tmp_path):
-    path = write_video(tmp_path / "v.mp4", 30)
+def test_truncated_video_is_a_clear_error(tmp_path, make_video):
+    path = make_video(tmp_path / "v.mp4", 30)
     path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
     with pytest.raises(SourceError, match="cannot open"):
         open_source(str(path))
@@ -160,7 +142,7 @@ def test_stage_timer_percentiles():
     assert pct["model"]["p50"] == pytest.approx(50.5) and pct["model"]["p95"] == pytest.approx(95.05)
 
 
-def test_tum_round_trip_and_ground_truth_matching(tmp_path):
+def test_tum_round_trip_and_ground_truth_matching(tmp_path, make_video):
     poses = [Pose([i, 0.5 * i, 1.0], rotvec_to_quat([0.0, 0.1 * i, 0.0])) for i in range(5)]
     p = write_tum(tmp_path / "t.txt", [i / 10 for i in range(5)], poses)
     times, back = read_tum(p)
@@ -170,7 +152,7 @@ def test_tum_round_trip_and_ground_truth_matching(tmp_path):
     row = pose_to_tum(poses[3])
     assert np.allclose(pose_from_tum(row).quaternion, poses[3].quaternion)
 
-    video = write_video(tmp_path / "v.mp4", 8)
+    video = make_video(tmp_path / "v.mp4", 8)
     frames = list(WithGroundTruth(open_source(str(video)), times, back))
     assert [f.truth is not None for f in frames] == [True] * 5 + [False] * 3
     assert np.allclose(frames[2].truth.position, poses[2].position)
@@ -204,7 +186,7 @@ class FakePredictor:
 def test_loop_skips_bad_frames_breaks_segments_at_gaps_and_times_stages(tmp_path):
     write_images(tmp_path, [1, 2, 3, 4, 20, 21, 22])
     (tmp_path / "frame_00003.png").write_bytes(b"garbage")
-    result = StreamLoop(FakePredictor(), progress=False).run(open_source(str(tmp_path)))
+    result = StreamLoop(FakePredictor()).run(open_source(str(tmp_path)))
     assert [r.index for r in result.records] == [1, 2, 4, 20, 21, 22]
     assert len(result.dropped) == 1 and "frame 3" in result.dropped[0]
     assert [len(s) for s in segments(result.records)] == [3, 3]  # 4 -> 20 is a gap; 2 -> 4 is not
@@ -226,5 +208,5 @@ def test_ctrl_c_mid_stream_ends_the_loop_cleanly(tmp_path):
                 raise KeyboardInterrupt
             return super().predict_center(images)
 
-    result = StreamLoop(Interrupting(), progress=False).run(open_source(str(tmp_path)))
+    result = StreamLoop(Interrupting()).run(open_source(str(tmp_path)))
     assert result.interrupted and len(result.records) == 3

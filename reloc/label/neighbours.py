@@ -1,0 +1,167 @@
+"""What the matches of frames near in time say about a model, on time-ordered input (``reloc.label``):
+
+    chain model (pairs of frames <= window apart) ──verify_long_range_pairs──► loop closures and other
+        long-range pairs whose relative pose contradicts the chain are deleted from the database
+    mapped model ──disagreements_with_neighbours──► consecutive frames whose relative rotation
+        contradicts the one their own matches give: a fold (then mapped again, see ``reloc.label``)
+    database ──consecutive_overlap──► whether an image folder is in time order at all
+
+Repetitive texture and symmetric objects make two far-apart frames look alike; a wrong long-range match
+then wins against the correct neighbours and flips a piece of the trajectory. Neighbours in time rarely
+lie, so they are the referee. The checks on the poses alone are ``reloc.label.sequence``'s.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from itertools import pairwise
+from pathlib import Path
+
+import numpy as np
+
+from reloc.colmap import camera_pose, load_pycolmap
+from reloc.geometry import Pose, pose_from_world_to_camera, rotation_error_deg
+from reloc.label.sequence import Step, ordered_poses
+from reloc.label.sfm.database import delete_pairs
+from reloc.label.sfm.match import verified_name_pairs
+
+
+def _observed_points(image) -> np.ndarray:
+    """Per keypoint of a registered image, the id of the 3D point it observes (-1: none)."""
+    return np.array([p.point3D_id if p.has_point3D() else -1 for p in image.points2D], dtype=np.int64)
+
+
+def _pose_from_pair(chain, source, target_camera, keypoints: np.ndarray, matches: np.ndarray,
+                    min_inliers: int) -> Pose | None:
+    """The target frame's pose in the chain model from one pair's matches: the target keypoints matched
+    to source keypoints that observe chain points, by PnP. None when too few support it."""
+    observed = _observed_points(source)
+    ids = observed[matches[:, 0]]
+    keep = ids >= 0
+    if keep.sum() < min_inliers:
+        return None
+    xyz = np.array([chain.points3D[int(i)].xyz for i in ids[keep]])
+    xy = keypoints[matches[keep, 1], :2].astype(np.float64)
+    answer = load_pycolmap().estimate_and_refine_absolute_pose(xy, xyz, target_camera)
+    if answer is None or answer["num_inliers"] < min_inliers:
+        return None
+    m = answer["cam_from_world"].matrix()
+    return pose_from_world_to_camera(m[:, :3], m[:, 3])
+
+
+# a long-range pair contradicts the chain when it turns a frame more than this from the chain's pose: above
+# the chain's own drift (up to 20° on the rooftop walk, where 181 of 186 pairs removed at a 20° bound lay
+# between 20 and 45°), below the look-alikes of a symmetric object (a quarter turn apart on the orbit)
+CHAIN_CONTRADICTION_DEG = 45.0
+
+
+def verify_long_range_pairs(database: Path, chains: Sequence, order: Sequence[str], window: int,
+                            max_rotation_deg: float = CHAIN_CONTRADICTION_DEG, min_inliers: int = 15) -> dict:
+    """Check every verified pair of frames more than ``window`` apart in ``order`` against the chain
+    models (the pieces the near neighbours alone hold together): where both frames lie in one piece, the
+    pair's matches place each frame by PnP on the chain points the other frame sees; a placement turned
+    more than ``max_rotation_deg`` from the chain's pose contradicts the chain, and the pair is deleted
+    from ``database``. Only the orientation is compared: it is what a look-alike flips, and it stays well
+    determined when the matched points are far away (the position then is not: true rooftop pairs
+    placed 5-6 median steps off). Pairs the chain cannot place (too few of their matches see chain
+    points) and pairs between pieces (what joins them) are kept. Returns counts, the deleted pairs and
+    the unverifiable ones (``unverifiable_pairs``, names)."""
+    pycolmap = load_pycolmap()
+    position = {n: k for k, n in enumerate(order)}
+    piece = {im.name: (c, im) for c, chain in enumerate(chains) for im in chain.images.values() if im.has_pose}
+    checked, removed, unverifiable, between = 0, [], [], 0
+    with pycolmap.Database.open(str(database)) as db:
+        names = {im.image_id: im.name for im in db.read_all_images()}
+        pair_ids, geometries = db.read_two_view_geometries()
+        for pair_id, geometry in zip(pair_ids, geometries):
+            a, b = pycolmap.pair_id_to_image_pair(pair_id)
+            na, nb = names[a], names[b]
+            if na not in position or nb not in position or abs(position[na] - position[nb]) <= window:
+                continue
+            matches = np.asarray(geometry.inlier_matches)
+            if len(matches) < min_inliers:
+                continue
+            if na not in piece or nb not in piece or piece[na][0] != piece[nb][0]:
+                between += 1
+                continue
+            chain = chains[piece[na][0]]
+            worst = None
+            for src, dst, m in ((na, nb, matches), (nb, na, matches[:, ::-1])):
+                target = piece[dst][1]
+                keypoints = np.asarray(db.read_keypoints(target.image_id))
+                placed = _pose_from_pair(chain, piece[src][1], chain.cameras[target.camera_id], keypoints, m,
+                                         min_inliers)
+                if placed is None:
+                    continue
+                pose = camera_pose(target)
+                diff = (rotation_error_deg(placed, pose), float(np.linalg.norm(placed.position - pose.position)))
+                worst = diff if worst is None or diff[0] > worst[0] else worst
+            if worst is None:  # kept: removing them cost the rooftop video 139 of its 302 frames
+                unverifiable.append((na, nb))
+                continue
+            checked += 1
+            if worst[0] > max_rotation_deg:
+                removed.append({"pair": [na, nb], "rotation_deg": round(worst[0], 1),
+                                "offset": round(worst[1], 4)})
+    delete_pairs(database, [tuple(r["pair"]) for r in removed])
+    return {"window": window, "checked": checked, "contradicted": len(removed),
+            "unverifiable_kept": len(unverifiable), "between_pieces_kept": between, "removed_pairs": removed,
+            "unverifiable_pairs": unverifiable,
+            "chain_pieces": [c.num_reg_images() for c in chains]}
+
+
+def consecutive_overlap(database: Path, order: Sequence[str], min_inliers: int) -> float:
+    """The fraction of consecutive images of ``order`` that match each other: near 1 for the frames of a
+    walk or a ring of photos taken in order, low for an unordered collection. ``order``: 3 or more."""
+    pairs = set(verified_name_pairs(database, min_inliers))
+    return sum((a, b) in pairs or (b, a) in pairs for a, b in pairwise(order)) / (len(order) - 1)
+
+
+def neighbour_rotations(database: Path, rec, order: Sequence[str], min_inliers: int) -> dict:
+    """(a, b) -> rotation from camera a to camera b (cam_b_from_cam_a) of every two consecutive
+    registered frames of ``order``, from their own verified matches alone (essential matrix, or the
+    homography where the pair is planar or a pure rotation) with the model's calibrated cameras."""
+    pycolmap = load_pycolmap()
+    ordered = [(n, rec.find_image_with_name(n)) for n in order]
+    ordered = [(n, im) for n, im in ordered if im is not None and im.has_pose]
+    out, last = {}, {}  # last: the keypoints of the previous pair's second frame, this pair's first
+    with pycolmap.Database.open(str(database)) as db:
+        ids = {im.name: im.image_id for im in db.read_all_images()}
+        for (a, image_a), (b, image_b) in pairwise(ordered):
+            if not db.exists_two_view_geometry(ids[a], ids[b]):
+                continue
+            matches = db.read_two_view_geometry(ids[a], ids[b]).inlier_matches
+            if matches is None or len(matches) < min_inliers:
+                continue
+            xy_a, xy_b = (last[n] if n in last else
+                          np.ascontiguousarray(db.read_keypoints(ids[n])[:, :2], dtype=np.float64)
+                          for n in (a, b))
+            last = {b: xy_b}
+            camera_a, camera_b = rec.cameras[image_a.camera_id], rec.cameras[image_b.camera_id]
+            geometry = pycolmap.estimate_calibrated_two_view_geometry(
+                camera_a, xy_a, camera_b, xy_b, np.ascontiguousarray(matches, dtype=np.uint32))
+            if (pycolmap.estimate_two_view_geometry_pose(camera_a, xy_a, camera_b, xy_b, geometry)
+                    and geometry.cam2_from_cam1 is not None):
+                out[(a, b)] = geometry.cam2_from_cam1.rotation.matrix()
+    return out
+
+
+def disagreements_with_neighbours(database: Path, rec, order: Sequence[str], min_inliers: int,
+                                  max_rotation_deg: float = 20.0) -> list[Step]:
+    """Consecutive frames whose relative rotation in ``rec`` differs from the one their own matches give
+    by more than ``max_rotation_deg``: where a look-alike folded the trajectory onto itself. Every step of
+    a complete fold can have a plausible size (a 70° turn where the truth has 19°), but not the
+    neighbours' own rotation, which a pair of frames fixes even without parallax. (A chain model mapped
+    from the neighbours alone was the referee before; on the rooftop walk it drifted by up to 20° and
+    raised false alarms: docs/experiments.md.)"""
+    poses = {n: p for _, n, p in ordered_poses(rec, order)}
+    position = {n: k for k, n in enumerate(order)}
+    out = []
+    for (a, b), measured in neighbour_rotations(database, rec, order, min_inliers).items():
+        ours = poses[b].rotation.T @ poses[a].rotation  # cam_b_from_cam_a of the model
+        cos = (np.trace(ours.T @ measured) - 1) / 2
+        diff = float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
+        if diff > max_rotation_deg:
+            out.append(Step(a, b, position[b] - position[a], diff, 0.0, max_rotation_deg, float("inf"),
+                            "differs from the rotation its own matches give by"))
+    return out
