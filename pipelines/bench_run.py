@@ -1,15 +1,22 @@
-"""Streaming speed: the 302 rooftop frames as a 480x270 H.264 video (made here, in a temporary folder) through
-the whole reloc.run pipeline (PyAV decoding in a background thread, preprocessing, PoseNet, refinement
-against the model's map, Kalman filter, JPEG images + poses + errors + latencies logged to an .rrd) on this
-machine's CPU, for each inference backend side by side in one run, PoseNet only and refined (when the model
-has a map).
+"""Streaming speed and accuracy from the same runs, on the CPU it runs on: clips made here (H.264, 30 fps, in a
+temporary folder) through the whole reloc.run pipeline (PyAV decoding, preprocessing, PoseNet, refinement
+against the model's map, Kalman filter, JPEG images + poses + errors + latencies logged to an .rrd):
 
-    python pipelines/bench_run.py [--model runs/rooftop/model.pt] [--backends torch,onnxruntime] [--threads 0]
-                                  [--jpeg-quality 75] [--json out.json]
+    rooftop-test   the 70 rooftop test frames (7 stretches of 10) back to back: frames the model and its
+                   map never saw, ~47 px apart (a 2 Hz capture played at 30 fps)
+    rooftop-walk   all 302 frames of the walk (77 % of them the map's own images)
+    demo           the demo's smooth test video and its model (python -m reloc.run makes them, cached)
 
-Reports per backend (and thread count): the model alone at batch 1 (ms p50/p95, preprocessing excluded), the
-end-to-end frames/s, per-stage latency p50/p95 (ms) and .rrd bytes per frame. ``torch-bf16`` is torch with
-bf16 autocast. Prints the CPU model and the load average, since other jobs skew every number.
+each at 480x270 and upscaled to 1920x1080 (a phone's resolution), PoseNet alone and refined, offline (every
+frame, as fast as the CPU allows) and live (--live: frames at 30 fps, the newest only, map localisation
+never waited for).
+
+    python pipelines/bench_run.py [--model runs/rooftop/model.pt] [--clips rooftop-test,rooftop-walk,demo]
+                                  [--sizes 480x270,1920x1080] [--modes offline,live] [--json out.json]
+
+Prints one table row per run: frames streamed and dropped for arriving late, frames/s, latency (offline: a
+frame's time in the loop; live: from its arrival to its pose) p50 / p95 / p99 / max, the model alone, and the
+fused output's median errors. Prints the CPU model and the load average, since other jobs skew every number.
 Recipe: `just bench-run`.
 """
 
@@ -19,50 +26,26 @@ import argparse
 import json
 import os
 import subprocess
-import sys
 import tempfile
 import time
 from fractions import Fraction
 from pathlib import Path
 
+import cv2
 import numpy as np
-import torch
 from common import ROOT, default_model  # also puts the project root on sys.path
 
 from reloc.datasets import open_dataset
 from reloc.posenet.checkpoint import load_checkpoint
 from reloc.posenet.predict import Predictor
 from reloc.posenet.preprocess import load_rgb
-from reloc.stream.map_store import Map
 from reloc.stream.relocalize import RunOptions, load_map, run
 from reloc.stream.sources import VideoSource
-from reloc.stream.timing import STAGES, streaming_threads
-from reloc.stream.tum import WithGroundTruth, write_tum
+from reloc.stream.timing import streaming_threads
+from reloc.stream.tum import WithGroundTruth, read_tum, write_tum
 
 FPS = 30
-
-
-def make_video(data: Path, folder: Path) -> tuple[Path, Path, int]:
-    """All frames of the walk in order as an H.264 video at 30 fps, and its ground truth (TUM)."""
-    import av
-
-    ds = open_dataset(data, "all")
-    video = folder / "rooftop_480x270.mp4"
-    with av.open(str(video), "w") as out:
-        stream = out.add_stream("libx264", rate=FPS, options={"crf": "20"})
-        stream.width, stream.height, stream.pix_fmt = 480, 270, "yuv420p"
-        stream.time_base = Fraction(1, FPS)
-        for i, frame in enumerate(ds.frames):
-            f = av.VideoFrame.from_ndarray(load_rgb(frame.image_path), format="rgb24")
-            f.pts = i
-            out.mux(stream.encode(f))
-        out.mux(stream.encode())
-    truth = write_tum(folder / "rooftop_groundtruth.txt", [i / FPS for i in range(len(ds))],
-                      [f.pose for f in ds.frames])
-    return video, truth, len(ds)
-
-
-BACKENDS = {"torch": ("torch", False), "torch-bf16": ("torch", True), "onnxruntime": ("onnxruntime", False)}
+SIZES = {"480x270": (480, 270), "1920x1080": (1920, 1080)}
 
 
 def cpu_model() -> str:
@@ -74,12 +57,43 @@ def cpu_model() -> str:
                 "unknown CPU")
 
 
-def percentiles(ms: list[float]) -> dict[str, float]:
-    return {"p50": float(np.percentile(ms, 50)), "p95": float(np.percentile(ms, 95))}
+def encode(images, poses, size: tuple[int, int], folder: Path, name: str) -> tuple[Path, Path]:
+    """``images`` (RGB) resized to ``size`` as an H.264 video at 30 fps, and their poses as its TUM truth."""
+    import av
+
+    video = folder / f"{name}_{size[0]}x{size[1]}.mp4"
+    with av.open(str(video), "w") as out:
+        stream = out.add_stream("libx264", rate=FPS, options={"crf": "20"})
+        stream.width, stream.height, stream.pix_fmt = *size, "yuv420p"
+        stream.time_base = Fraction(1, FPS)
+        for i, rgb in enumerate(images):
+            if rgb.shape[1::-1] != size:
+                rgb = cv2.resize(rgb, size, interpolation=cv2.INTER_CUBIC)
+            frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(rgb), format="rgb24")
+            frame.pts = i
+            out.mux(stream.encode(frame))
+        out.mux(stream.encode())
+    truth = write_tum(folder / f"{name}_truth.txt", [i / FPS for i in range(len(poses))], poses)
+    return video, truth
 
 
-def model_only(predictor: Predictor, image: np.ndarray, repeats: int = 60) -> dict[str, float]:
-    """Milliseconds per forward pass at batch 1 (preprocessing excluded)."""
+def clip_frames(name: str, rooftop: Path):
+    """(RGB images, true poses, model) of a clip."""
+    if name == "demo":
+        from reloc import demo
+
+        scene, model = demo.prepare()
+        _, poses = read_tum(scene / "test_groundtruth.txt")  # one pose per video frame
+        images = [f.rgb for f in VideoSource(scene / "test.mp4")]
+        return images[:len(poses)], poses[:len(images)], model
+    split = {"rooftop-test": "test", "rooftop-walk": "all"}[name]
+    frames = open_dataset(rooftop, split).frames
+    return [load_rgb(f.image_path) for f in frames], [f.pose for f in frames], None
+
+
+def model_alone_ms(ckpt, model: Path, image: np.ndarray, repeats: int = 40) -> dict[str, float]:
+    """Milliseconds per forward pass at batch 1 (preprocessing excluded), as reloc.run runs the model."""
+    predictor = Predictor.from_checkpoint(ckpt, False, "auto", model, streaming_threads())
     batch = predictor.preprocess(image)
     for _ in range(5):
         predictor.infer(batch)
@@ -88,78 +102,56 @@ def model_only(predictor: Predictor, image: np.ndarray, repeats: int = 60) -> di
         t0 = time.perf_counter()
         predictor.infer(batch)
         times.append(1000 * (time.perf_counter() - t0))
-    return percentiles(times)
+    return {"p50": float(np.percentile(times, 50)), "p95": float(np.percentile(times, 95))}
 
 
-def stream_once(ckpt, model: Path, video: Path, truth: Path, folder: Path, variant: str, threads: int,
-                jpeg_quality: int, the_map: Map | None) -> dict:
-    from reloc.stream.tum import read_tum
-
-    backend, bf16 = BACKENDS[variant]
-    rrd = folder / f"bench_{variant}.rrd"
+def stream(ckpt, model: Path, video: Path, truth: Path, refined: bool, live: bool, rrd: Path) -> dict:
     source = WithGroundTruth(VideoSource(video), *read_tum(truth))
-    summary, _ = run(ckpt, source, RunOptions(out=rrd, bf16=bf16, jpeg_quality=jpeg_quality,
-                                              threads=threads, backend=backend, map=the_map), str(model))
-    summary["rrd_bytes"] = rrd.stat().st_size
+    the_map = load_map(str(model), None, "map") if refined else None
+    summary, _ = run(ckpt, source, RunOptions(out=rrd, map=the_map, live=live), str(model))
     summary["rrd_bytes_per_frame"] = rrd.stat().st_size / max(summary["frames"], 1)
     return summary
 
 
-def bench_variant(ckpt, model: Path, image: np.ndarray, video: Path, truth: Path, folder: Path, variant: str,
-                  threads: int, jpeg_quality: int, the_map: Map | None) -> dict[str, dict]:
-    """The model alone, then the whole stream PoseNet only and (with a map) refined, with one backend on
-    ``threads`` threads."""
-    backend, bf16 = BACKENDS[variant]
-    torch.set_num_threads(threads)
-    predictor = Predictor.from_checkpoint(ckpt, bf16, backend, model, threads)
-    alone = model_only(predictor, image)
-    maps = {"PoseNet only": None, **({"refined": the_map} if the_map is not None else {})}
-    return {mode: {"model_only_ms": alone, **stream_once(ckpt, model, video, truth, folder, variant, threads,
-                                                         jpeg_quality, m)} for mode, m in maps.items()}
-
-
-def report(name: str, s: dict, stages: list[str]) -> str:
-    lat = " | ".join(f"{s['latency_ms'][k]['p50']:.1f} / {s['latency_ms'][k]['p95']:.1f}" if k in s["latency_ms"]
-                     else "-" for k in stages)
-    alone = s["model_only_ms"]
-    return (f"| {name} | {alone['p50']:.1f} / {alone['p95']:.1f} | {s['frames']} | {s['fps']:.1f} | {lat} "
-            f"| {s['rrd_bytes_per_frame'] / 1024:.1f} KiB |")
+def row(name: str, s: dict, alone: dict) -> str:
+    total = s["latency_ms"]["total"]
+    lat = " / ".join(f"{total[k]:.0f}" for k in ("p50", "p95", "p99", "max"))
+    return (f"| {name} | {s['frames']} | {s['frames_late_dropped']} | {s['fps']:.1f} | {lat} | "
+            f"{alone['p50']:.1f} | {s['position_median_filtered']:.3f} {s['units']} / "
+            f"{s['rotation_median_filtered']:.2f}° | " + " / ".join(f"{100 * s['source_share'].get(k, 0):.0f}"
+                                                             for k in ("map", "tracked", "posenet")) + " % |")
 
 
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--model", type=Path)
+    p.add_argument("--model", type=Path, help="the rooftop model (default: runs/rooftop/model.pt)")
     p.add_argument("--data", type=Path, default=ROOT.parent / "shared" / "data" / "rooftop")
-    p.add_argument("--backends", default="torch,onnxruntime", help=f"comma-separated: {', '.join(BACKENDS)}")
-    p.add_argument("--threads", default="0", help="comma-separated model thread counts to compare "
-                   "(0: all cores but one, as reloc.run)")
-    p.add_argument("--jpeg-quality", type=int, default=75)
+    p.add_argument("--clips", default="rooftop-test,rooftop-walk,demo")
+    p.add_argument("--sizes", default=",".join(SIZES))
+    p.add_argument("--modes", default="offline,live")
     p.add_argument("--json", type=Path)
     args = p.parse_args()
-    model = args.model or default_model()
-    ckpt = load_checkpoint(model)
-    thread_counts = [int(t) or streaming_threads() for t in args.threads.split(",")]
-    print(f"model {model}; CPU: {cpu_model()}, {os.cpu_count()} cores; "
-          f"load average before: {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
-    results = {"model": str(model), "cpu": cpu_model(), "cpu_count": os.cpu_count(), "load_before": os.getloadavg()}
-    image = load_rgb(open_dataset(args.data, "test").frames[0].image_path)
-    the_map = load_map(str(model), None, None)  # the model's map, when it has one
+    rooftop_model = args.model or default_model()
+    print(f"CPU: {cpu_model()}, {os.cpu_count()} cores; load average before: "
+          f"{' '.join(f'{x:.2f}' for x in os.getloadavg())}")
+    results = {"cpu": cpu_model(), "cpu_count": os.cpu_count(), "load_before": os.getloadavg(), "runs": {}}
+    print("| clip, size, refinement, mode | frames | dropped late | fps | latency p50 / p95 / p99 / max ms "
+          "| model alone ms | fused median | map / tracked / PoseNet |\n|---|---|---|---|---|---|---|---|")
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
-        video, truth, n = make_video(args.data, folder)
-        print(f"video: {n} frames, 480x270, {video.stat().st_size / 1024:.0f} KiB")
-        for variant in args.backends.split(","):
-            for threads in thread_counts:
-                for mode, s in bench_variant(ckpt, model, image, video, truth, folder, variant, threads,
-                                             args.jpeg_quality, the_map).items():
-                    results[f"{variant}, {threads} thread{'s' if threads > 1 else ''}, {mode}"] = s
-    runs = {k: v for k, v in results.items() if isinstance(v, dict) and "latency_ms" in v}
-    stages = [k for k in STAGES if any(k in s["latency_ms"] for s in runs.values())]
-    rows = [report(name, s, stages) for name, s in runs.items()]
-    print(f"\n| backend | model alone p50 / p95 ms | frames | fps | {' | '.join(f'{k} p50 / p95 ms' for k in stages)} "
-          "| .rrd per frame |")
-    print("|---" * (len(stages) + 5) + "|")
-    print("\n".join(rows))
+        for clip in args.clips.split(","):
+            images, poses, model = clip_frames(clip, args.data)
+            model = model or rooftop_model
+            ckpt = load_checkpoint(model)
+            alone = model_alone_ms(ckpt, model, images[0])
+            for size_name in args.sizes.split(","):
+                video, truth = encode(images, poses, SIZES[size_name], folder, clip)
+                for refined in (False, True):
+                    for mode in args.modes.split(","):
+                        name = f"{clip}, {size_name}, {'refined' if refined else 'PoseNet only'}, {mode}"
+                        s = stream(ckpt, model, video, truth, refined, mode == "live", folder / "bench.rrd")
+                        results["runs"][name] = s | {"model_alone_ms": alone}
+                        print(row(name, s, alone), flush=True)
     results["load_after"] = os.getloadavg()
     print(f"load average after: {' '.join(f'{x:.2f}' for x in results['load_after'])}")
     if args.json:
@@ -171,4 +163,4 @@ if __name__ == "__main__":
     from reloc.log import configure
 
     configure(quiet=True)  # the measurements only, no progress bars
-    sys.exit(main())
+    raise SystemExit(main())

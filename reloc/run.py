@@ -50,6 +50,15 @@ def build_parser() -> argparse.ArgumentParser:
                    help="map: refine PoseNet by map localisation and tracking (default when the model has a "
                         "map/ beside it); none: PoseNet only")
     p.add_argument("--map", help="map folder (default: map/ beside the model; built by reloc.train or reloc.map)")
+    p.add_argument("--live", action=argparse.BooleanOptionalAction, default=None,
+                   help="as a live camera needs it (the default with --camera): frames taken at their own "
+                        "times (a file plays at its frame rate), the newest only, so a frame that arrives "
+                        "while the last is processed is dropped and counted; map localisation in the "
+                        "background, never waited for, its answer fused at its own time")
+    p.add_argument("--latency-frames", type=non_negative_int, default=0, metavar="N",
+                   help="offline: take each map localisation's answer exactly N frames after its frame, "
+                        "computed in the background meanwhile (the same poses on every run and machine; "
+                        "0, the default: at once)")
     rr.script_add_args(p)  # Rerun's own flags: --save, --connect, --url, --serve, --headless, --stdout
     p.add_argument("--out", dest="save", help="the same as --save: recording to write "
                    "(default recordings/<source name>.rrd)")
@@ -109,12 +118,15 @@ def main(argv: list[str] | None = None) -> int:
     if args.ground_truth:
         source = WithGroundTruth(source, *read_tum(args.ground_truth))
     out = None if args.no_recording else Path(args.save) if args.save else default_output(args.source, args.camera)
+    live = args.camera is not None if args.live is None else args.live
+    if live and args.latency_frames:
+        raise ConfigError("--latency-frames is the deterministic offline mode: use it without --live")
     opts = RunOptions(filter=args.filter, out=out, viewer=viewer, viewer_url=args.url,
                       trajectory=Path(args.trajectory) if args.trajectory else None,
                       summary=Path(args.summary) if args.summary else None, every=args.every, bf16=args.bf16,
                       jpeg_quality=args.jpeg_quality, filter_overrides=filter_overrides(args),
                       threads=args.threads, backend=args.backend, record_size=args.record_size,
-                      map=relocalization_map)
+                      map=relocalization_map, live=live, latency_frames=args.latency_frames)
     return report(ckpt, source, opts, args.model)
 
 

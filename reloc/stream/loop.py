@@ -4,9 +4,14 @@ Preprocessing and inference are the evaluation's own: each frame is one ``Predic
 whose ``Prediction`` carries the pose, the feature and the preprocess and model times (tests/test_run.py
 checks that the poses equal reloc.evaluate's), whatever backend runs the model.
 
-Two threads: the reader decodes, preprocesses and runs the model one frame ahead of the main thread,
-which refines, filters and records (ONNX Runtime, torch, PyAV and OpenCV release the GIL, so on two
-cores the model overlaps the refinement). Each frame's result does not depend on that overlap.
+Offline, two threads: the reader decodes, preprocesses and runs the model one frame ahead of the main
+thread, which refines, filters and records (ONNX Runtime, torch, PyAV and OpenCV release the GIL, so on
+two cores the model overlaps the refinement). Each frame's result does not depend on that overlap.
+
+Live (``live=True``): the reader delivers the frames at their own times (a file is paced) and keeps only
+the newest; the main thread runs the model on it, the refiner's map localisation runs in its own worker
+and is never waited for, and a late map answer is fused at its own time (``ReplayingFilter``). A frame
+that arrives while the main thread is busy is dropped and counted (``StreamResult.late_dropped``).
 """
 
 from __future__ import annotations
@@ -22,12 +27,12 @@ import numpy as np
 from reloc.geometry import Pose, position_error, rotation_error_deg
 from reloc.log import logger, progress
 from reloc.posenet.predict import Prediction, Predictor
-from reloc.stream.pose_filter import FeatureConfidence, FilterConfig, PoseFilter
+from reloc.stream.pose_filter import FeatureConfidence, FilterConfig, PoseFilter, ReplayingFilter
 from reloc.stream.pose_filter import posenet_noise as noise_of
-from reloc.stream.prefetch import Prefetcher
+from reloc.stream.prefetch import NewestOnly, Prefetcher
 from reloc.stream.recording import Recorder, RecordingWriteError
 from reloc.stream.refine import Refiner
-from reloc.stream.sources import Source, SourceFrame
+from reloc.stream.sources import Source, SourceFrame, paced
 from reloc.stream.timing import StageTimer
 
 
@@ -93,6 +98,8 @@ class StreamResult:
     interrupted: bool = False
     write_error: str | None = None  # the recording could not be written on: the stream stopped there
     timer: StageTimer = field(default_factory=StageTimer)
+    late_dropped: list[tuple[int, float]] = field(default_factory=list)  # live: (index, time) of frames lost
+    map_fix_age_ms: list[float] = field(default_factory=list)  # per output pose resting on a map answer
 
 
 def frame_errors(truth: Pose | None, **poses: Pose | None) -> dict[str, float]:
@@ -110,11 +117,13 @@ def frame_errors(truth: Pose | None, **poses: Pose | None) -> dict[str, float]:
 class StreamLoop:
     def __init__(self, predictor: Predictor, pose_filter: PoseFilter | None = None, recorder: Recorder | None = None,
                  confidence: FeatureConfidence | None = None, refiner: Refiner | None = None,
-                 posenet_filter: PoseFilter | None = None):
+                 posenet_filter: PoseFilter | None = None, live: bool = False):
         """``refiner``: map localisation and tracking after the model; ``posenet_filter``: with it, a second
-        filter that sees PoseNet alone, so one run reports the fused and the PoseNet-only output."""
+        filter that sees PoseNet alone, so one run reports the fused and the PoseNet-only output; ``live``:
+        see the module docstring (the refiner then answers late: ``RefineConfig(live=True)``)."""
         self.predictor = predictor
-        self.pose_filter = pose_filter
+        self.live = live
+        self.pose_filter = ReplayingFilter(pose_filter) if live and pose_filter is not None else pose_filter
         self.refiner = refiner
         self.posenet_filter = posenet_filter
         self.confidence = confidence  # scales the filter's measurement noise per frame
@@ -126,7 +135,10 @@ class StreamLoop:
         the source is closed (the caller closes the recorder)."""
         result = StreamResult()
         self.predictor.warm_up()
-        frames = Prefetcher(self._predicted(source))
+        if self.live:
+            frames = NewestOnly(source if source.realtime else paced(source), lambda f: (f.index, f.time_s))
+        else:
+            frames = Prefetcher(self._predicted(source))
         bar = progress(total=source.length, desc="streaming", unit="frame", leave=False)
         gap_s = FilterConfig.max_gap_frames * every / source.fps
         previous_time = None
@@ -136,10 +148,12 @@ class StreamLoop:
             with DeferredInterrupt() as interrupt:
                 while not interrupt.requested:
                     t0 = time.perf_counter()
-                    frame, prediction = next(iterator, (None, None))
+                    frame, prediction = next(iterator, (None, None)) if not self.live else self._newest(iterator)
                     if frame is None:
                         break
                     bar.update(1)
+                    if self.live:
+                        self._count_dropped(frames.dropped, result)
                     if prediction is None:
                         result.dropped.append(f"skipped frame {frame.index}: {frame.error}")
                         self._warn(result.dropped[-1], frame)
@@ -157,7 +171,23 @@ class StreamLoop:
             bar.close()
             frames.close()
             source.close()
+            if self.live:
+                self._count_dropped(frames.dropped, result)
         return result
+
+    def _newest(self, frames) -> tuple[SourceFrame | None, Prediction | None]:
+        """Live: the newest frame and its prediction, made here (a dropped frame costs no inference)."""
+        frame = next(frames, None)
+        if frame is None or frame.rgb is None:
+            return frame, None
+        return frame, self.predictor.predict_center([frame.rgb])[0]
+
+    def _count_dropped(self, dropped: list[tuple[int, float]], result: StreamResult) -> None:
+        for index, time_s in dropped[len(result.late_dropped):]:
+            result.late_dropped.append((index, time_s))
+            if self.recorder is not None:
+                self.recorder.warn(f"frame {index} dropped: it arrived while an earlier frame was processed",
+                                   index, time_s)
 
     def _predicted(self, frames: Source):
         """(frame, PoseNet's prediction), or (frame, None) for a frame that could not be read."""
@@ -179,7 +209,8 @@ class StreamLoop:
         refined = None
         if self.refiner is not None:
             with timer.stage("refine"):
-                refined = self.refiner.step(frame.rgb, raw, prediction.feature, new_segment, source.intrinsics)
+                refined = self.refiner.step(frame.rgb, raw, prediction.feature, new_segment, source.intrinsics,
+                                            frame.time_s)
         refined_pose = None if refined is None else refined.pose
         from_posenet = refined is None or refined.source == "posenet"
         filtered, status, posenet_filtered = None, None, None
@@ -187,6 +218,8 @@ class StreamLoop:
             with timer.stage("filter"):
                 posenet_noise = noise_of(self.pose_filter, prediction.confidence, prediction.feature, self.confidence)
                 noise = posenet_noise if from_posenet else refined.noise
+                if refined is not None and refined.late is not None and self.live:
+                    self.pose_filter.late(refined.late.pose.pose, refined.late.time_s, refined.late.pose.noise)
                 step = self.pose_filter.step(raw if refined is None else refined_pose, frame.time_s, noise=noise)
                 if self.posenet_filter is not None:
                     posenet_filtered = self.posenet_filter.step(raw, frame.time_s, noise=posenet_noise).pose
@@ -203,8 +236,11 @@ class StreamLoop:
                                         source.intrinsics)
                 if refined is not None:
                     self.recorder.log_refinement(frame.index, frame.time_s, refined, frame.rgb.shape)
-        timer.add("total", 1000 * (time.perf_counter() - t0))
+        timer.add("total", 1000 * (time.perf_counter() - (t0 if frame.arrival is None else frame.arrival)))
         latency = timer.next_frame()
+        if refined is not None and refined.fix_time_s is not None:
+            latency["map_fix_age"] = 1000 * (frame.time_s - refined.fix_time_s)
+            result.map_fix_age_ms.append(latency["map_fix_age"])
         if self.recorder is not None:
             self.recorder.log_latency(frame.index, frame.time_s, latency)
         result.records.append(FrameRecord(frame.index, frame.time_s, frame.name, raw, filtered, frame.truth,

@@ -19,6 +19,7 @@ wrong), or after a gap in the frames, that filter restarts from the measurement.
 from __future__ import annotations
 
 import itertools
+from collections import deque
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -199,6 +200,18 @@ class PoseFilter:
         return MeasurementNoise(np.eye(3) * (scale * c.position_measurement_std) ** 2,
                                 scale * c.rotation_measurement_std_deg)
 
+    def snapshot(self) -> tuple:
+        """Everything the next ``step`` depends on, to go back to (``restore``): the two filters' means and
+        covariances (their transition and noise matrices are rebuilt from dt at every step)."""
+        return (self._pos.x.copy(), self._pos.P.copy(), self._rot.x.copy(), self._rot.P.copy(),
+                None if self._q_nominal is None else self._q_nominal.copy(), self._last_time,
+                self._pos_rejections, self._rot_rejections)
+
+    def restore(self, state: tuple) -> None:
+        pos_x, pos_P, rot_x, rot_P, q, self._last_time, self._pos_rejections, self._rot_rejections = state
+        self._pos.x, self._pos.P, self._rot.x, self._rot.P = pos_x.copy(), pos_P.copy(), rot_x.copy(), rot_P.copy()
+        self._q_nominal = None if q is None else q.copy()
+
     # ------------------------------------------------------------------ internals
     def _needs_restart(self, time_s: float) -> bool:
         if self._q_nominal is None:  # not started
@@ -242,6 +255,51 @@ class PoseFilter:
         delta = self._rot.x[:3, 0]
         self._q_nominal = quat_normalize(quat_multiply(self._q_nominal, rotvec_to_quat(delta)))
         self._rot.x[:3, 0] = 0.0
+
+
+@dataclass
+class _Measured:
+    time_s: float
+    before: tuple  # the filter's state before this measurement
+    pose: Pose
+    noise: MeasurementNoise | None
+
+
+class ReplayingFilter:
+    """A PoseFilter that also takes a measurement late, at its own time: it keeps the last ``horizon``
+    measurements with the filter's state before each; a late one replaces the measurement of its frame
+    and the ones after it are replayed (as ROS robot_localization does). The result is the pose the filter
+    would have given had the late measurement come in time."""
+
+    def __init__(self, pose_filter: PoseFilter, horizon: int = 60):
+        self.filter = pose_filter
+        self.config = pose_filter.config
+        self.history: deque[_Measured] = deque(maxlen=horizon)
+
+    def step(self, measured: Pose, time_s: float, noise: MeasurementNoise | None = None) -> FilterStep:
+        self.history.append(_Measured(time_s, self.filter.snapshot(), measured, noise))
+        return self.filter.step(measured, time_s, noise)
+
+    def late(self, measured: Pose, time_s: float, noise: MeasurementNoise | None = None) -> FilterStep | None:
+        """Fuse ``measured`` at ``time_s`` (a frame already stepped); None when that frame is no longer
+        kept (older than the horizon): the measurement is then dropped."""
+        entries = list(self.history)
+        first = next((k for k, e in enumerate(entries) if e.time_s == time_s), None)
+        if first is None:
+            return None
+        self.filter.restore(entries[first].before)
+        entries[first] = _Measured(time_s, entries[first].before, measured, noise)
+        self.history = deque(entries[:first], maxlen=self.history.maxlen)
+        out = None
+        for e in entries[first:]:
+            out = self.step(e.pose, e.time_s, e.noise)
+        return out
+
+    def pose(self) -> Pose:
+        return self.filter.pose()
+
+    def default_noise(self, scale: float = 1.0) -> MeasurementNoise:
+        return self.filter.default_noise(scale)
 
 
 class FeatureConfidence:

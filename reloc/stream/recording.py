@@ -15,8 +15,11 @@ Entity paths (3D data under ``world``, in the dataset's own coordinates and unit
   errors/position/raw|refined|filtered   Scalars, scene units (sources with ground truth)
   errors/rotation/raw|refined|filtered   Scalars, degrees
   refine/inliers/map|tracked|posenet     Scalars: PnP inliers of the frame, one series per pose source
-  latency/<stage>                Scalars, milliseconds (stages of reloc.stream.timing.STAGES)
-  log                            TextLog: warnings (skipped frames, filter restarts) and the summary
+  latency/<stage>                Scalars, milliseconds (stages of reloc.stream.timing.STAGES; live, "total"
+                                 is from the frame's arrival to its pose)
+  latency/map_fix_age            Scalars, milliseconds: how old the map answer under the refined pose is
+  log                            TextLog: warnings (skipped frames, frames dropped for arriving late
+                                 (live), filter restarts) and the summary
 Timelines: ``frame`` (the frame's number in its source) and ``video_time`` (the source's own clock).
 """
 

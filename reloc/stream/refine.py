@@ -37,7 +37,11 @@ MIN_ROTATION_STD_DEG = 0.02
 class RefineConfig:
     retrieve: int = 4  # map images matched against a keyframe
     keyframe_every: int = 10  # frames between two map localisations while tracking holds
-    latency_frames: int = 0  # a map localisation's answer is used this many frames later (0: at once)
+    # When a map localisation's answer is used: 0 at once (inside the frame that asked); N > 0 exactly N
+    # frames later (the deterministic mode of tests and benchmarks); "live" (``live=True``) whenever the
+    # worker has it, never waited for.
+    latency_frames: int = 0
+    live: bool = False
     min_inliers: int = 30  # fewer PnP inliers: the pose is not trusted
     min_tracked: int = 40  # fewer points left after tracking: localise against the map instead
     ransac_px: float = 4.0  # RANSAC inlier threshold at the working resolution
@@ -63,6 +67,8 @@ class Refined:
     position_cov: np.ndarray | None = None  # (3, 3) scene units²; None for PoseNet's own pose
     rotation_std_deg: float | None = None
     keypoints: np.ndarray | None = None  # (N, 2) inlier pixels in the frame, for the recording
+    fix_time_s: float | None = None  # the time of the frame of the map localisation this pose rests on
+    late: LateFix | None = None  # live: a map answer for an earlier frame, to fuse at its own time
 
     @property
     def noise(self) -> MeasurementNoise | None:
@@ -256,6 +262,7 @@ class Tracker:
         self.xy = np.zeros((0, 2), np.float32)
         self.xyz = np.zeros((0, 3))
         self.rvec = self.tvec = None
+        self.solution: PnPSolution | None = None
 
     @property
     def active(self) -> bool:
@@ -266,6 +273,7 @@ class Tracker:
         self.xy = np.asarray(xy, np.float32)
         self.xyz = np.asarray(xyz)
         self.rvec, self.tvec = solution.rvec, solution.tvec
+        self.solution = solution  # the pose of ``image``
 
     def track(self, image: np.ndarray, camera: Camera) -> PnPSolution | None:
         c = self.config
@@ -286,31 +294,57 @@ class Tracker:
 
 
 @dataclass
+class LateFix:
+    """A map localisation's answer for the frame at ``time_s``, which the stream has passed."""
+
+    time_s: float
+    pose: Refined
+
+
+@dataclass
 class MapJob:
     """A map localisation under way (in the worker, or done at once), and the frames seen since its own."""
 
     result: Future
-    images: list[np.ndarray]  # grey working images from the job's frame on
+    images: list[np.ndarray]  # grey working images from the job's frame on (the main thread appends)
+    time_s: float = 0.0  # the job's frame
+
+
+@dataclass
+class Carried:
+    """Live: the worker's answer, tracked by the worker through the frames that came meanwhile."""
+
+    fix: PnPSolution  # at the job's frame
+    tracker: Tracker | None  # at ``images[upto]``; None when the track broke on the way
+    upto: int
+    camera: Camera
 
 
 class Refiner:
     """The per-frame choice between map localisation, tracking and PoseNet (see the module docstring).
 
-    By default (``latency_frames=0``, what reloc.run uses) map localisation runs in the calling thread,
-    inside the frame that asked for it. With ``latency_frames > 0`` (a library option, not yet reachable
-    from the command line) it runs in a worker thread while the stream goes on; its answer is taken up
-    exactly ``latency_frames`` frames later (waiting for it if need be) and carried to the current frame
-    by tracking through the frames in between, so poses still do not depend on the machine's speed."""
+    When map localisation's answer is used (``RefineConfig.latency_frames`` / ``live``):
+      * at once (offline ``reloc.run``): it runs in the calling thread, inside the frame that asked;
+      * ``latency_frames`` N > 0 (``reloc.run --latency-frames N``): in a worker thread while the stream
+        goes on; the answer is taken up exactly N frames later (waiting for it if need be) and carried to
+        the current frame by tracking through the frames in between, so the poses do not depend on the
+        machine's speed;
+      * live (``reloc.run --live``): in a worker thread, never waited for; the worker also tracks its
+        answer through the frames that came meanwhile, and the first frame that finds it done takes the
+        track over. The answer itself comes back as a ``LateFix``, for the filter to fuse at its own time.
+    """
 
     def __init__(self, the_map: Map, extent: float, config: RefineConfig = RefineConfig()):
         self.config = config
         self.localizer = MapLocalizer(the_map, config)
         self.tracker = Tracker(config)
         self.extent = extent
-        self.worker = ThreadPoolExecutor(1, thread_name_prefix="reloc-map") if config.latency_frames else None
+        background = config.live or config.latency_frames > 0
+        self.worker = ThreadPoolExecutor(1, thread_name_prefix="reloc-map") if background else None
         self.job: MapJob | None = None
         self.since_map = 0
         self.last_pose: Pose | None = None  # the last geometric pose of this segment (a retrieval prior)
+        self.fix_time_s: float | None = None  # the frame time of the map answer the track rests on
         self.lens: Camera | None = None  # the focal length map localisation found, when not the frame's
 
     def close(self) -> None:
@@ -320,7 +354,7 @@ class Refiner:
     def reset(self) -> None:
         self.tracker.reset()
         self.job = None  # a localisation of the previous segment is not used
-        self.last_pose = None
+        self.last_pose = self.fix_time_s = None
 
     def frame_camera(self, intrinsics: Intrinsics | None) -> Camera:
         """The lens map localisation found, else the frame's own intrinsics with the map's distortion, else
@@ -331,38 +365,88 @@ class Refiner:
         return cam if intrinsics is None else Camera(intrinsics, cam.distortion)
 
     def step(self, rgb: np.ndarray, posenet: Pose, feature: np.ndarray, new_segment: bool,
-             intrinsics: Intrinsics | None = None) -> Refined:
+             intrinsics: Intrinsics | None = None, time_s: float = 0.0) -> Refined:
         image, camera = self.localizer.working_view(rgb, self.frame_camera(intrinsics))
         if new_segment:
             self.reset()
-        solution = source = None  # source is only read once there is a solution
+        solution = source = late = None  # source is only read once there is a solution
         if self.job is not None:
             self.job.images.append(image)
-            if len(self.job.images) > self.config.latency_frames:
+            if self.config.live:
+                if self.job.result.done():
+                    solution, late = self.take_over(camera)
+                    source = "map" if solution is not None else None
+            elif len(self.job.images) > self.config.latency_frames:
                 solution, source = self.take_up(camera), "map"
         if solution is None and self.tracker.active:
             solution, source = self.tracker.track(image, camera), "tracked"
             self.since_map += 1
         due = self.since_map >= self.config.keyframe_every - 1
         if self.job is None and (solution is None or due or self.disagrees(solution.pose, posenet)):
-            self.job = MapJob(self.submit(image, camera, feature), [image])
-            mapped = self.take_up(camera) if self.config.latency_frames == 0 else None
-            if mapped is not None:
-                solution, source = mapped, "map"
+            images = [image]  # the worker reads what the main thread appends (live)
+            self.job = MapJob(self.submit(images, camera, feature), images, time_s)
+            if self.worker is None:
+                mapped = self.take_up(camera)
+                if mapped is not None:
+                    solution, source = mapped, "map"
         if solution is None:
-            return Refined(posenet, "posenet")
+            return Refined(posenet, "posenet", fix_time_s=self.fix_time_s if self.tracker.active else None,
+                           late=late)
         self.last_pose = solution.pose
         scale = rgb.shape[1] / image.shape[1]  # keypoints are reported in the frame's own pixels
         return Refined(solution.pose, source, len(solution.inliers), solution.position_cov,
-                       solution.rotation_std_deg, self.tracker.xy * scale)
+                       solution.rotation_std_deg, self.tracker.xy * scale, self.fix_time_s, late)
 
-    def submit(self, image: np.ndarray, camera: Camera, feature: np.ndarray) -> Future:
-        args = (image, camera, feature, self.last_pose)
+    def submit(self, images: list[np.ndarray], camera: Camera, feature: np.ndarray) -> Future:
+        args = (images[0], camera, feature, self.last_pose)
+        if self.config.live:
+            return self.worker.submit(self.localize_and_carry, images, *args)
         if self.worker is not None:
             return self.worker.submit(self.localizer.localize, *args)
         done: Future = Future()
         done.set_result(self.localizer.localize(*args))
         return done
+
+    def localize_and_carry(self, images: list[np.ndarray], image: np.ndarray, camera: Camera,
+                           feature: np.ndarray, prior: Pose | None) -> Carried | None:
+        """Live, in the worker: localise ``images[0]``, then track the answer through the frames the main
+        thread appended meanwhile (so that the frame taking it over has at most one step to track)."""
+        solution, xy, xyz = self.localizer.localize(image, camera, feature, prior)
+        if solution is None:
+            return None
+        camera = solution.camera or camera
+        tracker = Tracker(self.config)
+        tracker.start(images[0], xy, xyz, solution)
+        upto = 0
+        while upto + 1 < len(images):
+            if tracker.track(images[upto + 1], camera) is None:
+                return Carried(solution, None, upto, camera)
+            upto += 1
+        return Carried(solution, tracker, upto, camera)
+
+    def take_over(self, camera: Camera) -> tuple[PnPSolution | None, LateFix | None]:
+        """Live: the worker's finished answer. Its track is carried to the current frame (the last of the
+        job's images) and replaces ours; the answer itself is returned as a LateFix for the filter."""
+        job, self.job = self.job, None
+        carried: Carried | None = job.result.result()
+        if carried is None:
+            return None, None
+        fix = carried.fix
+        late = LateFix(job.time_s, Refined(fix.pose, "map", len(fix.inliers), fix.position_cov,
+                                           fix.rotation_std_deg, fix_time_s=job.time_s))
+        if carried.fix.camera is not None:  # a zoomed or unknown camera: track with its lens from now on
+            self.lens = carried.camera
+        if carried.tracker is None:
+            return None, late
+        solution = None
+        for later in job.images[carried.upto + 1:]:
+            solution = carried.tracker.track(later, carried.camera)
+            if solution is None:
+                return None, late
+        if solution is None:  # the worker tracked up to this very frame
+            solution = carried.tracker.solution
+        self.tracker, self.since_map, self.fix_time_s = carried.tracker, 0, job.time_s
+        return solution, late
 
     def take_up(self, camera: Camera) -> PnPSolution | None:
         """The finished job's pose carried to the current frame: the track restarts from the job's frame
@@ -378,7 +462,7 @@ class Refiner:
             solution = self.tracker.track(later, camera)
             if solution is None:
                 return None
-        self.since_map = 0
+        self.since_map, self.fix_time_s = 0, job.time_s
         return solution
 
     def disagrees(self, pose: Pose, posenet: Pose) -> bool:

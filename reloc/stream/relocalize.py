@@ -5,7 +5,7 @@ through a checkpoint (PoseNet -> map refinement -> Kalman filter -> recording, t
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import torch
@@ -41,6 +41,8 @@ class RunOptions:
     record_size: int = RECORD_SIZE  # long side of the recorded images (px); 0 = as decoded
     map: Map | None = None  # refine PoseNet against this map (map localisation + tracking); None: PoseNet only
     refine_config: RefineConfig = field(default_factory=RefineConfig)
+    live: bool = False  # frames at their own times, the newest only; map answers never waited for
+    latency_frames: int = 0  # offline: map answers taken up exactly this many frames later (0: at once)
 
 
 def scene_of(ckpt: Checkpoint) -> Scene:
@@ -73,7 +75,8 @@ def run(ckpt: Checkpoint, source: Source, opts: RunOptions, model_name: str = ""
     scene = scene_of(ckpt)
     kalman = opts.filter == "kalman"
     pose_filter = make_filter(ckpt, source, opts.every, opts.filter_overrides) if kalman else None
-    refiner = None if opts.map is None else Refiner(opts.map, scene.extent, opts.refine_config)
+    refine_config = replace(opts.refine_config, live=opts.live, latency_frames=opts.latency_frames)
+    refiner = None if opts.map is None else Refiner(opts.map, scene.extent, refine_config)
     posenet_filter = make_filter(ckpt, source, opts.every, opts.filter_overrides) if kalman and refiner else None
     recorder = None
     if opts.out is not None or opts.viewer is not None:
@@ -82,7 +85,7 @@ def run(ckpt: Checkpoint, source: Source, opts: RunOptions, model_name: str = ""
                             record_size=opts.record_size, refine=refiner is not None)
     confidence = make_confidence(ckpt) if pose_filter is not None else None
     loop = StreamLoop(predictor, pose_filter, recorder, confidence=confidence,
-                      refiner=refiner, posenet_filter=posenet_filter)
+                      refiner=refiner, posenet_filter=posenet_filter, live=opts.live)
     result, unwritable = StreamResult(), None
     try:
         result = loop.run(source, opts.every)
@@ -101,7 +104,7 @@ def run(ckpt: Checkpoint, source: Source, opts: RunOptions, model_name: str = ""
         poses = [r.filtered or r.refined or r.raw for r in result.records]
         trajectory = write_tum(opts.trajectory, [r.time_s for r in result.records], poses)
     summary = build_summary(result, source.description, model_name, scene.units, opts.filter,
-                            opts.out, trajectory, refine="none" if refiner is None else "map")
+                            opts.out, trajectory, refine="none" if refiner is None else "map", live=opts.live)
     if opts.summary is not None:
         write_summary(opts.summary, summary)
     if unwritable is not None:

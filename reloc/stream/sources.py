@@ -15,7 +15,7 @@ import glob
 import itertools
 import re
 import time
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -43,6 +43,7 @@ class SourceFrame:
     error: str | None = None
     truth: Pose | None = None
     decode_ms: float = 0.0
+    arrival: float | None = None  # live: time.perf_counter() when the frame became available
 
 
 class Source:
@@ -53,12 +54,27 @@ class Source:
     intrinsics: Intrinsics | None = None
     has_truth = False
     length: int | None = None
+    realtime = False  # frames come at their own pace (a camera); files are paced in live mode
 
     def __iter__(self) -> Iterator[SourceFrame]:
         raise NotImplementedError
 
     def close(self) -> None:
         pass
+
+
+def paced(frames: Iterable[SourceFrame]) -> Iterator[SourceFrame]:
+    """The frames as a camera delivers them: each at its own time after the first (a file plays at its
+    frame rate, its gaps included), stamped with its arrival. A frame decoded late arrives late."""
+    start = None
+    for frame in frames:
+        if start is None:
+            start = time.perf_counter() - frame.time_s
+        delay = start + frame.time_s - time.perf_counter()
+        if delay > 0:
+            time.sleep(delay)
+        frame.arrival = time.perf_counter()
+        yield frame
 
 
 # ----------------------------------------------------------------------------- image files
@@ -206,6 +222,8 @@ def _av_reason(e: Exception) -> str:
 class CameraSource(Source):
     """A live camera through OpenCV; frames come at the camera's rate (the driver drops what we miss)."""
 
+    realtime = True
+
     def __init__(self, index: int, every: int = 1, max_frames: int | None = None):
         import cv2
 
@@ -234,7 +252,7 @@ class CameraSource(Source):
                 kept += 1
                 rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
                 yield SourceFrame(index, time.monotonic() - start, f"frame {index}", rgb,
-                                  decode_ms=1000 * (time.perf_counter() - t0))
+                                  decode_ms=1000 * (time.perf_counter() - t0), arrival=t0)
             index += 1
 
     def close(self) -> None:

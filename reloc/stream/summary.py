@@ -10,10 +10,15 @@ import numpy as np
 from reloc.geometry import Pose, pose_errors
 from reloc.outputs import write_text_atomic
 from reloc.stream.loop import FrameRecord, StreamResult
+from reloc.stream.timing import summarise
 
 # Always present in the JSON summary (null where not applicable, e.g. errors without ground truth).
-SUMMARY_KEYS = ("frames", "dropped", "fps", "latency_ms", "position_median_raw", "position_median_filtered",
-                "rotation_median_raw", "rotation_median_filtered")
+# "dropped": frames that could not be decoded; "frames_late_dropped": live, frames that arrived while an
+# earlier one was processed; latency_ms.<stage>: p50 / p95 / p99 / max (live, "total" runs from a frame's
+# arrival to its pose); map_fix_age_ms: how old the map answer under each refined pose was.
+SUMMARY_KEYS = ("frames", "dropped", "frames_late_dropped", "fps", "latency_ms", "map_fix_age_ms",
+                "position_median_raw", "position_median_filtered", "rotation_median_raw",
+                "rotation_median_filtered")
 
 
 def segments(records: list[FrameRecord]) -> list[list[FrameRecord]]:
@@ -63,15 +68,19 @@ def accuracy(records: list[FrameRecord]) -> dict[str, float | None]:
 
 
 def build_summary(result: StreamResult, source: str, model: str, units: str, filter_name: str,
-                  recording: Path | None = None, trajectory: Path | None = None, refine: str = "none") -> dict:
+                  recording: Path | None = None, trajectory: Path | None = None, refine: str = "none",
+                  live: bool = False) -> dict:
     n = len(result.records)
     statuses = [r.filter_status for r in result.records]
     sources = [r.source for r in result.records]
     return {
         "frames": n,
         "dropped": len(result.dropped),
+        "frames_late_dropped": len(result.late_dropped),
+        "live": live,
         "fps": n / result.wall_s if result.wall_s > 0 else 0.0,
         "latency_ms": result.timer.percentiles(),
+        "map_fix_age_ms": summarise(result.map_fix_age_ms) if result.map_fix_age_ms else None,
         **accuracy(result.records),
         "units": units,
         "filter": filter_name,
@@ -89,12 +98,21 @@ def build_summary(result: StreamResult, source: str, model: str, units: str, fil
 
 
 def format_summary(s: dict) -> str:
-    lines = [f"{s['frames']} frames, {s['dropped']} dropped, {s['fps']:.1f} frames/s"
+    live = f", {s['frames_late_dropped']} dropped for arriving late (live)" if s.get("live") else ""
+    lines = [f"{s['frames']} frames, {s['dropped']} dropped{live}, {s['fps']:.1f} frames/s"
              + (" (interrupted)" if s["interrupted"] else "")]
     stages = s["latency_ms"]
     if stages:
         lines.append("latency ms (p50 / p95): " + ", ".join(
             f"{k} {v['p50']:.1f} / {v['p95']:.1f}" for k, v in stages.items()))
+        total = stages.get("total")
+        if total:
+            lines.append(f"{'arrival to pose' if s.get('live') else 'per frame'} ms: p50 {total['p50']:.1f}, "
+                         f"p95 {total['p95']:.1f}, p99 {total['p99']:.1f}, max {total['max']:.1f}")
+    if s.get("map_fix_age_ms"):
+        a = s["map_fix_age_ms"]
+        lines.append(f"age of the map answer under a refined pose ms: p50 {a['p50']:.0f}, p95 {a['p95']:.0f}, "
+                     f"max {a['max']:.0f}")
     if s["position_median_raw"] is not None:
         u = s["units"]
         labels = {"raw": "PoseNet raw", "posenet_filtered": "PoseNet filtered", "refined": "refined", "filtered":

@@ -10,9 +10,10 @@ from contextlib import contextmanager
 
 import numpy as np
 
-# The pipeline's stages, in data-flow order. "total" is one frame's wall time in the main thread's loop,
-# the wait for the reader included; "decode", "preprocess" and "model" run in the reader thread (one frame
-# ahead), overlapping "refine", "filter" and "record".
+# The pipeline's stages, in data-flow order. Offline, "total" is one frame's wall time in the main thread's
+# loop, the wait for the reader included; "decode", "preprocess" and "model" run in the reader thread (one
+# frame ahead), overlapping "refine", "filter" and "record". Live, "total" is the latency a user sees: from
+# the frame's arrival to its pose's output (the model runs in the main thread then).
 STAGES = ("decode", "preprocess", "model", "refine", "filter", "record", "total")
 
 
@@ -41,10 +42,15 @@ class StageTimer:
         return done
 
     def percentiles(self) -> dict[str, dict[str, float]]:
-        """{stage: {"p50": ms, "p95": ms}} for every stage that ran, in STAGES order."""
+        """{stage: {"p50": ms, "p95": ms, "p99": ms, "max": ms}} for every stage that ran, in STAGES order."""
         order = [s for s in STAGES if s in self.samples] + [s for s in self.samples if s not in STAGES]
-        return {s: {"p50": float(np.percentile(self.samples[s], 50)), "p95": float(np.percentile(self.samples[s], 95))}
-                for s in order}
+        return {s: summarise(self.samples[s]) for s in order}
+
+
+def summarise(samples) -> dict[str, float]:
+    """p50 / p95 / p99 / max of a series (an average hides the frames a live camera loses)."""
+    p50, p95, p99 = np.percentile(samples, [50, 95, 99])
+    return {"p50": float(p50), "p95": float(p95), "p99": float(p99), "max": float(np.max(samples))}
 
 
 def streaming_threads() -> int:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import time
 
 import cv2
 import numpy as np
@@ -239,3 +240,41 @@ def test_a_frame_seen_through_another_lens_is_refused_not_placed_far_away(plane_
     out = refiner.step(zoomed, truth, feature, True, K)
     assert out.source == "posenet"
     assert refiner.step(render(tex, truth), truth, feature, True, K).source == "map"  # the right lens works
+
+
+def test_a_live_refiner_never_waits_for_the_map_and_hands_its_answer_back_late(plane_map, monkeypatch):
+    """Live, map localisation (slowed here to 0.2 s) runs in the worker: the frames meanwhile keep
+    PoseNet's pose; the first frame that finds the answer done takes the worker's track over (pose of
+    the current frame) and hands the answer back for its own frame's time."""
+    tex = texture()
+    poses = [camera_pose(-0.2 + 0.002 * k, 0.0, 0.05 * k) for k in range(300)]  # until the answer comes
+    feature = np.eye(1, 16, 3, dtype=np.float32)[0]
+    refiner = Refiner(plane_map, extent=10.0, config=RefineConfig(live=True))
+    localize = refiner.localizer.localize
+
+    def slow_localize(*args, **kwargs):
+        time.sleep(0.2)
+        return localize(*args, **kwargs)
+
+    monkeypatch.setattr(refiner.localizer, "localize", slow_localize)
+    outs = []
+    try:
+        for k, p in enumerate(poses):
+            outs.append(refiner.step(render(tex, p), Pose(p.position + 0.5, p.quaternion), feature, k == 0, K,
+                                     time_s=k / 30))
+            if k == 0:
+                assert refiner.job is not None and not refiner.job.result.done()  # returned without waiting
+            if "map" in (o.source for o in outs[:-3]):
+                break
+            time.sleep(1 / 30)
+    finally:
+        refiner.close()
+    sources = [o.source for o in outs]
+    first = sources.index("map")
+    assert first > 0 and set(sources[:first]) == {"posenet"}
+    late = outs[first].late
+    assert late is not None and late.time_s == 0.0  # the answer for frame 0, to fuse at frame 0's time
+    assert position_error(late.pose.pose, poses[0]) < 0.02 and late.pose.noise.trusted
+    for out, truth in zip(outs[first:], poses[first:]):
+        assert out.source in ("map", "tracked") and position_error(out.pose, truth) < 0.02
+        assert out.fix_time_s == 0.0  # every pose since rests on frame 0's answer

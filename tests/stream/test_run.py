@@ -57,6 +57,34 @@ def test_run_poses_are_exactly_evaluates_poses(scene, model, tmp_path):
         assert abs(abs(float(s.quaternion @ p.pose.quaternion)) - 1) < 1e-6
 
 
+def test_live_stream_takes_frames_at_their_times_and_counts_the_late_ones(scene, model, tmp_path, capsys):
+    """--live: the 30 test views play at 30 fps; every frame is either streamed or dropped and counted, and
+    the latency is measured from each frame's arrival."""
+    summary, trajectory = tmp_path / "s.json", tmp_path / "t.txt"
+    assert cli(f"{scene}:test", "--model", model, "--live", "--no-recording", "--summary", summary,
+               "--trajectory", trajectory) == 0
+    s = json.loads(summary.read_text())
+    assert s["live"] is True and s["dropped"] == 0
+    assert s["frames"] + s["frames_late_dropped"] == 30 and s["frames"] >= 1
+    assert len(read_tum(trajectory)[0]) == s["frames"]
+    assert set(s["latency_ms"]["total"]) == {"p50", "p95", "p99", "max"}
+    assert s["latency_ms"]["total"]["p50"] >= s["latency_ms"]["model"]["p50"]  # arrival -> pose includes it
+    assert "dropped for arriving late (live)" in capsys.readouterr().out
+
+
+def test_deterministic_latency_gives_the_same_poses_every_run(scene, model, tmp_path):
+    """--latency-frames 2: map answers taken up exactly two frames late, whatever the machine's speed."""
+    for k in (1, 2):
+        assert cli(scene / "test.mp4", "--model", model, "--latency-frames", "2", "--no-recording",
+                   "--trajectory", tmp_path / f"t{k}.txt") == 0
+    assert (tmp_path / "t1.txt").read_bytes() == (tmp_path / "t2.txt").read_bytes()
+
+
+def test_live_and_deterministic_latency_together_are_refused(scene, model, capsys):
+    assert cli(f"{scene}:test", "--model", model, "--live", "--latency-frames", "2", "--no-recording") == 2
+    assert "--latency-frames" in capsys.readouterr().err
+
+
 def test_video_with_ground_truth_end_to_end(scene, model, tmp_path, capsys):
     rrd, summary = tmp_path / "rec" / "v.rrd", tmp_path / "s.json"
     code = cli(scene / "test.mp4", "--model", model, "--ground-truth", scene / "test_groundtruth.txt",
@@ -71,7 +99,9 @@ def test_video_with_ground_truth_end_to_end(scene, model, tmp_path, capsys):
     assert s["refine"] == "map" and sum(s["source_share"].values()) == pytest.approx(1.0)
     assert s["position_median_posenet_filtered"] is not None and s["position_median_refined"] is not None
     assert set(s["latency_ms"]) == {"decode", "preprocess", "model", "refine", "filter", "record", "total"}
-    assert all(set(v) == {"p50", "p95"} for v in s["latency_ms"].values())
+    assert all(set(v) == {"p50", "p95", "p99", "max"} for v in s["latency_ms"].values())
+    assert s["live"] is False and s["frames_late_dropped"] == 0
+    assert s["map_fix_age_ms"] is None or s["map_fix_age_ms"]["p50"] >= 0
     assert s["position_median_raw"] > 0 and s["rotation_median_filtered"] > 0
     verify(rrd)
     frames = read_back(rrd)
