@@ -87,9 +87,9 @@ def add_quiet(p: argparse.ArgumentParser) -> None:
 def parse(p: argparse.ArgumentParser, argv: Sequence[str] | None) -> argparse.Namespace:
     """``p.parse_args(argv)``, then messages and progress bars as ``--quiet`` says (``reloc.log``)."""
     args = p.parse_args(argv)
-    from reloc import log
+    from reloc.log import configure
 
-    log.configure(quiet=getattr(args, "quiet", False))
+    configure(quiet=getattr(args, "quiet", False))
     return args
 
 
@@ -138,9 +138,9 @@ def run_main(main: Callable[[list[str] | None], int], argv: list[str] | None = N
     if threading.current_thread() is threading.main_thread():  # signal handlers can only be set there
         signal.signal(signal.SIGINT, signal.default_int_handler)  # from here on Ctrl-C is a KeyboardInterrupt
     try:
-        from reloc import log  # inside the try: Ctrl-C while it imports is an interrupt like any other
+        from reloc.log import configure  # inside the try: Ctrl-C while it imports is an interrupt too
 
-        log.configure()  # a command shows its messages and progress bars unless it is given --quiet
+        configure()  # a command shows its messages and progress bars unless it is given --quiet
         return main(argv)
     except SystemExit as e:  # argparse: its usage and one error line are already printed
         return e.code if isinstance(e.code, int) else (0 if e.code is None else EXIT_ERROR)

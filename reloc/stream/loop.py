@@ -9,9 +9,10 @@ thread, which refines, filters and records (ONNX Runtime, torch, PyAV and OpenCV
 two cores the model overlaps the refinement). Each frame's result does not depend on that overlap.
 
 Live (``live=True``): the reader delivers the frames at their own times (a file is paced) and keeps only
-the newest; the main thread runs the model on it, the refiner's map localisation runs in its own worker
-and is never waited for, and a late map answer is fused at its own time (``ReplayingFilter``). A frame
-that arrives while the main thread is busy is dropped and counted (``StreamResult.late_dropped``).
+the newest; the main thread runs the model on it (a model thread of its own was slower on two cores:
+docs/experiments.md), the refiner's map localisation runs in its own worker and is never waited for, and
+a late map answer is fused at its own time (``ReplayingFilter``). A frame that arrives while the main
+thread is busy is dropped and counted (``StreamResult.late_dropped``).
 """
 
 from __future__ import annotations
@@ -100,6 +101,7 @@ class StreamResult:
     timer: StageTimer = field(default_factory=StageTimer)
     late_dropped: list[tuple[int, float]] = field(default_factory=list)  # live: (index, time) of frames lost
     map_fix_age_ms: list[float] = field(default_factory=list)  # per output pose resting on a map answer
+    dropped_seen: dict[int, int] = field(default_factory=dict)  # live: drops already counted, per stage
 
 
 def frame_errors(truth: Pose | None, **poses: Pose | None) -> dict[str, float]:
@@ -137,6 +139,7 @@ class StreamLoop:
         self.predictor.warm_up()
         if self.live:
             frames = NewestOnly(source if source.realtime else paced(source), lambda f: (f.index, f.time_s))
+            stages = (frames,)
         else:
             frames = Prefetcher(self._predicted(source))
         bar = progress(total=source.length, desc="streaming", unit="frame", leave=False)
@@ -153,7 +156,7 @@ class StreamLoop:
                         break
                     bar.update(1)
                     if self.live:
-                        self._count_dropped(frames.dropped, result)
+                        self._count_dropped(stages, result)
                     if prediction is None:
                         result.dropped.append(f"skipped frame {frame.index}: {frame.error}")
                         self._warn(result.dropped[-1], frame)
@@ -170,9 +173,9 @@ class StreamLoop:
             result.wall_s = time.perf_counter() - start
             bar.close()
             frames.close()
-            source.close()
             if self.live:
-                self._count_dropped(frames.dropped, result)
+                self._count_dropped(stages, result)
+            source.close()
         return result
 
     def _newest(self, frames) -> tuple[SourceFrame | None, Prediction | None]:
@@ -182,8 +185,14 @@ class StreamLoop:
             return frame, None
         return frame, self.predictor.predict_center([frame.rgb])[0]
 
-    def _count_dropped(self, dropped: list[tuple[int, float]], result: StreamResult) -> None:
-        for index, time_s in dropped[len(result.late_dropped):]:
+    def _count_dropped(self, stages: tuple[NewestOnly, ...], result: StreamResult) -> None:
+        """Live: the frames the stages dropped since the last call, in the result and the recording."""
+        new = []
+        for k, stage in enumerate(stages):
+            seen = result.dropped_seen.get(k, 0)
+            new += stage.dropped[seen:]
+            result.dropped_seen[k] = seen + len(stage.dropped[seen:])
+        for index, time_s in sorted(new):
             result.late_dropped.append((index, time_s))
             if self.recorder is not None:
                 self.recorder.warn(f"frame {index} dropped: it arrived while an earlier frame was processed",

@@ -410,7 +410,8 @@ class Refiner:
     def localize_and_carry(self, images: list[np.ndarray], image: np.ndarray, camera: Camera,
                            feature: np.ndarray, prior: Pose | None) -> Carried | None:
         """Live, in the worker: localise ``images[0]``, then track the answer through the frames the main
-        thread appended meanwhile (so that the frame taking it over has at most one step to track)."""
+        thread appended meanwhile, in at most two rounds (on a loaded CPU tracking may not outpace the
+        camera: the worker would chase the newest frame for ever)."""
         solution, xy, xyz = self.localizer.localize(image, camera, feature, prior)
         if solution is None:
             return None
@@ -418,10 +419,12 @@ class Refiner:
         tracker = Tracker(self.config)
         tracker.start(images[0], xy, xyz, solution)
         upto = 0
-        while upto + 1 < len(images):
-            if tracker.track(images[upto + 1], camera) is None:
-                return Carried(solution, None, upto, camera)
-            upto += 1
+        for _ in range(2):
+            end = len(images)
+            while upto + 1 < end:
+                if tracker.track(images[upto + 1], camera) is None:
+                    return Carried(solution, None, upto, camera)
+                upto += 1
         return Carried(solution, tracker, upto, camera)
 
     def take_over(self, camera: Camera) -> tuple[PnPSolution | None, LateFix | None]:
@@ -439,7 +442,8 @@ class Refiner:
         if carried.tracker is None:
             return None, late
         solution = None
-        for later in job.images[carried.upto + 1:]:
+        rest = job.images[carried.upto + 1:]
+        for later in rest if len(rest) <= 2 else rest[-1:]:  # many left: one step to the newest, not all
             solution = carried.tracker.track(later, carried.camera)
             if solution is None:
                 return None, late
