@@ -20,7 +20,7 @@ demo:
 bench-rooftop:
     {{py}} pipelines/rooftop.py
 
-# streaming speed: rooftop video through the whole pipeline
+# speed and accuracy of the same streams: rooftop test frames, the walk, the demo; 480x270 and 1080p; offline and live
 bench-run:
     {{py}} pipelines/bench_run.py
 
