@@ -246,12 +246,12 @@ class StreamLoop:
                 if refined is not None:
                     self.recorder.log_refinement(frame.index, frame.time_s, refined, frame.rgb.shape)
         timer.add("total", 1000 * (time.perf_counter() - (t0 if frame.arrival is None else frame.arrival)))
-        latency = timer.next_frame()
+        latency, age = timer.next_frame(), None
         if refined is not None and refined.fix_time_s is not None:
-            latency["map_fix_age"] = 1000 * (frame.time_s - refined.fix_time_s)
-            result.map_fix_age_ms.append(latency["map_fix_age"])
+            age = 1000 * (frame.time_s - refined.fix_time_s)
+            result.map_fix_age_ms.append(age)
         if self.recorder is not None:
-            self.recorder.log_latency(frame.index, frame.time_s, latency)
+            self.recorder.log_latency(frame.index, frame.time_s, latency, age)
         result.records.append(FrameRecord(frame.index, frame.time_s, frame.name, raw, filtered, frame.truth,
                                           status, new_segment, refined_pose,
                                           "posenet" if refined is None else refined.source,

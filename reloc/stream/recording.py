@@ -17,7 +17,7 @@ Entity paths (3D data under ``world``, in the dataset's own coordinates and unit
   refine/inliers/map|tracked|posenet     Scalars: PnP inliers of the frame, one series per pose source
   latency/<stage>                Scalars, milliseconds (stages of reloc.stream.timing.STAGES; live, "total"
                                  is from the frame's arrival to its pose)
-  latency/map_fix_age            Scalars, milliseconds: how old the map answer under the refined pose is
+  refine/map_fix_age             Scalars, milliseconds: how old the map answer under the refined pose is
   log                            TextLog: warnings (skipped frames, frames dropped for arriving late
                                  (live), filter restarts) and the summary
 Timelines: ``frame`` (the frame's number in its source) and ``video_time`` (the source's own clock).
@@ -52,6 +52,7 @@ ERRORS = "errors"  # + /position/<kind>, /rotation/<kind>
 LATENCY = "latency"  # + /<stage>
 KEYPOINTS = "world/camera/image/keypoints"
 INLIERS = "refine/inliers"  # + /<source>
+MAP_FIX_AGE = "refine/map_fix_age"
 LOG = "log"
 
 KINDS = ("raw", "refined", "filtered", "ground_truth")
@@ -117,7 +118,8 @@ def blueprint(scene: Scene, has_truth: bool, fps: float = 30.0, refine: bool = F
                                eye_controls=overview_eye(scene))
     plots = [rrb.TimeSeriesView(name="latency per stage (ms)", origin=LATENCY)]
     if refine:
-        plots = [rrb.TimeSeriesView(name="PnP inliers by pose source", origin=INLIERS)] + plots
+        plots = [rrb.TimeSeriesView(name="PnP inliers by pose source", origin=INLIERS),
+                 rrb.TimeSeriesView(name="age of the map answer under the pose (ms)", origin=MAP_FIX_AGE)] + plots
     if has_truth:
         plots = [rrb.TimeSeriesView(name=f"position error ({scene.units})", origin=f"{ERRORS}/position"),
                  rrb.TimeSeriesView(name="rotation error (°)", origin=f"{ERRORS}/rotation")] + plots
@@ -302,10 +304,13 @@ class Recorder:
         """No segment joins the next frame to the previous one (after a gap in the stream)."""
         self._last.clear()
 
-    def log_latency(self, frame_index: int, time_s: float, latency_ms: dict[str, float]) -> None:
+    def log_latency(self, frame_index: int, time_s: float, latency_ms: dict[str, float],
+                    map_fix_age_ms: float | None = None) -> None:
         self._set_time(frame_index, time_s)
         for stage, ms in latency_ms.items():
             self.rec.log(f"{LATENCY}/{stage}", rr.Scalars(ms))
+        if map_fix_age_ms is not None:
+            self.rec.log(MAP_FIX_AGE, rr.Scalars(map_fix_age_ms))
 
     def warn(self, message: str, frame_index: int, time_s: float) -> None:
         self._set_time(frame_index, time_s)

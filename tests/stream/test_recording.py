@@ -64,9 +64,11 @@ def test_refinement_is_logged_with_its_source_inliers_and_keypoints(tmp_path):
         keypoints = None if source == "posenet" else np.array([[10.0, 20.0], [30.0, 40.0]])
         rec.log_refinement(i, i / 30, Refined(pose, source, 0 if keypoints is None else 50, keypoints=keypoints),
                            (48, 64, 3))
+        rec.log_latency(i, i / 30, {"total": 12.0}, None if source == "posenet" else 100.0 * i)
     rec.close()
     verify(path)
     frames = read_back(path)
+    assert sorted(f for f in frames["/refine/map_fix_age"] if f >= 0) == [0, 1, 3]  # poses resting on the map
     assert len([f for f in frames["/world/trajectory/refined"] if f >= 0]) == len(sources) - 1
     assert sorted(f for f in frames["/refine/inliers/map"] if f >= 0) == [0, 3]
     assert [f for f in frames["/refine/inliers/tracked"] if f >= 0] == [1]
