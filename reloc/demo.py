@@ -77,13 +77,13 @@ def _usable(model: Path) -> bool:
 
 
 def run_demo() -> int:
-    from reloc.stream.relocalize import RunOptions, load_map, report
+    from reloc.stream.relocalize import RunOptions, load_map, run_and_report
 
     scene, model = prepare()
     source = WithGroundTruth(VideoSource(scene / "test.mp4"), *read_tum(scene / "test_groundtruth.txt"))
     log.info(f"streaming {scene / 'test.mp4'} through {model} ...")
     options = RunOptions(out=DEMO_RECORDING, map=load_map(str(model), None, None))
-    code = report(load_checkpoint(model), source, options, str(model))
+    code = run_and_report(load_checkpoint(model), source, options, str(model))
     if code == 0:
         log.info(f"(demo inputs cached in {demo_dir()}; try also: python -m reloc.run {scene}:test "
                  f"--model {model} --filter none)")

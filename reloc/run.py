@@ -25,7 +25,7 @@ from reloc.posenet.checkpoint import load_checkpoint
 from reloc.posenet.predict import BACKEND_HELP, BACKENDS
 from reloc.stream.pose_filter import FilterConfig
 from reloc.stream.recording import RECORD_SIZE, VIEWERS
-from reloc.stream.relocalize import RunOptions, load_map, report
+from reloc.stream.relocalize import RunOptions, load_map, run_and_report
 from reloc.stream.sources import open_source
 from reloc.stream.tum import WithGroundTruth, read_tum
 
@@ -127,7 +127,7 @@ def main(argv: list[str] | None = None) -> int:
                       jpeg_quality=args.jpeg_quality, filter_overrides=filter_overrides(args),
                       threads=args.threads, backend=args.backend, record_size=args.record_size,
                       map=relocalization_map, live=live, latency_frames=args.latency_frames)
-    return report(ckpt, source, opts, args.model)
+    return run_and_report(ckpt, source, opts, args.model)
 
 
 def live_viewer(args: argparse.Namespace) -> str | None:

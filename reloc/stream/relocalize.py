@@ -1,6 +1,6 @@
 """The stream's library entry point (``python -m reloc.run`` is its command line): ``run`` streams a source
 through a checkpoint (PoseNet -> map refinement -> Kalman filter -> recording, trajectory, summary),
-``report`` runs it and prints what a user reads.
+``run_and_report`` runs it and prints what a user reads.
 """
 
 from __future__ import annotations
@@ -126,7 +126,7 @@ def load_map(model: str, folder: str | None, refine: str | None) -> Map | None:
     return Map.load(path, model)
 
 
-def report(ckpt: Checkpoint, source: Source, opts: RunOptions, model_name: str) -> int:
+def run_and_report(ckpt: Checkpoint, source: Source, opts: RunOptions, model_name: str) -> int:
     """Run, print the summary and where the outputs are; a failure mid-stream is one line on stderr."""
     try:
         summary, code = run(ckpt, source, opts, model_name)
