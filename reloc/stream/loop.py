@@ -102,6 +102,7 @@ class StreamResult:
     late_dropped: list[tuple[int, float]] = field(default_factory=list)  # live: (index, time) of frames lost
     map_fix_age_ms: list[float] = field(default_factory=list)  # per output pose resting on a map answer
     dropped_seen: dict[int, int] = field(default_factory=dict)  # live: drops already counted, per stage
+    map_failures: dict[str, int] = field(default_factory=dict)  # failed map localisations by cause
 
 
 def frame_errors(truth: Pose | None, **poses: Pose | None) -> dict[str, float]:
@@ -175,6 +176,8 @@ class StreamLoop:
             frames.close()
             if self.live:
                 self._count_dropped(stages, result)
+            if self.refiner is not None:
+                result.map_failures = dict(self.refiner.failures.most_common())
             source.close()
         return result
 

@@ -15,6 +15,7 @@ keeps PoseNet's pose: no frame is dropped.
 
 from __future__ import annotations
 
+from collections import Counter
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, replace
 
@@ -194,6 +195,10 @@ def pnp_covariance(obj, img, rvec, tvec, K, dist) -> tuple[np.ndarray, float]:
 
 
 NOT_LOCALISED = (None, np.zeros((0, 2)), np.zeros((0, 3)))  # MapLocalizer.localize's answer on failure
+# Why a map localisation failed: too few keypoints in the frame, too few of them matched to the retrieved
+# map images (at least min_inliers 3D points), PnP found no pose with min_inliers inliers, or the pose lies
+# far from every map camera (a wrong lens or wrong matches).
+FAILURES = ("few keypoints", "few matches", "pnp", "off the map")
 
 
 class MapLocalizer:
@@ -209,6 +214,7 @@ class MapLocalizer:
         self.optical_axes = np.stack([quat_to_rotmat(q)[:, 2] for q in the_map.quaternions])
         extent = float(np.linalg.norm(np.ptp(the_map.positions, axis=0)))
         self.max_distance = config.max_off_map * extent
+        self.last_failure: str | None = None
 
     def working_view(self, rgb: np.ndarray, camera: Camera) -> tuple[np.ndarray, Camera]:
         """The frame as matching and tracking see it: grey, at most ``max_width`` wide, with its camera."""
@@ -228,23 +234,33 @@ class MapLocalizer:
 
     def localize(self, grey_image: np.ndarray, camera: Camera, feature: np.ndarray,
                  prior: Pose | None = None) -> tuple[PnPSolution | None, np.ndarray, np.ndarray]:
-        """(solution or None, its inlier keypoints, their 3D points) at the working resolution."""
+        """(solution or None, its inlier keypoints, their 3D points) at the working resolution. On failure
+        ``last_failure`` names why (one of ``FAILURES``), for the thread that called it."""
+        self.last_failure = None
         query = self.extract(grey_image)
+        if len(query) < self.config.min_inliers:
+            return self._failed("few keypoints")
         rows = np.concatenate([self.map.rows(i) for i in self.candidate_images(feature, prior)])
         m = match(query.descriptors, self.descriptors[rows])
-        if len(m) == 0:
-            return NOT_LOCALISED
         points = self.map.point_index[rows[m[:, 1]]]
         # one 2D keypoint per 3D point: the same point is often matched through several map images
         _, first = np.unique(points, return_index=True)
+        if len(first) < self.config.min_inliers:
+            return self._failed("few matches")
         xy, xyz = query.xy[m[first, 0]], self.map.points3D[points[first]]
         solution = solve_pnp(xy, xyz, camera, self.config)
         other_lens = with_estimated_focal(xy, xyz, camera, self.config, solution)
         if other_lens is not None:
             solution, camera = other_lens, other_lens.camera
-        if solution is None or not self.near_the_map(solution.pose):
-            return NOT_LOCALISED
+        if solution is None:
+            return self._failed("pnp")
+        if not self.near_the_map(solution.pose):
+            return self._failed("off the map")
         return solution, xy[solution.inliers], xyz[solution.inliers]
+
+    def _failed(self, why: str) -> tuple:
+        self.last_failure = why
+        return NOT_LOCALISED
 
     def near_the_map(self, pose: Pose) -> bool:
         return float(np.min(np.linalg.norm(self.map.positions - pose.position, axis=1))) <= self.max_distance
@@ -346,6 +362,7 @@ class Refiner:
         self.last_pose: Pose | None = None  # the last geometric pose of this segment (a retrieval prior)
         self.fix_time_s: float | None = None  # the frame time of the map answer the track rests on
         self.lens: Camera | None = None  # the focal length map localisation found, when not the frame's
+        self.failures: Counter[str] = Counter()  # failed map localisations by cause (FAILURES)
 
     def close(self) -> None:
         if self.worker is not None:
@@ -433,6 +450,7 @@ class Refiner:
         job, self.job = self.job, None
         carried: Carried | None = job.result.result()
         if carried is None:
+            self.failures[self.localizer.last_failure] += 1
             return None, None
         fix = carried.fix
         late = LateFix(job.time_s, Refined(fix.pose, "map", len(fix.inliers), fix.position_cov,
@@ -458,6 +476,7 @@ class Refiner:
         job, self.job = self.job, None
         solution, xy, xyz = job.result.result()
         if solution is None:
+            self.failures[self.localizer.last_failure] += 1  # the worker is idle: no other call ran since
             return None
         if solution.camera is not None:  # a zoomed or unknown camera: track with its lens from now on
             self.lens = camera = solution.camera

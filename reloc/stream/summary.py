@@ -15,8 +15,9 @@ from reloc.stream.timing import summarise
 # Always present in the JSON summary (null where not applicable, e.g. errors without ground truth).
 # "dropped": frames that could not be decoded; "frames_late_dropped": live, frames that arrived while an
 # earlier one was processed; latency_ms.<stage>: p50 / p95 / p99 / max (live, "total" runs from a frame's
-# arrival to its pose); map_fix_age_ms: how old the map answer under each refined pose was.
-SUMMARY_KEYS = ("frames", "dropped", "frames_late_dropped", "fps", "latency_ms", "map_fix_age_ms",
+# arrival to its pose); map_fix_age_ms: how old the map answer under each refined pose was; map_failures:
+# failed map localisations by cause (reloc.stream.refine.FAILURES).
+SUMMARY_KEYS = ("frames", "dropped", "frames_late_dropped", "fps", "latency_ms", "map_fix_age_ms", "map_failures",
                 "position_median_raw", "position_median_filtered", "rotation_median_raw",
                 "rotation_median_filtered")
 
@@ -81,6 +82,7 @@ def build_summary(result: StreamResult, source: str, model: str, units: str, fil
         "fps": n / result.wall_s if result.wall_s > 0 else 0.0,
         "latency_ms": result.timer.percentiles(),
         "map_fix_age_ms": summarise(result.map_fix_age_ms) if result.map_fix_age_ms else None,
+        "map_failures": result.map_failures,  # failed map localisations by cause (refine.FAILURES)
         **accuracy(result.records),
         "units": units,
         "filter": filter_name,
@@ -123,6 +125,8 @@ def format_summary(s: dict) -> str:
                              f"{s[f'rotation_median_{kind}']:.2f}°, jitter {s[f'position_jitter_{kind}'] or 0:.3f} {u}")
     if s.get("refine", "none") != "none":
         lines.append("pose sources: " + ", ".join(f"{k} {v:.0%}" for k, v in s["source_share"].items()))
+        if s.get("map_failures"):
+            lines.append("map localisation failed: " + ", ".join(f"{k} {n}" for k, n in s["map_failures"].items()))
     return "\n".join(lines)
 
 

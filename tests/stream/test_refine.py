@@ -278,3 +278,21 @@ def test_a_live_refiner_never_waits_for_the_map_and_hands_its_answer_back_late(p
     for out, truth in zip(outs[first:], poses[first:]):
         assert out.source in ("map", "tracked") and position_error(out.pose, truth) < 0.02
         assert out.fix_time_s == 0.0  # every pose since rests on frame 0's answer
+
+
+def test_a_failed_map_localisation_names_its_cause(plane_map):
+    """Blank frame: too few keypoints; another place: too few matches (or no PnP pose); the refiner counts
+    the causes for the summary."""
+    refiner = Refiner(plane_map, extent=10.0, config=RefineConfig())
+    localizer, feature = refiner.localizer, np.eye(1, 16, 3, dtype=np.float32)[0]
+    blank = np.full((H, W), 128, np.uint8)
+    assert localizer.localize(blank, Camera(K), feature)[0] is None
+    assert localizer.last_failure == "few keypoints"
+    elsewhere = cv2.cvtColor(render(texture(seed=5), camera_pose(0.0)), cv2.COLOR_RGB2GRAY)
+    assert localizer.localize(elsewhere, Camera(K), feature)[0] is None
+    assert localizer.last_failure in ("few matches", "pnp")
+    here = cv2.cvtColor(render(texture(), camera_pose(0.0)), cv2.COLOR_RGB2GRAY)
+    assert localizer.localize(here, Camera(K), feature)[0] is not None and localizer.last_failure is None
+
+    out = refiner.step(np.full((H, W, 3), 128, np.uint8), camera_pose(0.0), feature, True, K)
+    assert out.source == "posenet" and refiner.failures == {"few keypoints": 1}
