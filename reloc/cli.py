@@ -7,8 +7,8 @@
 option; an ``OSError``: a missing file, an output that cannot be written, a full disk) into one
 ``error: ...`` line and exit code 2; anything else (a bug, e.g. a numpy ValueError) into one line naming
 the log file that holds the traceback; Ctrl-C into a quiet exit 130. This module imports only the
-standard library and reloc.errors (reloc.log when a command starts): it is loaded before torch so that Ctrl-C during start-up is quiet too
-(see ``quiet_interrupts_until_main``).
+standard library and reloc.errors (reloc.log when a command starts): it is loaded before torch so that
+Ctrl-C during start-up is quiet too (see ``quiet_interrupts_until_main``).
 """
 
 from __future__ import annotations

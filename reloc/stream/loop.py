@@ -101,7 +101,6 @@ class StreamResult:
     timer: StageTimer = field(default_factory=StageTimer)
     late_dropped: list[tuple[int, float]] = field(default_factory=list)  # live: (index, time) of frames lost
     map_fix_age_ms: list[float] = field(default_factory=list)  # per output pose resting on a map answer
-    dropped_seen: dict[int, int] = field(default_factory=dict)  # live: drops already counted, per stage
     map_failures: dict[str, int] = field(default_factory=dict)  # failed map localisations by cause
 
 
@@ -140,7 +139,6 @@ class StreamLoop:
         self.predictor.warm_up()
         if self.live:
             frames = NewestOnly(source if source.realtime else paced(source), lambda f: (f.index, f.time_s))
-            stages = (frames,)
         else:
             frames = Prefetcher(self._predicted(source))
         bar = progress(total=source.length, desc="streaming", unit="frame", leave=False)
@@ -157,7 +155,7 @@ class StreamLoop:
                         break
                     bar.update(1)
                     if self.live:
-                        self._count_dropped(stages, result)
+                        self._count_dropped(frames.dropped, result)
                     if prediction is None:
                         result.dropped.append(f"skipped frame {frame.index}: {frame.error}")
                         self._warn(result.dropped[-1], frame)
@@ -175,7 +173,7 @@ class StreamLoop:
             bar.close()
             frames.close()
             if self.live:
-                self._count_dropped(stages, result)
+                self._count_dropped(frames.dropped, result)
             if self.refiner is not None:
                 result.map_failures = dict(self.refiner.failures.most_common())
             source.close()
@@ -184,18 +182,11 @@ class StreamLoop:
     def _newest(self, frames) -> tuple[SourceFrame | None, Prediction | None]:
         """Live: the newest frame and its prediction, made here (a dropped frame costs no inference)."""
         frame = next(frames, None)
-        if frame is None or frame.rgb is None:
-            return frame, None
-        return frame, self.predictor.predict_center([frame.rgb])[0]
+        return frame, None if frame is None else self._predict(frame)
 
-    def _count_dropped(self, stages: tuple[NewestOnly, ...], result: StreamResult) -> None:
-        """Live: the frames the stages dropped since the last call, in the result and the recording."""
-        new = []
-        for k, stage in enumerate(stages):
-            seen = result.dropped_seen.get(k, 0)
-            new += stage.dropped[seen:]
-            result.dropped_seen[k] = seen + len(stage.dropped[seen:])
-        for index, time_s in sorted(new):
+    def _count_dropped(self, dropped: list[tuple[int, float]], result: StreamResult) -> None:
+        """Live: the frames the reader dropped since the last call, in the result and the recording."""
+        for index, time_s in dropped[len(result.late_dropped):]:
             result.late_dropped.append((index, time_s))
             if self.recorder is not None:
                 self.recorder.warn(f"frame {index} dropped: it arrived while an earlier frame was processed",
@@ -204,7 +195,10 @@ class StreamLoop:
     def _predicted(self, frames: Source):
         """(frame, PoseNet's prediction), or (frame, None) for a frame that could not be read."""
         for frame in frames:
-            yield frame, None if frame.rgb is None else self.predictor.predict_center([frame.rgb])[0]
+            yield frame, self._predict(frame)
+
+    def _predict(self, frame: SourceFrame) -> Prediction | None:
+        return None if frame.rgb is None else self.predictor.predict_center([frame.rgb])[0]
 
     def _warn(self, message: str, frame: SourceFrame) -> None:
         logger(__name__).warning(message)

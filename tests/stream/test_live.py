@@ -13,13 +13,15 @@ from reloc.stream.prefetch import NewestOnly
 from reloc.stream.sources import SourceFrame, paced
 
 
-def test_a_consumer_slower_than_the_source_gets_the_newest_items_and_the_rest_are_counted():
-    def items():
-        for i in range(30):
-            time.sleep(0.002)
-            yield i
+def arriving(n: int, every_s: float):
+    """0, 1, ..., n - 1, one every ``every_s`` seconds (a source at its own pace)."""
+    for i in range(n):
+        time.sleep(every_s)
+        yield i
 
-    newest = NewestOnly(items())
+
+def test_a_consumer_slower_than_the_source_gets_the_newest_items_and_the_rest_are_counted():
+    newest = NewestOnly(arriving(30, 0.002))
     taken = []
     for item in newest:
         taken.append(item)
@@ -31,12 +33,7 @@ def test_a_consumer_slower_than_the_source_gets_the_newest_items_and_the_rest_ar
 
 
 def test_a_fast_consumer_loses_nothing():
-    def items():
-        for i in range(10):
-            time.sleep(0.01)
-            yield i
-
-    newest = NewestOnly(items())
+    newest = NewestOnly(arriving(10, 0.01))
     assert list(newest) == list(range(10)) and newest.dropped == []
 
 
