@@ -54,6 +54,7 @@ def why_unwritable(path: Path, error: BaseException) -> str:
     """An OSError's own reason, or for writers that hide it the disk's state."""
     if isinstance(error, OSError) and error.strerror:
         return error.strerror[0].lower() + error.strerror[1:]
-    if disk_nearly_full(path):
-        return f"no space left on device ({free_bytes(path) / 2**10:.0f} KiB free)"
+    free = free_bytes(path)
+    if free is not None and free < NEARLY_FULL_BYTES:
+        return f"no space left on device ({free / 2**10:.0f} KiB free)"
     return f"{type(error).__name__}: {str(error).splitlines()[0] if str(error) else ''}".rstrip(": ")

@@ -320,21 +320,22 @@ class ChainModel:
     unverifiable: list[tuple[str, str]]
 
 
-def map_and_repair(run: Labelling, db: Path, out_dir: Path, ordered: bool, tag: str = "",
+def map_and_repair(run: Labelling, db: Path, out_dir: Path, tag: str = "",
                    calibrate: bool = True) -> Mapped:
     """Map, then :func:`repair`. ``tag`` suffixes the stage names of a second pass; ``calibrate``:
     estimate the focal length first."""
     with run.stages.stage(f"mapping{tag}", len(run.names), "image") as bar:  # SfmError: label() names the source
         model, models = reconstruct(db, run.images, out_dir, run.cfg.sfm, run.names, progress=bar.update,
                                     calibrate=calibrate)
-    return Mapped(model, models, repair(run, db, model, ordered, tag))
+    return Mapped(model, models, repair(run, db, model, tag))
 
 
-def repair(run: Labelling, db: Path, model, ordered: bool, tag: str = "") -> dict[str, str]:
+def repair(run: Labelling, db: Path, model, tag: str = "") -> dict[str, str]:
     """On time-ordered input drop the stretched runs and the frames that jump away from their neighbours;
     grow every missing frame back from its registered neighbours; drop those that still jump. Returns
     {name: reason}; the checks get the stretched runs."""
     names, cfg = run.names, run.cfg
+    ordered = run.checks.time_ordered
     jumps = ordered and cfg.speed_factor > 0
     if ordered:
         stretched = sequence.stretched_runs(model, names)
@@ -372,7 +373,7 @@ def refold(run: Labelling, db: Path, chain: ChainModel, folds: list) -> tuple[Ma
     closures that hold keep the chain from drifting. If that folds too, keep the chain model; it has no
     loop closures and may drift, so its use counts as an inconsistency (the folds are returned as steps)."""
     checked_db = database.without_pairs(db, run.work / "checked.db", chain.unverifiable)
-    checked = map_and_repair(run, checked_db, run.work / "models_checked", True, "/checked", calibrate=False)
+    checked = map_and_repair(run, checked_db, run.work / "models_checked", "/checked", calibrate=False)
     again = neighbours.disagreements_with_neighbours(db, checked.model, run.names, run.cfg.sfm.min_num_matches)
     used = {"folds_in_full_model": sequence.steps_report(folds),
             "unverifiable_pairs_dropped": len(chain.unverifiable),
@@ -381,7 +382,7 @@ def refold(run: Labelling, db: Path, chain: ChainModel, folds: list) -> tuple[Ma
         run.checks.checked_pairs_model_used = used
         return checked, []
     run.checks.chain_model_used = used
-    rejected = repair(run, chain.database, chain.models[0], True, "/chain")
+    rejected = repair(run, chain.database, chain.models[0], "/chain")
     words = "folds every model with loop closures (the neighbours' chain, which may drift, was kept) by"
     return Mapped(chain.models[0], chain.models, rejected), [replace(f, turn_words=words) for f in folds]
 
@@ -426,7 +427,7 @@ def build_dataset(source: Path, tmp: Path, cfg: LabelConfig, test_source: Path |
     chain = verify_against_chain(run, db) if ordered else None
     fold_steps = []
 
-    mapped = map_and_repair(run, db, work / "models", ordered)
+    mapped = map_and_repair(run, db, work / "models")
     if (ordered and (folds := neighbours.disagreements_with_neighbours(db, mapped.model, names, o.min_num_matches))
             and chain.models[0].num_reg_images() >= mapped.model.num_reg_images()):
         mapped, fold_steps = refold(run, db, chain, folds)
