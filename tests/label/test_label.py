@@ -506,10 +506,12 @@ def test_existing_output_is_not_overwritten(tmp_path, rooftop):
 # ----------------------------------------------------------------------------- look-alikes
 def test_an_orbit_of_a_symmetric_object_is_refused_naming_the_folded_steps(tmp_path):
     """A four-fold symmetric object on a repeated floor (reloc/synthetic/orbit.py): views 90° apart match
-    better than neighbours, and structure from motion folds the orbit by about a quarter turn (written
-    anyway with --allow-inconsistent, the poses are off by up to half the extent and 98°). reloc.label
-    refuses: it lists the steps between consecutive frames that break a hand-held camera's bounds (each one
-    beyond its stated bound, the fold a near quarter turn), says how to go on, and writes nothing."""
+    better than neighbours, and structure from motion folds the orbit (written anyway with
+    --allow-inconsistent, the poses are off by up to half the extent and 98°). reloc.label refuses: it lists
+    the steps between consecutive frames that break a hand-held camera's bounds (each one beyond its stated
+    bound, at least one of them a turn), says how to go on, and writes nothing. How far the fold turns
+    depends on the CPU's last bits, which SfM amplifies on this scene: a quarter turn (87-106°) on an
+    AVX-512 Xeon with its own and with AVX2 kernels, 25-70° on CI's machine; so the size is not asserted."""
     import re
 
     from reloc.synthetic import orbit as synth_orbit
@@ -538,5 +540,5 @@ def test_an_orbit_of_a_symmetric_object_is_refused_naming_the_folded_steps(tmp_p
             assert float(value) > float(bound), step
             if angle:
                 turns.append(float(value))
-    assert any(abs(t - 90) < 20 for t in turns), turns  # the fold: views a quarter turn apart confused
+    assert turns, steps  # the fold shows as a turn no hand-held camera makes between two frames
     assert not out.exists() and not leftovers(tmp_path)
