@@ -24,6 +24,10 @@ bench-rooftop:
 bench-run:
     {{py}} pipelines/bench_run.py
 
+# real captures of other places (docs/devset.md; NAMES=lab_room is the held-out one): train, stream the test split
+bench-devset NAMES="desk_bottle,beer,fox" *ARGS:
+    {{py}} pipelines/devset.py --names {{NAMES}} {{ARGS}}
+
 # the rooftop test stretches through reloc.run with the map: PoseNet raw / filtered, refined, fused
 bench-filter:
     {{py}} pipelines/rooftop_filter.py

@@ -12,7 +12,7 @@ import json
 import sys
 import time
 
-from reloc.cli import add_quiet, parse, positive_int, run_main
+from reloc.cli import add_quiet, parse, positive_float, positive_int, run_main
 from reloc.stream.map_store import MAP_META, MapConfig, build_map_for_model, folder_bytes
 
 
@@ -25,6 +25,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--model", required=True, help="checkpoint (model.pt) the map belongs to")
     p.add_argument("--out", help="map folder (default: map/ beside the model)")
     p.add_argument("--max-keypoints", type=positive_int, default=d.max_keypoints, help="SIFT keypoints per image")
+    p.add_argument("--contrast-threshold", type=positive_float, default=d.contrast_threshold,
+                   help="SIFT's contrast threshold (OpenCV's scale, its default 0.04; lower finds more keypoints "
+                   "in flat scenes); default: chosen for the scene from its training images")
     add_quiet(p)
     return p
 
@@ -34,9 +37,12 @@ def main(argv: list[str] | None = None) -> int:
     atomically, so an interrupted build leaves none."""
     args = parse(build_parser(), argv)
     t0 = time.perf_counter()
-    folder = build_map_for_model(args.dataset, args.model, args.out, MapConfig(max_keypoints=args.max_keypoints))
+    config = MapConfig(max_keypoints=args.max_keypoints, contrast_threshold=args.contrast_threshold)
+    folder = build_map_for_model(args.dataset, args.model, args.out, config)
     info = json.loads((folder / MAP_META).read_text())
-    print(f"wrote {folder}: {info['n_points3D']} points, {info['n_observations']} observations, "
+    print(f"wrote {folder}: {info['n_points3D']} points, {info['n_observations']} observations "
+          f"({info['points_per_image_median']:.0f} points per image, median; SIFT contrast threshold "
+          f"{info['config']['contrast_threshold']}), "
           f"{folder_bytes(folder) / 2**20:.1f} MiB, {time.perf_counter() - t0:.0f} s")
     return 0
 

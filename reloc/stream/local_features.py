@@ -28,11 +28,17 @@ def grey(rgb: np.ndarray) -> np.ndarray:
     return rgb if rgb.ndim == 2 else cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
 
 
-class LocalFeatureExtractor:
-    """SIFT keypoints (at most ``max_keypoints``, the strongest) and their RootSIFT descriptors."""
+OPENCV_CONTRAST_THRESHOLD = 0.04  # OpenCV's default, and what maps without a stored threshold were built with
 
-    def __init__(self, max_keypoints: int = 1024):
-        self._sift = cv2.SIFT_create(nfeatures=max_keypoints)
+
+class LocalFeatureExtractor:
+    """SIFT keypoints (at most ``max_keypoints``, the strongest by response) and their RootSIFT descriptors.
+    A low ``contrast_threshold`` adapts to the scene by itself: a textured image still keeps its strongest
+    ``max_keypoints`` (the weak extra candidates are cut by response), a low-contrast one keeps keypoints
+    the default threshold would have dropped."""
+
+    def __init__(self, max_keypoints: int = 1024, contrast_threshold: float = OPENCV_CONTRAST_THRESHOLD):
+        self._sift = cv2.SIFT_create(nfeatures=max_keypoints, contrastThreshold=contrast_threshold)
 
     def __call__(self, rgb: np.ndarray) -> LocalFeatures:
         keypoints, desc = self._sift.detectAndCompute(grey(rgb), None)

@@ -18,7 +18,7 @@ import json
 import shutil
 import tempfile
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import cv2
@@ -30,9 +30,15 @@ from reloc.datasets import Dataset, Intrinsics, open_dataset
 from reloc.datasets.lens import Camera, dataset_camera
 from reloc.errors import RelocError, output_error
 from reloc.geometry import Pose, skew
-from reloc.log import progress
+from reloc.log import logger, progress
 from reloc.posenet.preprocess import load_rgb
-from reloc.stream.local_features import LocalFeatureExtractor, LocalFeatures, match, nearest_by_cosine
+from reloc.stream.local_features import (
+    OPENCV_CONTRAST_THRESHOLD,
+    LocalFeatureExtractor,
+    LocalFeatures,
+    match,
+    nearest_by_cosine,
+)
 
 MAP_ARRAYS = "map.npz"
 MAP_META = "map.json"
@@ -47,6 +53,9 @@ class MapError(RelocError):
 @dataclass(frozen=True)
 class MapConfig:
     max_keypoints: int = 1024  # SIFT keypoints per image
+    # SIFT's contrast threshold, for the map and its queries alike; None: chosen for the scene
+    # (scene_contrast_threshold), and stored in the map
+    contrast_threshold: float | None = None
     max_width: int = 640  # images are downscaled to at most this width before detection
     temporal_neighbours: int = 3  # each image is matched with the next N in time ...
     retrieval_neighbours: int = 5  # ... and with its N nearest by the model's feature
@@ -246,6 +255,28 @@ def build_points(labels: np.ndarray, image_of: np.ndarray, normalised: np.ndarra
     return point_of, np.array(points, dtype=np.float64).reshape(-1, 3)
 
 
+CONTRAST_LADDER = (OPENCV_CONTRAST_THRESHOLD, 0.02, 0.01)  # tried in this order (docs/experiments.md)
+LADDER_SAMPLE = 20  # training images the choice looks at
+
+
+def scene_contrast_threshold(frames: list, size: tuple[int, int], max_keypoints: int) -> float:
+    """The highest threshold of ``CONTRAST_LADDER`` at which the median of a sample of the training images
+    fills its ``max_keypoints``, else the lowest: a textured scene keeps OpenCV's default (and its speed),
+    a flat or dim one gets the keypoints PnP needs. Lower thresholds cost detection time (+40 % at 0.01 on a
+    flat scene) and found no more where the budget was already full."""
+    sample = [frames[i] for i in np.linspace(0, len(frames) - 1, min(LADDER_SAMPLE, len(frames))).astype(int)]
+    images = [resized(load_rgb(f.image_path), size) for f in sample]
+    for threshold in CONTRAST_LADDER:
+        extract = LocalFeatureExtractor(max_keypoints, threshold)
+        median = np.median([len(extract(image)) for image in images])
+        if median >= max_keypoints:
+            break
+    if threshold != CONTRAST_LADDER[0]:
+        logger(__name__).info(f"map: a flat or dim scene; SIFT contrast threshold {threshold} (median "
+                              f"{median:.0f} keypoints per image)")
+    return threshold
+
+
 def build_map(dataset: Dataset, retrieval: np.ndarray, config: MapConfig = MapConfig(),
               model_sha256: str = "") -> Map:
     """Triangulate the map of ``dataset`` (its training split) at its known poses. ``retrieval``: the
@@ -257,7 +288,9 @@ def build_map(dataset: Dataset, retrieval: np.ndarray, config: MapConfig = MapCo
     first = load_rgb(frames[0].image_path)
     size = working_size(first.shape[1], first.shape[0], config.max_width)
     camera = dataset_camera(dataset).at_size(*size)
-    extract = LocalFeatureExtractor(config.max_keypoints)
+    if config.contrast_threshold is None:
+        config = replace(config, contrast_threshold=scene_contrast_threshold(frames, size, config.max_keypoints))
+    extract = LocalFeatureExtractor(config.max_keypoints, config.contrast_threshold)
     feats = [extract(resized(load_rgb(f.image_path), size))
              for f in progress(frames, desc="map: features", leave=False)]
     normalised = [camera.normalised(f.xy) for f in feats]
@@ -284,6 +317,7 @@ def build_map(dataset: Dataset, retrieval: np.ndarray, config: MapConfig = MapCo
     info = {"model_sha256": model_sha256, "dataset": str(dataset.root), "split": dataset.split,
             "config": asdict(config), "n_pairs": len(pairs), "n_points3D": len(points),
             "n_observations": int(kept.sum()),
+            "points_per_image_median": float(np.median(np.diff(new_offsets))),
             "seconds": {"features": round(t_features, 2), "matching": round(t_matching, 2),
                         "triangulation": round(time.perf_counter() - t0 - t_features - t_matching, 2)}}
     return Map([f.name for f in frames], camera, np.stack([p.position for p in poses]),

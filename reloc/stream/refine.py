@@ -26,7 +26,13 @@ from reloc.colmap import load_pycolmap
 from reloc.datasets import Intrinsics
 from reloc.datasets.lens import Camera
 from reloc.geometry import Pose, pose_from_world_to_camera, position_error, quat_to_rotmat, rotation_error_deg
-from reloc.stream.local_features import LocalFeatureExtractor, grey, match, nearest_by_cosine
+from reloc.stream.local_features import (
+    OPENCV_CONTRAST_THRESHOLD,
+    LocalFeatureExtractor,
+    grey,
+    match,
+    nearest_by_cosine,
+)
 from reloc.stream.map_store import Map, resized, working_size
 from reloc.stream.pose_filter import MeasurementNoise
 
@@ -53,7 +59,7 @@ class RefineConfig:
     gate_fraction: float = 0.25  # disagreement with PoseNet beyond this fraction of the scene extent ...
     gate_deg: float = 45.0  # ... or these many degrees: localise against the map
     max_width: int = 640  # frames are downscaled to at most this width for matching and tracking
-    max_off_map: float = 0.25  # a map pose farther than this fraction of the map's extent from every map
+    max_off_map: float = 0.5  # a map pose farther than this fraction of the map's extent from every map
     #                            camera is refused (wrong intrinsics or wrong matches put it far outside)
     covariance_inflation: float = 3.0  # the linearised PnP covariance is optimistic (map and match errors)
     lens_gain: float = 1.25  # a pose with the focal length estimated (P4Pf) replaces the map lens's when it
@@ -209,7 +215,8 @@ class MapLocalizer:
         self.map = the_map
         self.config = config
         info = the_map.info.get("config", {})
-        self.extract = LocalFeatureExtractor(info.get("max_keypoints", 1024))
+        self.extract = LocalFeatureExtractor(info.get("max_keypoints", 1024),
+                                             info.get("contrast_threshold", OPENCV_CONTRAST_THRESHOLD))
         self.descriptors = the_map.descriptors.astype(np.float32)
         self.optical_axes = np.stack([quat_to_rotmat(q)[:, 2] for q in the_map.quaternions])
         extent = float(np.linalg.norm(np.ptp(the_map.positions, axis=0)))
@@ -292,6 +299,9 @@ class Tracker:
         self.solution = solution  # the pose of ``image``
 
     def track(self, image: np.ndarray, camera: Camera) -> PnPSolution | None:
+        if image.shape != self.image.shape:  # photos of several sizes: nothing to follow between them
+            self.reset()
+            return None
         c = self.config
         lk = {"winSize": (c.klt_window, c.klt_window), "maxLevel": c.klt_levels,
               "criteria": (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 20, 0.03)}

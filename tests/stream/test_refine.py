@@ -14,7 +14,12 @@ import pytest
 from reloc.datasets import Dataset, Frame, Intrinsics
 from reloc.datasets.lens import Camera
 from reloc.geometry import Pose, position_error, rotation_error_deg, rotmat_to_quat
-from reloc.stream.local_features import LocalFeatureExtractor, match, nearest_by_cosine
+from reloc.stream.local_features import (
+    OPENCV_CONTRAST_THRESHOLD,
+    LocalFeatureExtractor,
+    match,
+    nearest_by_cosine,
+)
 from reloc.stream.map_store import Map, MapConfig, MapError, build_map
 from reloc.stream.refine import RefineConfig, Refiner, Tracker, solve_pnp, with_estimated_focal
 
@@ -50,15 +55,20 @@ def render(tex: np.ndarray, pose: Pose, intrinsics: Intrinsics = K) -> np.ndarra
     half = tex.shape[0] / 2
     s = TEXTURE_PX_PER_UNIT
     texture_to_plane = np.array([[1 / s, 0, -half / s], [0, 1 / s, -half / s], [0, 0, 1]])
-    grey = cv2.warpPerspective(tex, plane_to_image @ texture_to_plane, (W, H), flags=cv2.INTER_LINEAR)
+    size = (intrinsics.width, intrinsics.height)
+    grey = cv2.warpPerspective(tex, plane_to_image @ texture_to_plane, size, flags=cv2.INTER_LINEAR)
     return cv2.cvtColor(grey, cv2.COLOR_GRAY2RGB)
 
 
 @pytest.fixture(scope="module")
 def plane_map(tmp_path_factory) -> Map:
     """A map of 8 views along x, triangulated at their known poses."""
-    folder = tmp_path_factory.mktemp("plane")
-    tex = texture()
+    return map_of_views(tmp_path_factory.mktemp("plane"), texture())
+
+
+def map_of_views(folder, tex: np.ndarray, config: MapConfig | None = None) -> Map:
+    """8 views of ``tex`` along x, written to ``folder`` and triangulated at their known poses."""
+    folder.mkdir(parents=True, exist_ok=True)
     frames = []
     for i, x in enumerate(np.linspace(-0.8, 0.8, 8)):
         pose = camera_pose(x, 0.1 * np.sin(i), 3 * np.cos(i))
@@ -66,7 +76,7 @@ def plane_map(tmp_path_factory) -> Map:
         cv2.imwrite(str(path), cv2.cvtColor(render(tex, pose), cv2.COLOR_RGB2BGR))
         frames.append(Frame(path, pose, path.name, K))
     retrieval = np.eye(8, 16, dtype=np.float32)  # retrieval by image index (each image its own direction)
-    return build_map(Dataset(folder, "synthetic", "train", frames), retrieval, MapConfig(),
+    return build_map(Dataset(folder, "synthetic", "train", frames), retrieval, config or MapConfig(),
                      model_sha256="0" * 64)
 
 
@@ -194,6 +204,19 @@ def test_tracker_gives_up_on_a_blank_frame(plane_map):
     assert not refiner.tracker.active
 
 
+def test_a_frame_of_another_size_is_localised_not_tracked(plane_map):
+    """Photo folders mix sizes (a held-out capture had widths 741-750): Lucas-Kanade cannot follow points
+    between images of two sizes, so the tracker lets go and the frame goes to the map."""
+    refiner = Refiner(plane_map, extent=10.0, config=RefineConfig(latency_frames=0))
+    feature = np.eye(1, 16, 3, dtype=np.float32)[0]
+    refiner.step(render(texture(), camera_pose(0.0)), camera_pose(0.0), feature, True, K)
+    assert refiner.tracker.active
+    wider = Intrinsics(K.fx, K.fy, K.cx + 8, K.cy, W + 16, H)
+    truth = camera_pose(0.02)
+    out = refiner.step(render(texture(), truth, wider), camera_pose(0.3), feature, False, wider)
+    assert out.source == "map" and position_error(out.pose, truth) < 0.02
+
+
 def test_delayed_map_localisation_gives_the_same_poses_every_run(plane_map):
     """With a worker thread the map's answer is taken up a fixed number of frames later: the poses do not
     depend on how fast the worker was."""
@@ -296,3 +319,23 @@ def test_a_failed_map_localisation_names_its_cause(plane_map):
 
     out = refiner.step(np.full((H, W, 3), 128, np.uint8), camera_pose(0.0), feature, True, K)
     assert out.source == "posenet" and refiner.failures == {"few keypoints": 1}
+
+
+def test_a_low_contrast_scene_is_mapped_and_localised(tmp_path):
+    """The texture squeezed into 30 grey levels (a flat, dim surface): with OpenCV's default SIFT contrast
+    threshold the map and the query find too few keypoints and nothing is localised; with the map's
+    default threshold (stored in the map, so queries detect as the map did) the view is localised."""
+    flat = (113 + texture() / 255.0 * 30).astype(np.uint8)
+    here = camera_pose(0.1)
+    query = cv2.cvtColor(render(flat, here), cv2.COLOR_RGB2GRAY)
+    feature = np.eye(1, 16, 4, dtype=np.float32)[0]
+
+    opencv_default = MapConfig(contrast_threshold=OPENCV_CONTRAST_THRESHOLD)
+    before = Refiner(map_of_views(tmp_path / "before", flat, opencv_default), 10.0).localizer
+    assert before.localize(query, Camera(K), feature)[0] is None and before.last_failure == "few keypoints"
+
+    flat_map = map_of_views(tmp_path / "after", flat)
+    assert flat_map.info["config"]["contrast_threshold"] < OPENCV_CONTRAST_THRESHOLD
+    after = Refiner(flat_map, 10.0).localizer
+    solution = after.localize(query, Camera(K), feature)[0]
+    assert solution is not None and position_error(solution.pose, here) < 0.02

@@ -1,0 +1,124 @@
+"""The refined stream on places it was not tuned on: each development capture (docs/devset.md; real captures
+of other places, kept outside the repository for their licences) gets a fixed train/test split, is trained
+with `reloc.train` defaults, and its test frames are streamed through `reloc.run` with the map:
+
+    python pipelines/devset.py [--root ../devdata] [--names desk_bottle,beer,fox] [--out runs/devset]
+                               [--skip-train]   # reuse the models, build their maps again
+
+The captures stay as they came: each is seen through OUT/NAME/data, a folder of links to its images and
+pose files plus the split (train.txt / test.txt). The split, in capture order (names in natural order), puts
+every fourth block of five frames in test. Prints (and writes to OUT/table.md) one row per capture: PoseNet
+alone, refined and fused medians (also as % of the scene extent), the share of each pose source, the map's
+failures by cause, and ms per frame, with the CPU model. `lab_room` is held out: pass it by name, once,
+after tuning is frozen.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from common import ROOT  # also puts the project root on sys.path
+
+from reloc.datasets import open_dataset
+from reloc.posenet.checkpoint import load_checkpoint
+
+TUNING = ("desk_bottle", "beer", "fox")
+POSE_FILES = ("images", "sparse", "transforms.json")
+BLOCK, PERIOD = 5, 4  # blocks of five frames; every fourth block is test
+
+
+def natural_key(name: str) -> list:
+    return [int(part) if part.isdigit() else part for part in re.split(r"(\d+)", name)]
+
+
+def split_view(capture: Path, view: Path) -> Path:
+    """A folder of links to ``capture``'s images and poses plus train.txt / test.txt."""
+    view.mkdir(parents=True, exist_ok=True)
+    for name in POSE_FILES:
+        if (capture / name).exists() and not (view / name).exists():
+            (view / name).symlink_to((capture / name).resolve())
+    names = sorted((f.name for f in open_dataset(view, "all").frames), key=natural_key)
+    test = [n for i, n in enumerate(names) if (i // BLOCK) % PERIOD == PERIOD - 1]
+    train = [n for n in names if n not in set(test)]
+    (view / "train.txt").write_text("\n".join(train) + "\n")
+    (view / "test.txt").write_text("\n".join(test) + "\n")
+    return view
+
+
+def reloc(*args: str) -> None:
+    subprocess.run([sys.executable, "-m", *args, "--quiet"], cwd=ROOT, check=True)
+
+
+def evaluate(name: str, capture: Path, out: Path, skip_train: bool) -> dict:
+    view = split_view(capture, out / "data")
+    model = out / "model.pt"
+    started = time.perf_counter()
+    if skip_train and model.is_file():
+        reloc("reloc.map", str(view), "--model", str(model))  # the map's settings may have changed
+    else:
+        reloc("reloc.train", str(view), "--out", str(out))
+    train_min = (time.perf_counter() - started) / 60
+    summary = out / "summary.json"
+    reloc("reloc.run", f"{view}:test", "--model", str(model), "--no-recording", "--summary", str(summary))
+    s = json.loads(summary.read_text())
+    extent = float(load_checkpoint(model).meta["scene"]["extent"])
+    return {"name": name, "summary": s, "extent": extent, "train_min": train_min,
+            "frames": (len(open_dataset(view, "train").frames), len(open_dataset(view, "test").frames))}
+
+
+def row(r: dict) -> str:
+    s, extent = r["summary"], r["extent"]
+
+    def err(kind: str) -> str:
+        pos, rot = s[f"position_median_{kind}"], s[f"rotation_median_{kind}"]
+        return f"{pos:.3f} ({100 * pos / extent:.1f} %) / {rot:.2f}°"
+
+    share = s.get("source_share", {})
+    sources = " / ".join(f"{100 * share.get(k, 0):.0f}" for k in ("map", "tracked", "posenet"))
+    failures = ", ".join(f"{k} {v}" for k, v in s.get("map_failures", {}).items()) or "none"
+    return (f"| {r['name']} | {r['frames'][0]} / {r['frames'][1]} | {extent:.2f} | {err('raw')} | "
+            f"{err('refined')} | {err('filtered')} | {sources} | {failures} | {1000 / s['fps']:.0f} |")
+
+
+def table(results: list[dict]) -> str:
+    head = ("| capture | train / test frames | extent (u) | PoseNet | refined | fused | map / tracked / PoseNet % "
+            "| map failures | ms/frame |\n|---|---|---|---|---|---|---|---|---|")
+    return "\n".join([head, *(row(r) for r in results)])
+
+
+def cpu_model() -> str:
+    for line in Path("/proc/cpuinfo").read_text().splitlines():
+        if line.startswith("model name"):
+            return line.split(":", 1)[1].strip()
+    return "unknown CPU"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--root", type=Path, default=ROOT.parent / "devdata", help="folder of the captures")
+    ap.add_argument("--names", default=",".join(TUNING), help="comma-separated captures under --root")
+    ap.add_argument("--out", type=Path, default=ROOT / "runs" / "devset")
+    ap.add_argument("--skip-train", action="store_true",
+                    help="reuse OUT/NAME/model.pt where it exists (its map is built again)")
+    args = ap.parse_args()
+    results = []
+    for name in args.names.split(","):
+        capture = args.root / name
+        if not capture.is_dir():
+            raise SystemExit(f"error: {capture} not found (docs/devset.md says how to fetch the captures)")
+        results.append(evaluate(name, capture, args.out / name, args.skip_train))
+        print(row(results[-1]), flush=True)
+    text = f"{table(results)}\n\nMeasured {time.strftime('%Y-%m-%d')} on {cpu_model()}, 2 threads."
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "table.md").write_text(text + "\n")
+    print(text)
+
+
+if __name__ == "__main__":
+    main()
