@@ -52,6 +52,7 @@ class Frame:
     pose: Pose
     name: str  # stable id within the dataset, e.g. "seq-01/frame-000000"
     intrinsics: Intrinsics | None = None
+    distortion: np.ndarray | None = None  # this image's own OpenCV (k1, k2, p1, p2), where cameras differ
 
 
 @dataclass

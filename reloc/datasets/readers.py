@@ -207,7 +207,7 @@ def find_colmap_model(root: Path) -> Path | None:
 def read_colmap(root: Path, split: str) -> Dataset:
     """A COLMAP model (``cameras/images/points3D`` as .bin or .txt) read with pycolmap; images under
     ``root/images``; split from ``train.txt`` / ``test.txt`` (image names) at ``root``."""
-    from reloc.colmap import TO_OPENCV, load_pycolmap
+    from reloc.colmap import load_pycolmap
 
     pycolmap = load_pycolmap()
     model_dir = find_colmap_model(root)  # open_dataset found it there
@@ -229,11 +229,18 @@ def read_colmap(root: Path, split: str) -> Dataset:
         m = image.cam_from_world().matrix()
         check_camera_to_world(m, where)
         pose = pose_from_world_to_camera(m[:, :3], m[:, 3])
-        frames.append(checked(Frame(image_dir / image.name, pose, image.name, intr), where))
+        frame = Frame(image_dir / image.name, pose, image.name, intr, opencv_distortion(cam))
+        frames.append(checked(frame, where))
     check_images_exist(frames, model_dir)
     if not frames:
         raise DatasetError(f"{model_dir}: no registered image in the {split!r} split")
     camera = rec.cameras[min(rec.cameras)]  # reloc.label writes one camera per video
+    return Dataset(root, "colmap", split, frames, distortion=opencv_distortion(camera), lens=camera.model.name)
+
+
+def opencv_distortion(camera) -> np.ndarray | None:
+    """A COLMAP camera's distortion as OpenCV's (k1, k2, p1, p2); None for a lens outside the pinhole family."""
+    from reloc.colmap import TO_OPENCV
+
     to_opencv = TO_OPENCV.get(camera.model.name)
-    distortion = None if to_opencv is None else np.array(to_opencv(*camera.params)[4:8], dtype=float)
-    return Dataset(root, "colmap", split, frames, distortion=distortion, lens=camera.model.name)
+    return None if to_opencv is None else np.array(to_opencv(*camera.params)[4:8], dtype=float)

@@ -212,11 +212,12 @@ class StreamLoop:
         timer.add("preprocess", prediction.timings["preprocess"])
         timer.add("model", prediction.timings["model"])
         raw = prediction.pose
+        intrinsics = frame.intrinsics or source.intrinsics
         refined = None
         if self.refiner is not None:
             with timer.stage("refine"):
-                refined = self.refiner.step(frame.rgb, raw, prediction.feature, new_segment, source.intrinsics,
-                                            frame.time_s)
+                refined = self.refiner.step(frame.rgb, raw, prediction.feature, new_segment, intrinsics,
+                                            frame.time_s, frame.distortion)
         refined_pose = None if refined is None else refined.pose
         from_posenet = refined is None or refined.source == "posenet"
         filtered, status, posenet_filtered = None, None, None
@@ -239,7 +240,7 @@ class StreamLoop:
                     self.recorder.break_trajectories()
                 errors = frame_errors(frame.truth, raw=raw, refined=refined_pose, filtered=filtered)
                 self.recorder.log_frame(frame.index, frame.time_s, frame.rgb, raw, filtered, frame.truth, errors,
-                                        source.intrinsics)
+                                        intrinsics)
                 if refined is not None:
                     self.recorder.log_refinement(frame.index, frame.time_s, refined, frame.rgb.shape)
         timer.add("total", 1000 * (time.perf_counter() - (t0 if frame.arrival is None else frame.arrival)))

@@ -26,7 +26,7 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-from reloc.datasets import Dataset, Intrinsics, open_dataset
+from reloc.datasets import Dataset, Frame, Intrinsics, open_dataset
 from reloc.datasets.lens import Camera, dataset_camera
 from reloc.errors import RelocError, output_error
 from reloc.geometry import Pose, skew
@@ -259,17 +259,23 @@ CONTRAST_LADDER = (OPENCV_CONTRAST_THRESHOLD, 0.02, 0.01)  # tried in this order
 LADDER_SAMPLE = 20  # training images the choice looks at
 
 
-def scene_contrast_threshold(frames: list, size: tuple[int, int], max_keypoints: int) -> float:
+def working_image(frame: Frame, max_width: int) -> np.ndarray:
+    """The frame's image at most ``max_width`` wide, as features are detected on it."""
+    rgb = load_rgb(frame.image_path)
+    return resized(rgb, working_size(rgb.shape[1], rgb.shape[0], max_width))
+
+
+def scene_contrast_threshold(frames: list[Frame], config: MapConfig) -> float:
     """The highest threshold of ``CONTRAST_LADDER`` at which the median of a sample of the training images
-    fills its ``max_keypoints``, else the lowest: a textured scene keeps OpenCV's default (and its speed),
+    fills its ``config.max_keypoints``, else the lowest: a textured scene keeps OpenCV's default (and its speed),
     a flat or dim one gets the keypoints PnP needs. Lower thresholds cost detection time (+40 % at 0.01 on a
     flat scene) and found no more where the budget was already full."""
     sample = [frames[i] for i in np.linspace(0, len(frames) - 1, min(LADDER_SAMPLE, len(frames))).astype(int)]
-    images = [resized(load_rgb(f.image_path), size) for f in sample]
+    images = [working_image(f, config.max_width) for f in sample]
     for threshold in CONTRAST_LADDER:
-        extract = LocalFeatureExtractor(max_keypoints, threshold)
+        extract = LocalFeatureExtractor(config.max_keypoints, threshold)
         median = np.median([len(extract(image)) for image in images])
-        if median >= max_keypoints:
+        if median >= config.max_keypoints:
             break
     if threshold != CONTRAST_LADDER[0]:
         logger(__name__).info(f"map: a flat or dim scene; SIFT contrast threshold {threshold} (median "
@@ -285,20 +291,24 @@ def build_map(dataset: Dataset, retrieval: np.ndarray, config: MapConfig = MapCo
     frames = dataset.frames
     if len(frames) < 2:
         raise MapError(f"{dataset.root}: a map needs at least two images, the split has {len(frames)}")
-    first = load_rgb(frames[0].image_path)
-    size = working_size(first.shape[1], first.shape[0], config.max_width)
-    camera = dataset_camera(dataset).at_size(*size)
+    lens = dataset_camera(dataset)
     if config.contrast_threshold is None:
-        config = replace(config, contrast_threshold=scene_contrast_threshold(frames, size, config.max_keypoints))
+        config = replace(config, contrast_threshold=scene_contrast_threshold(frames, config))
     extract = LocalFeatureExtractor(config.max_keypoints, config.contrast_threshold)
-    feats = [extract(resized(load_rgb(f.image_path), size))
-             for f in progress(frames, desc="map: features", leave=False)]
-    normalised = [camera.normalised(f.xy) for f in feats]
+    feats, cameras = [], []
+    for frame in progress(frames, desc="map: features", leave=False):
+        image = working_image(frame, config.max_width)
+        # each image with its own camera: photo folders mix sizes and focal lengths
+        own = Camera(frame.intrinsics or lens.intrinsics,
+                     lens.distortion if frame.distortion is None else frame.distortion)
+        cameras.append(own.at_size(image.shape[1], image.shape[0]))
+        feats.append(extract(image))
+    normalised = [camera.normalised(f.xy) for camera, f in zip(cameras, feats)]
     t_features = time.perf_counter() - t0
 
     poses = [f.pose for f in frames]
     pairs = image_pairs(len(frames), retrieval, config)
-    focal = 0.5 * (camera.intrinsics.fx + camera.intrinsics.fy)
+    focal = float(np.median([0.5 * (c.intrinsics.fx + c.intrinsics.fy) for c in cameras]))  # for px bounds
     pair_matches = []
     for i, j in progress(pairs, desc="map: matching", leave=False):
         m = verified_matches(feats[i], feats[j], normalised[i], normalised[j], poses[i], poses[j],
@@ -320,7 +330,7 @@ def build_map(dataset: Dataset, retrieval: np.ndarray, config: MapConfig = MapCo
             "points_per_image_median": float(np.median(np.diff(new_offsets))),
             "seconds": {"features": round(t_features, 2), "matching": round(t_matching, 2),
                         "triangulation": round(time.perf_counter() - t0 - t_features - t_matching, 2)}}
-    return Map([f.name for f in frames], camera, np.stack([p.position for p in poses]),
+    return Map([f.name for f in frames], cameras[0], np.stack([p.position for p in poses]),
                np.stack([p.quaternion for p in poses]), np.asarray(retrieval, np.float32), new_offsets,
                descriptors[kept].astype(np.float16), point_of[kept].astype(np.int32), points, info)
 

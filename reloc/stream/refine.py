@@ -383,17 +383,18 @@ class Refiner:
         self.job = None  # a localisation of the previous segment is not used
         self.last_pose = self.fix_time_s = None
 
-    def frame_camera(self, intrinsics: Intrinsics | None) -> Camera:
-        """The lens map localisation found, else the frame's own intrinsics with the map's distortion, else
-        the map's lens."""
-        if self.lens is not None:
-            return self.lens
+    def frame_camera(self, intrinsics: Intrinsics | None, distortion: np.ndarray | None = None) -> Camera:
+        """The frame's own intrinsics (known: a dataset's, per image) with its own distortion or the map's,
+        else the lens map localisation found (a zoomed or unknown camera), else the map's lens."""
         cam = self.localizer.map.camera
-        return cam if intrinsics is None else Camera(intrinsics, cam.distortion)
+        if intrinsics is not None:
+            return Camera(intrinsics, cam.distortion if distortion is None else distortion)
+        return self.lens or cam
 
     def step(self, rgb: np.ndarray, posenet: Pose, feature: np.ndarray, new_segment: bool,
-             intrinsics: Intrinsics | None = None, time_s: float = 0.0) -> Refined:
-        image, camera = self.localizer.working_view(rgb, self.frame_camera(intrinsics))
+             intrinsics: Intrinsics | None = None, time_s: float = 0.0,
+             distortion: np.ndarray | None = None) -> Refined:
+        image, camera = self.localizer.working_view(rgb, self.frame_camera(intrinsics, distortion))
         if new_segment:
             self.reset()
         solution = source = late = None  # source is only read once there is a solution

@@ -44,6 +44,9 @@ class SourceFrame:
     truth: Pose | None = None
     decode_ms: float = 0.0
     arrival: float | None = None  # live: time.perf_counter() when the frame became available
+    # this frame's own lens, where it differs from frame to frame (a photo dataset): intrinsics, distortion
+    intrinsics: Intrinsics | None = None
+    distortion: np.ndarray | None = None
 
 
 class Source:
@@ -99,11 +102,13 @@ class ImageFilesSource(Source):
 
     def __init__(self, paths: list[Path], description: str, fps: float = DEFAULT_IMAGE_FPS, every: int = 1,
                  max_frames: int | None = None, truths: list[Pose] | None = None,
-                 intrinsics: Intrinsics | None = None, names: list[str] | None = None):
+                 intrinsics: Intrinsics | None = None, names: list[str] | None = None,
+                 lenses: list[tuple[Intrinsics | None, np.ndarray | None]] | None = None):
         if not paths:
             raise SourceError(f"{description}: no images")
         names = names or [p.name for p in paths]
-        rows = list(zip(paths, names, sequence_indices(names), truths or [None] * len(paths)))
+        rows = list(zip(paths, names, sequence_indices(names), truths or [None] * len(paths),
+                        lenses or [(None, None)] * len(paths)))
         self.rows = _select(rows, every, max_frames)
         self.description = description
         self.fps = fps
@@ -112,14 +117,15 @@ class ImageFilesSource(Source):
         self.length = len(self.rows)
 
     def __iter__(self) -> Iterator[SourceFrame]:
-        for path, name, index, truth in self.rows:
+        for path, name, index, truth, (intrinsics, distortion) in self.rows:
             t0 = time.perf_counter()
             try:
                 rgb, error = load_rgb(path), None
             except ImageReadError as e:
                 rgb, error = None, str(e)
             ms = 1000 * (time.perf_counter() - t0)
-            yield SourceFrame(index, index / self.fps, name, rgb, error, truth, ms)
+            yield SourceFrame(index, index / self.fps, name, rgb, error, truth, ms, intrinsics=intrinsics,
+                              distortion=distortion)
 
 
 def image_folder_source(pattern: str, **kw) -> ImageFilesSource:
@@ -154,7 +160,8 @@ def dataset_source(spec: str, **kw) -> ImageFilesSource:
         raise SourceError(f"{spec}: the {split!r} split has no frames")
     return ImageFilesSource([f.image_path for f in ds.frames], f"{root} [{split}]",
                             truths=[f.pose for f in ds.frames], intrinsics=ds.intrinsics,
-                            names=[f.name for f in ds.frames], **kw)
+                            names=[f.name for f in ds.frames],
+                            lenses=[(f.intrinsics, f.distortion) for f in ds.frames], **kw)
 
 
 # ----------------------------------------------------------------------------- video

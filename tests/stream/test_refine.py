@@ -66,15 +66,17 @@ def plane_map(tmp_path_factory) -> Map:
     return map_of_views(tmp_path_factory.mktemp("plane"), texture())
 
 
-def map_of_views(folder, tex: np.ndarray, config: MapConfig | None = None) -> Map:
-    """8 views of ``tex`` along x, written to ``folder`` and triangulated at their known poses."""
+def map_of_views(folder, tex: np.ndarray, config: MapConfig | None = None,
+                 cameras: tuple[Intrinsics, ...] = (K,)) -> Map:
+    """8 views of ``tex`` along x (through ``cameras`` in turn), written to ``folder`` and triangulated at
+    their known poses."""
     folder.mkdir(parents=True, exist_ok=True)
     frames = []
     for i, x in enumerate(np.linspace(-0.8, 0.8, 8)):
-        pose = camera_pose(x, 0.1 * np.sin(i), 3 * np.cos(i))
+        pose, intrinsics = camera_pose(x, 0.1 * np.sin(i), 3 * np.cos(i)), cameras[i % len(cameras)]
         path = folder / f"view_{i:02d}.png"
-        cv2.imwrite(str(path), cv2.cvtColor(render(tex, pose), cv2.COLOR_RGB2BGR))
-        frames.append(Frame(path, pose, path.name, K))
+        cv2.imwrite(str(path), cv2.cvtColor(render(tex, pose, intrinsics), cv2.COLOR_RGB2BGR))
+        frames.append(Frame(path, pose, path.name, intrinsics))
     retrieval = np.eye(8, 16, dtype=np.float32)  # retrieval by image index (each image its own direction)
     return build_map(Dataset(folder, "synthetic", "train", frames), retrieval, config or MapConfig(),
                      model_sha256="0" * 64)
@@ -339,3 +341,18 @@ def test_a_low_contrast_scene_is_mapped_and_localised(tmp_path):
     after = Refiner(flat_map, 10.0).localizer
     solution = after.localize(query, Camera(K), feature)[0]
     assert solution is not None and position_error(solution.pose, here) < 0.02
+
+
+def test_photos_through_cameras_of_their_own_are_mapped_and_localised_with_them(tmp_path):
+    """A photo folder whose images have their own sizes and focal lengths (COLMAP: one camera per image):
+    each is triangulated with its own camera, and a query with its own intrinsics is localised with them
+    (one shared camera put the points off the plane and the poses 0.2-2 units off on a real capture)."""
+    other = Intrinsics(300.0, 300.0, 168.0, 120.0, W + 16, H)
+    photos = map_of_views(tmp_path, texture(), cameras=(K, other))
+    z = photos.points3D[:, 2]
+    assert len(z) > 300 and np.median(np.abs(z - PLANE_Z)) < 0.01
+    refiner = Refiner(photos, extent=10.0, config=RefineConfig(latency_frames=0))
+    truth = camera_pose(0.1)
+    out = refiner.step(render(texture(), truth, other), camera_pose(0.3), np.eye(1, 16, 4, dtype=np.float32)[0],
+                       True, other)
+    assert out.source == "map" and position_error(out.pose, truth) < 0.02
