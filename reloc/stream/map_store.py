@@ -267,9 +267,9 @@ def working_image(frame: Frame, max_width: int) -> np.ndarray:
 
 def scene_contrast_threshold(frames: list[Frame], config: MapConfig) -> float:
     """The highest threshold of ``CONTRAST_LADDER`` at which the median of a sample of the training images
-    fills its ``config.max_keypoints``, else the lowest: a textured scene keeps OpenCV's default (and its speed),
-    a flat or dim one gets the keypoints PnP needs. Lower thresholds cost detection time (+40 % at 0.01 on a
-    flat scene) and found no more where the budget was already full."""
+    fills its ``config.max_keypoints``, else the lowest: a textured scene keeps OpenCV's default (and its
+    speed), a flat or dim one gets the keypoints PnP needs. Lower thresholds cost detection time (+40 % at
+    0.01 on a flat scene) and found no more where the budget was already full."""
     sample = [frames[i] for i in np.linspace(0, len(frames) - 1, min(LADDER_SAMPLE, len(frames))).astype(int)]
     images = [working_image(f, config.max_width) for f in sample]
     for threshold in CONTRAST_LADDER:
