@@ -25,7 +25,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import subprocess
 import tempfile
 import time
 from fractions import Fraction
@@ -33,7 +32,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from common import ROOT, default_model  # also puts the project root on sys.path
+from common import ROOT, cpu_model, default_model  # also puts the project root on sys.path
 
 from reloc.datasets import open_dataset
 from reloc.posenet.checkpoint import load_checkpoint
@@ -46,15 +45,6 @@ from reloc.stream.tum import WithGroundTruth, read_tum, write_tum
 
 FPS = 30
 SIZES = {"480x270": (480, 270), "1920x1080": (1920, 1080)}
-
-
-def cpu_model() -> str:
-    try:
-        out = subprocess.run(["lscpu"], capture_output=True, text=True, check=False).stdout
-    except OSError:
-        return "unknown CPU"
-    return next((line.split(":", 1)[1].strip() for line in out.splitlines() if line.startswith("Model name")),
-                "unknown CPU")
 
 
 def encode(images, poses, size: tuple[int, int], folder: Path, name: str) -> tuple[Path, Path]:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import subprocess
 import sys
 from pathlib import Path
 
@@ -19,3 +20,13 @@ def default_model() -> Path:
     if not candidates:
         raise SystemExit("error: no runs/*/model.pt; train one (just bench-rooftop) or pass --model")
     return candidates[-1]
+
+
+def cpu_model() -> str:
+    """`lscpu`'s model name: every speed figure names the CPU it was measured on."""
+    try:
+        out = subprocess.run(["lscpu"], capture_output=True, text=True, check=False).stdout
+    except OSError:
+        return "unknown CPU"
+    return next((line.split(":", 1)[1].strip() for line in out.splitlines() if line.startswith("Model name")),
+                "unknown CPU")

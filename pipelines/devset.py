@@ -17,24 +17,21 @@ from __future__ import annotations
 
 import argparse
 import json
-import re
+import os
 import subprocess
 import sys
 import time
 from pathlib import Path
 
-from common import ROOT  # also puts the project root on sys.path
+from common import ROOT, cpu_model  # also puts the project root on sys.path
 
 from reloc.datasets import open_dataset
+from reloc.label.keyframes import natural_key
 from reloc.posenet.checkpoint import load_checkpoint
 
 TUNING = ("desk_bottle", "beer", "fox")
 POSE_FILES = ("images", "sparse", "transforms.json")
 BLOCK, PERIOD = 5, 4  # blocks of five frames; every fourth block is test
-
-
-def natural_key(name: str) -> list:
-    return [int(part) if part.isdigit() else part for part in re.split(r"(\d+)", name)]
 
 
 def split_view(capture: Path, view: Path) -> Path:
@@ -92,13 +89,6 @@ def table(results: list[dict]) -> str:
     return "\n".join([head, *(row(r) for r in results)])
 
 
-def cpu_model() -> str:
-    for line in Path("/proc/cpuinfo").read_text().splitlines():
-        if line.startswith("model name"):
-            return line.split(":", 1)[1].strip()
-    return "unknown CPU"
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--root", type=Path, default=ROOT.parent / "devdata", help="folder of the captures")
@@ -114,7 +104,7 @@ def main() -> None:
             raise SystemExit(f"error: {capture} not found (docs/devset.md says how to fetch the captures)")
         results.append(evaluate(name, capture, args.out / name, args.skip_train))
         print(row(results[-1]), flush=True)
-    text = f"{table(results)}\n\nMeasured {time.strftime('%Y-%m-%d')} on {cpu_model()}, 2 threads."
+    text = f"{table(results)}\n\nMeasured {time.strftime('%Y-%m-%d')} on {cpu_model()}, {os.cpu_count()} cores."
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "table.md").write_text(text + "\n")
     print(text)
