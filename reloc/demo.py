@@ -26,7 +26,7 @@ from reloc.synthetic import scene as synth
 
 # Small inputs and a frozen first half of the backbone: the model trains in minutes on a laptop CPU.
 # The affine head and no synthetic turns: the settings the demo's README numbers were measured with
-# (the rooftop defaults need their 90 epochs to pay off). bf16 only where the CPU computes it natively.
+# (the rooftop defaults need their 90 epochs to pay off). Mixed precision only where the device computes it natively.
 DEMO_TRAIN = TrainConfig(epochs=25, batch_size=16, short_side=128, crop_size=112, freeze=8,
                          val_every=0, jitter=0.1, head="affine", view_rotation=0.0)
 DEMO_RECORDING = Path("recordings/demo.rrd")

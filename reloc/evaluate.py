@@ -15,6 +15,7 @@ import sys
 from reloc.cli import add_quiet, parse, positive_int, run_main
 from reloc.datasets import SPLITS
 from reloc.outputs import write_text_atomic
+from reloc.posenet.device import DEVICE_HELP, device_name
 from reloc.posenet.evaluate import evaluate, format_table, plot_cumulative
 from reloc.posenet.predict import BACKEND_HELP, BACKENDS
 
@@ -30,12 +31,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--baseline", choices=("nn",), help="also run the nearest-neighbour baseline")
     p.add_argument("--bf16", action="store_true", help="bfloat16 autocast on the CPU (torch backend)")
     p.add_argument("--backend", choices=BACKENDS, default="auto", help=BACKEND_HELP)
+    p.add_argument("--device", type=device_name, default="auto", help=DEVICE_HELP)
     p.add_argument("--json", help="write the numbers (and per-frame errors) to this file")
     p.add_argument("--plot", help="save cumulative error histograms to this PNG")
     add_quiet(p)
     args = parse(p, argv)
     result = evaluate(args.model, args.dataset, args.split, args.crops, args.n_crops, args.baseline, args.bf16,
-                      backend=args.backend)
+                      backend=args.backend, device=args.device)
     print(format_table(result))
     if args.json:
         write_text_atomic(args.json, json.dumps(result, indent=1))

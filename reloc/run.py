@@ -22,6 +22,7 @@ import rerun as rr
 from reloc.cli import add_quiet, int_range, non_negative_int, parse, positive_float, positive_int, run_main
 from reloc.errors import ConfigError
 from reloc.posenet.checkpoint import load_checkpoint
+from reloc.posenet.device import DEVICE_HELP, device_name
 from reloc.posenet.predict import BACKEND_HELP, BACKENDS
 from reloc.stream.pose_filter import FilterConfig
 from reloc.stream.recording import RECORD_SIZE, VIEWERS
@@ -75,6 +76,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=non_negative_int, default=0,
                    help="model threads (default: all cores but one; the other decodes and records)")
     p.add_argument("--backend", choices=BACKENDS, default="auto", help=BACKEND_HELP)
+    p.add_argument("--device", type=device_name, default="auto", help=DEVICE_HELP)
     p.add_argument("--jpeg-quality", type=int_range(1, 100), default=75,
                    help="quality of the images in the recording")
     p.add_argument("--record-size", type=non_negative_int, default=RECORD_SIZE,
@@ -125,7 +127,7 @@ def main(argv: list[str] | None = None) -> int:
                       trajectory=Path(args.trajectory) if args.trajectory else None,
                       summary=Path(args.summary) if args.summary else None, every=args.every, bf16=args.bf16,
                       jpeg_quality=args.jpeg_quality, filter_overrides=filter_overrides(args),
-                      threads=args.threads, backend=args.backend, record_size=args.record_size,
+                      threads=args.threads, backend=args.backend, device=args.device, record_size=args.record_size,
                       map=relocalization_map, live=live, latency_frames=args.latency_frames)
     return run_and_report(ckpt, source, opts, args.model)
 

@@ -1,6 +1,8 @@
 """Train PoseNet on a dataset folder: ``python -m reloc.train DATASET --out runs/NAME``.
 
 The options are ``reloc.posenet.trainer.TrainConfig``'s fields, with their defaults and help texts from there.
+On several GPUs (or CPU processes): ``torchrun --nproc-per-node N -m reloc.train DATASET --out runs/NAME``
+(reloc.posenet.distributed).
 """
 
 from __future__ import annotations
@@ -12,6 +14,7 @@ from dataclasses import fields
 from pathlib import Path
 
 from reloc.cli import add_quiet, parse, run_main
+from reloc.posenet.distributed import Ranks
 from reloc.posenet.trainer import TrainConfig, train
 
 
@@ -50,7 +53,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"\ninterrupted: the last finished epoch is saved in {Path(args['out']) / 'model.pt'} "
               "(continue with --resume)", file=sys.stderr)
         return 130
-    print(f"saved {path} ({time.perf_counter() - t0:.0f} s)")
+    if Ranks.from_environment().is_main:  # under torchrun: once, not once per process
+        print(f"saved {path} ({time.perf_counter() - t0:.0f} s)")
     return 0
 
 

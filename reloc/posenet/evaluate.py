@@ -56,10 +56,10 @@ def train_features_of(ckpt: Checkpoint, predictor: Predictor, dataset_path: Path
 
 def evaluate(model_path: str | Path, dataset_path: str | Path, split: str = "test", crops: str = "center",
              n_crops: int = 128, baseline: str | None = None, bf16: bool = False,
-             backend: str = "auto") -> dict:
+             backend: str = "auto", device: str = "cpu") -> dict:
     ckpt = load_checkpoint(model_path)
     dataset = open_dataset(dataset_path, split)
-    predictor = Predictor.from_checkpoint(ckpt, bf16, backend, model_path)
+    predictor = Predictor.from_checkpoint(ckpt, bf16, backend, model_path, device=device)
     truth = [f.pose for f in dataset.frames]
     preds, fps = predict_dataset(predictor, dataset, crops, n_crops)
     pos, rot = pose_errors([p.pose for p in preds], truth)

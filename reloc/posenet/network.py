@@ -12,7 +12,6 @@ The position head is one of two (``ModelConfig.head``):
 
 from __future__ import annotations
 
-import contextlib
 from dataclasses import dataclass
 
 import numpy as np
@@ -30,18 +29,6 @@ FEATURE_DIM = 2048
 AUX_WEIGHT = 0.3  # GoogLeNet's auxiliary losses, as in the paper
 # the named outputs every inference backend (reloc.posenet.predict) returns
 OUTPUTS = ("position", "quaternion", "feature", "anchor_logits")
-
-
-def native_bf16() -> bool:
-    """Whether this CPU computes bfloat16 natively (AMX tiles or AVX512-BF16); elsewhere torch emulates
-    it and bf16 autocast is slower than float32."""
-    probes = ("_is_amx_tile_supported", "_is_avx512_bf16_supported")  # private: absent in some torch releases
-    return any(bool(getattr(torch.cpu, name, lambda: False)()) for name in probes)
-
-
-def autocast(enabled: bool):
-    """bf16 autocast on the CPU (AMX makes it faster on recent Xeons), or nothing."""
-    return torch.autocast("cpu", dtype=torch.bfloat16) if enabled else contextlib.nullcontext()
 
 
 @dataclass(frozen=True)

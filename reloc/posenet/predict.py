@@ -19,7 +19,8 @@ import torch
 from reloc.errors import ConfigError, OutputError
 from reloc.geometry import Pose, average_quaternions
 from reloc.log import logger
-from reloc.posenet.network import OUTPUTS, autocast
+from reloc.posenet.device import autocast, resolve_device
+from reloc.posenet.network import OUTPUTS
 from reloc.posenet.preprocess import Preprocessor
 
 BACKENDS = ("auto", "onnxruntime", "torch")
@@ -59,14 +60,16 @@ class TorchBackend:
     name = "torch"
 
     def __init__(self, model: torch.nn.Module, bf16: bool = False):
+        """Runs ``model`` where its weights are (CPU or GPU); batches and outputs stay on the CPU."""
         self.model = model.eval()
         self.bf16 = bf16
+        self.device = next(model.parameters(), torch.empty(0)).device  # a module without weights: the CPU
 
     @torch.inference_mode()
     def __call__(self, batch: torch.Tensor) -> dict[str, np.ndarray]:
-        with autocast(self.bf16):
-            out = self.model(batch)
-        return {k: out[k].float().numpy() for k in OUTPUTS if k in out}
+        with autocast(self.device, "bf16" if self.bf16 else "fp32"):
+            out = self.model(batch.to(self.device, non_blocking=True))
+        return {k: out[k].float().cpu().numpy() for k in OUTPUTS if k in out}
 
 
 def onnxruntime_installed() -> bool:
@@ -115,10 +118,16 @@ class Predictor:
 
     @classmethod
     def from_checkpoint(cls, ckpt, bf16: bool = False, backend: str = "torch", path: str | Path | None = None,
-                        threads: int | None = None) -> Predictor:
+                        threads: int | None = None, device: str = "cpu") -> Predictor:
         """``backend`` onnxruntime (or auto, where it is installed) runs the graph exported beside the
         checkpoint file ``path`` (exported on first use, rebuilt when the checkpoint changes) on ``threads``
-        intra-op threads (default: torch's thread count)."""
+        intra-op threads (default: torch's thread count). ``device`` a GPU (reloc.posenet.device): torch
+        runs the model there (ONNX Runtime runs on the CPU here)."""
+        if resolve_device(device).type == "cuda":
+            if backend == "onnxruntime":
+                raise ConfigError(f"--backend onnxruntime runs on the CPU: with --device {device} use --backend "
+                                  "torch (or auto)")
+            return cls(ckpt.model.to(resolve_device(device)), ckpt.preprocessor(), bf16)
         if resolve_backend(backend, bf16) == "torch" or (backend == "auto" and path is None):
             return cls(ckpt.model, ckpt.preprocessor(), bf16)
         if path is None:

@@ -8,21 +8,25 @@ the position loss of the chosen head (losses.pose_loss) -> optimiser. The checkp
 
 from __future__ import annotations
 
+import gc
 import json
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import MISSING, asdict, dataclass, field
 from functools import partial
 from pathlib import Path
 
 import numpy as np
 import torch
+from torch import nn
+from torch.nn.parallel import DistributedDataParallel
 
 import reloc
 from reloc.cli import non_negative_float, non_negative_int, positive_float, positive_int, unit_interval
 from reloc.datasets import Dataset, DatasetError, MissingSplitError, open_dataset
 from reloc.errors import ConfigError
 from reloc.geometry import pose_errors
-from reloc.log import logger, progress
+from reloc.log import configure, logger, progress
 from reloc.posenet.augment import ViewRotation, augmented_batch
 from reloc.posenet.checkpoint import (
     Checkpoint,
@@ -31,8 +35,19 @@ from reloc.posenet.checkpoint import (
     read_payload,
     save_checkpoint,
 )
+from reloc.posenet.device import (
+    DEVICE_HELP,
+    PRECISION_HELP,
+    PRECISIONS,
+    autocast,
+    device_name,
+    grad_scaler,
+    resolve_device,
+    resolve_precision,
+)
+from reloc.posenet.distributed import Ranks
 from reloc.posenet.losses import make_loss, pose_loss
-from reloc.posenet.network import BACKBONES, HEADS, ModelConfig, PoseNet, autocast, native_bf16
+from reloc.posenet.network import BACKBONES, HEADS, ModelConfig, PoseNet
 from reloc.posenet.predict import Predictor
 from reloc.posenet.preprocess import PreprocessConfig, Preprocessor, load_rgb, mean_image
 
@@ -78,8 +93,8 @@ class TrainConfig:
     beta_per_unit_extent: float = option(0.6, "beta per unit of the scene's extent (a 13.6-unit scene: beta 8)")
     freeze: int = option(8, "freeze the stem and the first N of 16 blocks (efficientnet_lite0 with ImageNet "
                             "weights; nothing is frozen when training from scratch)", type=non_negative_int)
-    bf16: bool = option(factory=native_bf16, help=(
-        "bfloat16 autocast on the CPU; on by default where the CPU computes bfloat16 natively (faster there)"))
+    device: str = option("auto", DEVICE_HELP, type=device_name)
+    precision: str = option("auto", PRECISION_HELP, choices=PRECISIONS)
     bn_momentum: float = option(0.1, "BatchNorm momentum (EfficientNet's 0.01 is tuned for long ImageNet runs)",
         type=unit_interval)
     jitter: float = option(0.2, "brightness/contrast/saturation jitter strength (0 = off)",
@@ -185,14 +200,33 @@ def lr_milestones(cfg: TrainConfig) -> list[int]:
     return sorted({max(1, round(cfg.epochs * 2 / 3)), max(1, round(cfg.epochs * 0.9))})
 
 
-def step(model, loss_fn, optimizer, batch, pos_t, quat_t, cfg: TrainConfig) -> tuple[float, dict]:
-    with autocast(cfg.bf16):
-        out = model(batch)
-    target = model.nearest_anchor(pos_t) if model.anchors is not None else None
-    loss, parts = pose_loss(out, pos_t, quat_t, loss_fn, target, cfg.anchor_smoothing)
+class Objective(nn.Module):
+    """PoseNet and its loss as one module, the loss its output: what DistributedDataParallel wraps, so the
+    learned loss weights (``--loss learned``) are averaged over the ranks with the network's."""
+
+    def __init__(self, model: PoseNet, loss_fn: nn.Module, anchor_smoothing: float = 0.0, precision: str = "fp32"):
+        super().__init__()
+        self.model, self.loss_fn = model, loss_fn
+        self.anchor_smoothing, self.precision = anchor_smoothing, precision
+
+    def forward(self, batch, pos_t, quat_t) -> tuple[torch.Tensor, dict]:
+        with autocast(batch.device, self.precision):
+            out = self.model(batch)
+        target = self.model.nearest_anchor(pos_t) if self.model.anchors is not None else None
+        return pose_loss(out, pos_t, quat_t, self.loss_fn, target, self.anchor_smoothing)
+
+
+def step(objective: nn.Module, optimizer, batch, pos_t, quat_t, scaler=None) -> tuple[float, dict]:
+    """One optimiser step on a batch; ``scaler``: float16's loss scaling."""
+    loss, parts = objective(batch, pos_t, quat_t)
     optimizer.zero_grad(set_to_none=True)
-    loss.backward()
-    optimizer.step()
+    if scaler is None:
+        loss.backward()
+        optimizer.step()
+    else:
+        scaler.scale(loss).backward()
+        scaler.step(optimizer)
+        scaler.update()
     return float(loss.detach()), parts
 
 
@@ -211,7 +245,7 @@ def validate(model, preprocessor, images, dataset: Dataset, bf16: bool) -> tuple
 
 
 # ----------------------------------------------------------------------------- resume
-def restore(ckpt_path: Path, state_path: Path, model, optimizer, scheduler, loss_fn) -> dict:
+def restore(ckpt_path: Path, state_path: Path, model, optimizer, scheduler, loss_fn, scaler=None) -> dict:
     """Load the weights and optimiser state of an interrupted run; returns its progress."""
     if not (ckpt_path.is_file() and state_path.is_file()):
         raise CheckpointError(f"--resume: no {ckpt_path} with {state_path.name} beside it to continue")
@@ -220,6 +254,8 @@ def restore(ckpt_path: Path, state_path: Path, model, optimizer, scheduler, loss
     optimizer.load_state_dict(state["optimizer"])
     scheduler.load_state_dict(state["scheduler"])
     loss_fn.load_state_dict(state["loss"])
+    if scaler is not None and "scaler" in state:
+        scaler.load_state_dict(state["scaler"])
     return {"epoch": state["epoch"], "history": json.loads(state["history"]), "train_seconds": state["train_seconds"]}
 
 
@@ -233,13 +269,19 @@ class Trainer:
         if cfg.threads:
             torch.set_num_threads(cfg.threads)
         self.cfg = cfg
+        self.device = resolve_device(cfg.device)
+        self.precision = resolve_precision(cfg.precision, self.device)
+        self.ranks = Ranks.from_environment()
+        self.ranks.check_batch_size(cfg.batch_size)
+        if not self.ranks.is_main:
+            configure(quiet=True)  # one progress bar and one set of messages: rank 0's
         self.out_dir = Path(out_dir)
         self.ckpt_path, self.state_path = self.out_dir / "model.pt", self.out_dir / "train_state.pt"
         train_set, self.val_set = open_splits(dataset_path, val_split)
         self.rng = np.random.default_rng(cfg.seed)
         torch.manual_seed(cfg.seed)
         stats = scene_statistics(train_set.positions)
-        self.model = build_model(cfg, train_set, stats)
+        self.model = build_model(cfg, train_set, stats).to(self.device)
 
         self.images = load_images(train_set, Preprocessor(cfg.preprocess_config()), "loading train images")
         mean_img = mean_image(self.images) if cfg.mean_image else None
@@ -251,13 +293,16 @@ class Trainer:
 
         beta = cfg.beta if cfg.beta > 0 else cfg.beta_per_unit_extent * stats["extent"]
         self.loss_fn = make_loss(cfg.loss, beta, float(np.mean(stats["scale"])))
+        self.loss_fn.to(self.device)
         self.optimizer = make_optimizer(self.model, self.loss_fn, cfg)
+        self.scaler = grad_scaler(self.device, self.precision)
         self.scheduler = torch.optim.lr_scheduler.MultiStepLR(self.optimizer, lr_milestones(cfg), gamma=0.1)
         resumed = {"epoch": 0, "history": [], "train_seconds": 0.0}
         if resume:
             resumed = restore(self.ckpt_path, self.state_path, self.model, self.optimizer, self.scheduler,
-                              self.loss_fn)
-        self.meta = {"config": asdict(cfg), "beta": beta, "units": train_set.units, "dataset": str(dataset_path),
+                              self.loss_fn, self.scaler)
+        self.meta = {"config": asdict(cfg), "device": str(self.device), "precision": self.precision,
+                     "processes": self.ranks.world_size, "beta": beta, "units": train_set.units, "dataset": str(dataset_path),
                      "dataset_format": train_set.format, "train_split": train_set.split,
                      "val_split": self.val_set.split if self.val_set else None, "n_train": len(train_set), "scene": stats,
                      "reloc_version": reloc.__version__, **resumed}
@@ -265,20 +310,58 @@ class Trainer:
                                train_set.quaternions, train_set.intrinsics, mean_img)
         self.steps_per_epoch = int(np.ceil(len(self.images) / cfg.batch_size))
         self.n_steps = resumed["epoch"] * self.steps_per_epoch
+        self.objective = self.distribute(Objective(self.model, self.loss_fn, cfg.anchor_smoothing, self.precision))
+
+    def distribute(self, objective: Objective) -> nn.Module:
+        """The module a step calls: the objective itself, or under torchrun wrapped by DDP (GPUs also
+        synchronise BatchNorm, so N GPUs normalise over the whole batch as one would)."""
+        if not self.ranks.distributed:
+            return objective
+        self.ranks.start(self.device)
+        if self.device.type == "cuda":
+            objective = nn.SyncBatchNorm.convert_sync_batchnorm(objective)
+        return DistributedDataParallel(objective, device_ids=[self.device.index] if self.device.type == "cuda" else None)
 
     def out_of_steps(self) -> bool:
         return bool(self.cfg.max_steps and self.n_steps >= self.cfg.max_steps)
 
-    def run_epoch(self) -> dict:
-        """One pass over the training images in random order; the epoch's record for the history."""
-        t0 = time.perf_counter()
+    def epoch_batches(self) -> list[np.ndarray]:
+        """The global batches of one pass over the training images in random order; a batch that would
+        leave a rank one image is skipped (a batch of one breaks BatchNorm statistics)."""
         order = self.rng.permutation(len(self.images))
+        batches = [order[b * self.cfg.batch_size:(b + 1) * self.cfg.batch_size] for b in range(self.steps_per_epoch)]
+        return [idx for idx in batches if len(idx) >= 2 * self.ranks.world_size]
+
+    def drawn_batches(self, batches: list[np.ndarray]):
+        """The augmented batches in order, this rank's share of each, on the device. On a GPU the next one
+        is drawn in a thread while the GPU computes (OpenCV and NumPy release the GIL); the one random
+        generator is used by one thread at a time, in the same order, so the batches are the same."""
+        share = self.ranks.share
+        to_device = dict(device=self.device, non_blocking=True)
+
+        def draw(idx):
+            rows = share(len(idx))
+            tensors = [t[rows] for t in self.draw(idx, self.rng)]
+            return [t.pin_memory() if self.device.type == "cuda" else t for t in tensors]
+
+        if self.device.type != "cuda":  # on a CPU the cores are the network's
+            for idx in batches:
+                yield [t.to(**to_device) for t in draw(idx)]
+            return
+        with ThreadPoolExecutor(1) as pool:
+            pending = pool.submit(draw, batches[0]) if batches else None
+            for b in range(len(batches)):
+                tensors = pending.result()
+                pending = pool.submit(draw, batches[b + 1]) if b + 1 < len(batches) else None
+                yield [t.to(**to_device) for t in tensors]
+
+    def run_epoch(self) -> dict:
+        """One pass over the training images in random order; the epoch's record for the history
+        (losses averaged over the steps and the ranks)."""
+        t0 = time.perf_counter()
         losses, parts = [], {}
-        for b in range(self.steps_per_epoch):
-            idx = order[b * self.cfg.batch_size:(b + 1) * self.cfg.batch_size]
-            if len(idx) < 2:  # a batch of one breaks BatchNorm statistics
-                continue
-            loss, parts = step(self.model, self.loss_fn, self.optimizer, *self.draw(idx, self.rng), self.cfg)
+        for tensors in self.drawn_batches(self.epoch_batches()):
+            loss, parts = step(self.objective, self.optimizer, *tensors, self.scaler)
             losses.append(loss)
             self.n_steps += 1
             if self.out_of_steps():
@@ -286,37 +369,51 @@ class Trainer:
         self.scheduler.step()
         self.meta["train_seconds"] += time.perf_counter() - t0
         self.meta["epoch"] += 1
-        return {"epoch": self.meta["epoch"], "loss": float(np.mean(losses)) if losses else float("nan"), **parts,
-                "seconds": self.meta["train_seconds"]}
+        losses = self.ranks.mean({"loss": float(np.mean(losses)) if losses else float("nan"), **parts})
+        return {"epoch": self.meta["epoch"], **losses, "seconds": self.meta["train_seconds"]}
+
+    def close(self) -> None:
+        """Leave the process group. The DDP wrapper goes first: freed after the group, its C++ Reducer would
+        destroy the group while holding the GIL that gloo's threads wait for, and the process would hang
+        (pytorch/pytorch#56297; seen here about once in ten runs)."""
+        self.objective = None
+        gc.collect()  # DDP sits in reference cycles: free it now, not at some later collection
+        self.ranks.stop()
 
     def save(self) -> None:
         save_checkpoint(self.ckpt, self.ckpt_path)
+        scaler = {"scaler": self.scaler.state_dict()} if self.scaler else {}
         save_checkpoint(self.ckpt, self.state_path, extra={
             "optimizer": self.optimizer.state_dict(), "scheduler": self.scheduler.state_dict(),
             "loss": self.loss_fn.state_dict(), "epoch": self.meta["epoch"],
-            "history": json.dumps(self.meta["history"]), "train_seconds": self.meta["train_seconds"]})
+            "history": json.dumps(self.meta["history"]), "train_seconds": self.meta["train_seconds"], **scaler})
 
     def run(self) -> Path:
+        """Train to the last epoch; rank 0 validates and writes, the other ranks only learn."""
         self.model.train()
+        bf16 = self.precision == "bf16"
         bar = progress(range(self.meta["epoch"], self.cfg.epochs), desc="epochs")
         for _ in bar:
             record = self.run_epoch()
             last = self.meta["epoch"] == self.cfg.epochs or self.out_of_steps()
             every = self.cfg.val_every
-            if self.val_images and (last or (every and self.meta["epoch"] % every == 0)):
+            if self.ranks.is_main and self.val_images and (last or (every and self.meta["epoch"] % every == 0)):
                 record["val_position_median"], record["val_rotation_median"] = validate(
-                    self.model, self.preprocessor, self.val_images, self.val_set, self.cfg.bf16)
+                    self.model, self.preprocessor, self.val_images, self.val_set, bf16)
             self.meta["history"].append(record)
             bar.set_postfix({k: f"{v:.3g}" for k, v in record.items()
                              if k in ("loss", "val_position_median", "val_rotation_median")})
-            self.save()
+            if self.ranks.is_main:
+                self.save()
             if last:
                 break
         self.model.eval()
-        preds = predict_in_chunks(self.model, self.preprocessor, self.images, self.cfg.bf16)
-        self.ckpt.train_features = np.stack([p.feature for p in preds]).astype(np.float32)
-        save_checkpoint(self.ckpt, self.ckpt_path)  # complete: with the features of the NN baseline
-        (self.out_dir / "history.json").write_text(json.dumps(self.meta["history"], indent=1))
+        if self.ranks.is_main:
+            preds = predict_in_chunks(self.model, self.preprocessor, self.images, bf16)
+            self.ckpt.train_features = np.stack([p.feature for p in preds]).astype(np.float32)
+            save_checkpoint(self.ckpt, self.ckpt_path)  # complete: with the features of the NN baseline
+            (self.out_dir / "history.json").write_text(json.dumps(self.meta["history"], indent=1))
+        self.ranks.barrier()  # no rank ends before the checkpoint is complete
         return self.ckpt_path
 
 
@@ -325,8 +422,12 @@ def train(dataset_path: str | Path, out_dir: str | Path, cfg: TrainConfig | None
     """Train and return the path of the checkpoint (and with ``cfg.map`` build its map beside it).
     Raises DatasetError/CheckpointError on bad input."""
     cfg = cfg or TrainConfig()
-    ckpt_path = Trainer(dataset_path, out_dir, cfg, val_split, resume).run()
-    if cfg.map:
+    trainer = Trainer(dataset_path, out_dir, cfg, val_split, resume)
+    try:
+        ckpt_path = trainer.run()
+    finally:
+        trainer.close()
+    if cfg.map and trainer.ranks.is_main:
         build_map_beside(dataset_path, ckpt_path)
     return ckpt_path
 

@@ -55,7 +55,11 @@ def build_parser() -> argparse.ArgumentParser:
     make.add_argument("--no-video", action="store_true", help="image folders only")
     make.add_argument("--no-images", action="store_true", help="videos only")
 
-    from reloc.posenet.predict import BACKEND_HELP, BACKENDS  # here: the make and grid commands need no torch
+    from reloc.posenet.device import (  # here: the make and grid commands need no torch
+        DEVICE_HELP,
+        device_name,
+    )
+    from reloc.posenet.predict import BACKEND_HELP, BACKENDS
 
     ev = sub.add_parser(
         "eval",
@@ -83,6 +87,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     ev.add_argument("--bf16", action="store_true", help="bfloat16 autocast for PoseNet")
     ev.add_argument("--backend", choices=BACKENDS, default="auto", help=BACKEND_HELP)
+    ev.add_argument("--device", type=device_name, default="auto", help=DEVICE_HELP)
     ev.add_argument("--threads", type=non_negative_int, default=2, help="model threads (default 2)")
     ev.add_argument(
         "--out",
@@ -144,6 +149,7 @@ def cmd_eval(args) -> int:
         args.fps,
         args.bf16,
         args.backend,
+        args.device,
     )
     path, split = parse_dataset_spec(args.dataset)
     if not Path(args.model).is_file():

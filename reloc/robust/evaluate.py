@@ -56,6 +56,7 @@ class RobustConfig:
     fps: float = 10.0  # the rate the filter assumes between consecutive frames
     bf16: bool = False
     backend: str = "auto"  # reloc.posenet.predict.BACKENDS
+    device: str = "cpu"  # reloc.posenet.device: where PoseNet runs
 
 
 # ----------------------------------------------------------------------------- statistics
@@ -155,7 +156,7 @@ def run_robustness(
     load_at_start, t_start = os.getloadavg()[0], time.perf_counter()
     ckpt = load_checkpoint(model_path)
     test = open_dataset(dataset_path, split)
-    predictor = Predictor.from_checkpoint(ckpt, config.bf16, config.backend, model_path)
+    predictor = Predictor.from_checkpoint(ckpt, config.bf16, config.backend, model_path, device=config.device)
     names = [f.name for f in test.frames]
     truth = [f.pose for f in test.frames]
     clean_images = [load_rgb(f.image_path) for f in test.frames]

@@ -38,6 +38,7 @@ class RunOptions:
     filter_overrides: dict | None = None
     threads: int = 0  # threads for the model; 0 = streaming_threads() (all cores but one)
     backend: str = "auto"  # reloc.posenet.predict.BACKENDS
+    device: str = "cpu"  # reloc.posenet.device: where PoseNet runs
     record_size: int = RECORD_SIZE  # long side of the recorded images (px); 0 = as decoded
     map: Map | None = None  # refine PoseNet against this map (map localisation + tracking); None: PoseNet only
     refine_config: RefineConfig = field(default_factory=RefineConfig)
@@ -71,7 +72,7 @@ def run(ckpt: Checkpoint, source: Source, opts: RunOptions, model_name: str = ""
     torch.set_num_threads(threads)  # also for the demo and the benchmarks
     keep_frame_buffers_out_of_the_heap()  # resident memory stays flat over hours of video
     predictor = Predictor.from_checkpoint(ckpt, opts.bf16, opts.backend, model_name or None,
-                                          threads)  # as reloc.evaluate builds it
+                                          threads, opts.device)  # as reloc.evaluate builds it
     scene = scene_of(ckpt)
     kalman = opts.filter == "kalman"
     pose_filter = make_filter(ckpt, source, opts.every, opts.filter_overrides) if kalman else None

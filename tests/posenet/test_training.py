@@ -18,7 +18,7 @@ from reloc.posenet.augment import ViewRotation, appearance, augmented_batch, rot
 from reloc.posenet.checkpoint import CheckpointError, load_checkpoint, read_payload, save_checkpoint
 from reloc.posenet.losses import make_loss
 from reloc.posenet.predict import Predictor
-from reloc.posenet.trainer import TrainConfig, build_model, make_optimizer, scene_statistics, step
+from reloc.posenet.trainer import Objective, TrainConfig, build_model, make_optimizer, scene_statistics, step
 
 TINY = {"short_side": 64, "crop_size": 56, "batch_size": 8, "freeze": 10, "jitter": 0.0, "dropout": 0.0, "map": False}
 
@@ -33,7 +33,7 @@ def test_a_few_steps_lower_the_loss(rooftop_frames, head, optimizer, lr):
     loss_fn = make_loss("beta", 5.0, 1.0)
     opt = make_optimizer(model, loss_fn, cfg)
     batch = augmented_batch(images, data.positions, data.quaternions, np.arange(8), np.random.default_rng(0), pre)
-    losses = [step(model, loss_fn, opt, *batch, cfg)[0] for _ in range(12)]
+    losses = [step(Objective(model, loss_fn, cfg.anchor_smoothing), opt, *batch)[0] for _ in range(12)]
     assert losses[-1] < 0.6 * losses[0], losses
 
 
@@ -228,7 +228,7 @@ def test_a_training_step_leaves_the_frozen_blocks_as_they_were_and_moves_the_res
     opt = make_optimizer(model, loss_fn, cfg)
     batch = augmented_batch(images, data.positions, data.quaternions, np.arange(8), np.random.default_rng(0), pre)
     before = {k: v.clone() for k, v in model.state_dict().items()}
-    step(model, loss_fn, opt, *batch, cfg)
+    step(Objective(model, loss_fn, cfg.anchor_smoothing), opt, *batch)
     after = model.state_dict()
     moved = {k for k in before if not torch.equal(before[k], after[k])}
     weights = {name for name, _ in model.named_parameters() if not name.startswith("backbone._fc.")}

@@ -111,6 +111,7 @@ class EfficientNetLite0(nn.Module):
         self._conv_head = SameConv2d(320, FEATURE_DIM, 1, bias=False)
         self._bn1 = _bn(FEATURE_DIM)
         self._fc = nn.Linear(FEATURE_DIM, num_classes)
+        self._fc.requires_grad_(False)  # kept to check the ImageNet weights, never trained (DDP needs to know)
         self.n_frozen = 0  # MBConv blocks frozen by freeze_first (the stem too when > 0)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
