@@ -7,7 +7,9 @@ Per frame (:class:`Refiner.step`), given PoseNet's prediction:
     then PnP + RANSAC and Levenberg-Marquardt refinement on the 2D-3D matches (and the focal length
     estimated with the pose where that explains clearly more matches: a zoomed or unknown camera);
   * tracking (the other frames): the last inlier keypoints followed by pyramidal Lucas-Kanade, with a
-    forward-backward check, and PnP on the tracked 2D-3D pairs, started from the last pose.
+    forward-backward check, and PnP on the tracked 2D-3D pairs. Lucas-Kanade starts at the points'
+    projections at the pose a constant-velocity model predicts (:class:`ConstantVelocity`), so steps
+    longer than its window reaches are followed, and from where the points were if that fails.
 Every result says its source (``map``, ``tracked`` or ``posenet``), its inliers and the covariance of its
 position and orientation (from the PnP Jacobian), so the filter can weigh it. When both fail the frame
 keeps PoseNet's pose: no frame is dropped.
@@ -298,25 +300,73 @@ class Tracker:
         self.rvec, self.tvec = solution.rvec, solution.tvec
         self.solution = solution  # the pose of ``image``
 
-    def track(self, image: np.ndarray, camera: Camera) -> PnPSolution | None:
+    def track(self, image: np.ndarray, camera: Camera, predicted: tuple | None = None) -> PnPSolution | None:
+        """The pose of ``image`` from the points followed into it. ``predicted`` (rvec, tvec): where the
+        motion model expects the camera; the points start at their projections there, so a step longer
+        than Lucas-Kanade's reach is followed, and from where they were if that fails."""
         if image.shape != self.image.shape:  # photos of several sizes: nothing to follow between them
             self.reset()
             return None
+        for guess in ([predicted] if predicted is not None else []) + [None]:
+            solution, xy, xyz = self.follow(image, camera, guess)
+            if solution is not None:
+                self.start(image, xy[solution.inliers], xyz[solution.inliers], solution)
+                return solution
+        self.reset()
+        return None
+
+    def follow(self, image: np.ndarray, camera: Camera, guess: tuple | None) -> tuple:
+        """(PnP solution or None, followed pixels, their 3D points): Lucas-Kanade from the last image to
+        ``image``, forward and back, started at the points' projections at ``guess`` (else where they were)."""
         c = self.config
         lk = {"winSize": (c.klt_window, c.klt_window), "maxLevel": c.klt_levels,
               "criteria": (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 20, 0.03)}
         prev = self.xy.reshape(-1, 1, 2)
-        moved, ok, _ = cv2.calcOpticalFlowPyrLK(self.image, image, prev, None, **lk)
-        back, ok_back, _ = cv2.calcOpticalFlowPyrLK(image, self.image, moved, None, **lk)
+        if guess is None:
+            moved, ok, _ = cv2.calcOpticalFlowPyrLK(self.image, image, prev, None, **lk)
+            back, ok_back, _ = cv2.calcOpticalFlowPyrLK(image, self.image, moved, None, **lk)
+        else:  # both ways from the prediction: the way back is as long as the way there
+            K, dist = camera.intrinsics.matrix(), camera.distortion
+            seed = reprojection(self.xyz, *guess, K, dist).astype(np.float32).reshape(-1, 1, 2)
+            flow = cv2.OPTFLOW_USE_INITIAL_FLOW
+            moved, ok, _ = cv2.calcOpticalFlowPyrLK(self.image, image, prev, seed, flags=flow, **lk)
+            back, ok_back, _ = cv2.calcOpticalFlowPyrLK(image, self.image, moved, prev.copy(), flags=flow,
+                                                        **lk)
         fb = np.linalg.norm((back - prev).reshape(-1, 2), axis=1)
         keep = (ok.ravel() == 1) & (ok_back.ravel() == 1) & (fb < c.fb_px)
         xy, xyz = moved.reshape(-1, 2)[keep], self.xyz[keep]
-        solution = solve_pnp(xy, xyz, camera, c, (self.rvec, self.tvec))
+        return solve_pnp(xy, xyz, camera, c, guess or (self.rvec, self.tvec)), xy, xyz
+
+
+class ConstantVelocity:
+    """The camera's motion between the last two consecutive frames that had a geometric pose, applied once
+    more to predict the next frame's pose (ORB-SLAM's motion model): where tracking starts when the camera
+    moves farther between frames than Lucas-Kanade reaches (rooftop's test frames: ~47 px)."""
+
+    def __init__(self):
+        self.reset()
+
+    def reset(self) -> None:
+        self.last: tuple[np.ndarray, np.ndarray] | None = None  # world-to-camera (R, t) of the last frame
+        self.step: tuple[np.ndarray, np.ndarray] | None = None  # its motion from the frame before
+
+    def update(self, solution: PnPSolution | None) -> None:
+        """After each frame: its pose, or None (a frame without one breaks the chain of frames)."""
         if solution is None:
             self.reset()
+            return
+        R, t = cv2.Rodrigues(solution.rvec)[0], solution.tvec.reshape(3, 1)
+        if self.last is not None:
+            R0, t0 = self.last
+            self.step = (R @ R0.T, t - R @ R0.T @ t0)
+        self.last = (R, t)
+
+    def predict(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """(rvec, tvec) of the next frame, or None without two consecutive poses."""
+        if self.step is None:
             return None
-        self.start(image, xy[solution.inliers], xyz[solution.inliers], solution)
-        return solution
+        (Rd, td), (R, t) = self.step, self.last
+        return cv2.Rodrigues(Rd @ R)[0], Rd @ t + td
 
 
 @dataclass
@@ -364,6 +414,7 @@ class Refiner:
         self.config = config
         self.localizer = MapLocalizer(the_map, config)
         self.tracker = Tracker(config)
+        self.motion = ConstantVelocity()
         self.extent = extent
         background = config.live or config.latency_frames > 0
         self.worker = ThreadPoolExecutor(1, thread_name_prefix="reloc-map") if background else None
@@ -380,6 +431,7 @@ class Refiner:
 
     def reset(self) -> None:
         self.tracker.reset()
+        self.motion.reset()
         self.job = None  # a localisation of the previous segment is not used
         self.last_pose = self.fix_time_s = None
 
@@ -407,7 +459,7 @@ class Refiner:
             elif len(self.job.images) > self.config.latency_frames:
                 solution, source = self.take_up(camera), "map"
         if solution is None and self.tracker.active:
-            solution, source = self.tracker.track(image, camera), "tracked"
+            solution, source = self.tracker.track(image, camera, self.motion.predict()), "tracked"
             self.since_map += 1
         due = self.since_map >= self.config.keyframe_every - 1
         if self.job is None and (solution is None or due or self.disagrees(solution.pose, posenet)):
@@ -417,6 +469,7 @@ class Refiner:
                 mapped = self.take_up(camera)
                 if mapped is not None:
                     solution, source = mapped, "map"
+        self.motion.update(solution)
         if solution is None:
             return Refined(posenet, "posenet", fix_time_s=self.fix_time_s if self.tracker.active else None,
                            late=late)

@@ -21,7 +21,14 @@ from reloc.stream.local_features import (
     nearest_by_cosine,
 )
 from reloc.stream.map_store import Map, MapConfig, MapError, build_map
-from reloc.stream.refine import RefineConfig, Refiner, Tracker, solve_pnp, with_estimated_focal
+from reloc.stream.refine import (
+    ConstantVelocity,
+    RefineConfig,
+    Refiner,
+    Tracker,
+    solve_pnp,
+    with_estimated_focal,
+)
 
 W, H = 320, 240
 K = Intrinsics(260.0, 260.0, 160.0, 120.0, W, H)
@@ -253,6 +260,30 @@ def test_tracker_alone_follows_points_with_their_3d_positions(plane_map):
     tracker.start(image0, xy, xyz, solution)
     moved = tracker.track(cv2.cvtColor(render(tex, truth1), cv2.COLOR_RGB2GRAY), Camera(K))
     assert moved is not None and position_error(moved.pose, truth1) < 0.01
+
+
+def test_a_step_longer_than_lucas_kanade_reaches_is_followed_from_the_predicted_pose(plane_map):
+    """The camera moves ~63 px a frame (rooftop's test frames move ~47 px): Lucas-Kanade from where the
+    points were loses them; started at their projections at the pose the constant-velocity model predicts
+    from the two frames before, it follows them to within 0.01 u."""
+    tex = texture()
+    poses = [camera_pose(-0.3 + 0.3 * k, 0.0, -4 + 10 * k) for k in range(3)]
+    grey_views = [cv2.cvtColor(render(tex, p), cv2.COLOR_RGB2GRAY) for p in poses]
+    localizer = Refiner(plane_map, extent=10.0).localizer
+    motion = ConstantVelocity()
+    for k in (0, 1):
+        solution, xy, xyz = localizer.localize(grey_views[k], Camera(K), np.eye(1, 16, 3 + k, dtype=np.float32)[0])
+        motion.update(solution)
+    followed = {}
+    for predicted in (None, motion.predict()):
+        tracker = Tracker(RefineConfig())
+        tracker.start(grey_views[1], xy, xyz, solution)
+        followed[predicted is not None] = tracker.track(grey_views[2], Camera(K), predicted)
+    assert followed[False] is None  # too far for the window and its pyramid
+    assert followed[True] is not None and position_error(followed[True].pose, poses[2]) < 0.01
+    assert rotation_error_deg(followed[True].pose, poses[2]) < 0.1
+    motion.update(None)  # a frame without a geometric pose breaks the chain: no prediction
+    assert motion.predict() is None
 
 
 def test_a_frame_seen_through_another_lens_is_refused_not_placed_far_away(plane_map):
