@@ -265,22 +265,24 @@ def working_image(frame: Frame, max_width: int) -> np.ndarray:
     return resized(rgb, working_size(rgb.shape[1], rgb.shape[0], max_width))
 
 
-def scene_contrast_threshold(frames: list[Frame], config: MapConfig) -> float:
+def scene_contrast_threshold(frames: list[Frame], config: MapConfig) -> tuple[float, dict[int, LocalFeatures]]:
     """The highest threshold of ``CONTRAST_LADDER`` at which the median of a sample of the training images
     fills its ``config.max_keypoints``, else the lowest: a textured scene keeps OpenCV's default (and its
     speed), a flat or dim one gets the keypoints PnP needs. Lower thresholds cost detection time (+40 % at
-    0.01 on a flat scene) and found no more where the budget was already full."""
-    sample = [frames[i] for i in np.linspace(0, len(frames) - 1, min(LADDER_SAMPLE, len(frames))).astype(int)]
-    images = [working_image(f, config.max_width) for f in sample]
+    0.01 on a flat scene) and found no more where the budget was already full. Also returns the sample's
+    features at that threshold, by frame index, so the map does not detect them again."""
+    sample = sorted(set(np.linspace(0, len(frames) - 1, min(LADDER_SAMPLE, len(frames))).astype(int).tolist()))
+    images = [working_image(frames[i], config.max_width) for i in sample]
     for threshold in CONTRAST_LADDER:
         extract = LocalFeatureExtractor(config.max_keypoints, threshold)
-        median = np.median([len(extract(image)) for image in images])
+        feats = [extract(image) for image in images]
+        median = np.median([len(f) for f in feats])
         if median >= config.max_keypoints:
             break
     if threshold != CONTRAST_LADDER[0]:
         logger(__name__).info(f"map: a flat or dim scene; SIFT contrast threshold {threshold} (median "
                               f"{median:.0f} keypoints per image)")
-    return threshold
+    return threshold, dict(zip(sample, feats))
 
 
 def build_map(dataset: Dataset, retrieval: np.ndarray, config: MapConfig = MapConfig(),
@@ -292,17 +294,19 @@ def build_map(dataset: Dataset, retrieval: np.ndarray, config: MapConfig = MapCo
     if len(frames) < 2:
         raise MapError(f"{dataset.root}: a map needs at least two images, the split has {len(frames)}")
     lens = dataset_camera(dataset)
+    detected: dict[int, LocalFeatures] = {}  # the threshold's sample, detected already
     if config.contrast_threshold is None:
-        config = replace(config, contrast_threshold=scene_contrast_threshold(frames, config))
+        threshold, detected = scene_contrast_threshold(frames, config)
+        config = replace(config, contrast_threshold=threshold)
     extract = LocalFeatureExtractor(config.max_keypoints, config.contrast_threshold)
     feats, cameras = [], []
-    for frame in progress(frames, desc="map: features", leave=False):
+    for k, frame in enumerate(progress(frames, desc="map: features", leave=False)):
         image = working_image(frame, config.max_width)
         # each image with its own camera: photo folders mix sizes and focal lengths
         own = Camera(frame.intrinsics or lens.intrinsics,
                      lens.distortion if frame.distortion is None else frame.distortion)
         cameras.append(own.at_size(image.shape[1], image.shape[0]))
-        feats.append(extract(image))
+        feats.append(detected[k] if k in detected else extract(image))
     normalised = [camera.normalised(f.xy) for camera, f in zip(cameras, feats)]
     t_features = time.perf_counter() - t0
 
