@@ -8,6 +8,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
+import cv2
 import torch
 
 from reloc.posenet.checkpoint import Checkpoint
@@ -88,9 +89,13 @@ def run(ckpt: Checkpoint, source: Source, opts: RunOptions, model_name: str = ""
     loop = StreamLoop(predictor, pose_filter, recorder, confidence=confidence,
                       refiner=refiner, posenet_filter=posenet_filter, live=opts.live)
     result, unwritable = StreamResult(), None
+    opencv_threads = cv2.getNumThreads()
+    if opts.live:  # the map worker's SIFT on one core, the frame loop on the other: fewer late frames
+        cv2.setNumThreads(1)
     try:
         result = loop.run(source, opts.every)
     finally:
+        cv2.setNumThreads(opencv_threads)
         if refiner is not None:
             refiner.close()
         if recorder is not None:
