@@ -3,7 +3,9 @@
 Data flow: dataset frames -> images resized once and kept in memory -> per step a synthetic camera turn
 (augment.ViewRotation) + random crop + photometric jitter -> PoseNet -> the orientation loss plus
 the position loss of the chosen head (losses.pose_loss) -> optimiser. The checkpoint
-``OUT/model.pt`` is rewritten atomically after every epoch; ``resume`` continues it.
+``OUT/model.pt`` is rewritten atomically after every epoch; ``resume`` continues it. Where it runs and in
+which precision: ``device.py``; under torchrun each process learns from its share of every batch
+(``distributed.py``).
 """
 
 from __future__ import annotations
