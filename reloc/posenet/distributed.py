@@ -52,7 +52,7 @@ class Ranks:
             dist.destroy_process_group()
 
     def check_batch_size(self, batch_size: int) -> None:
-        """Each rank needs two images of every batch at least (one breaks BatchNorm), all ranks as many."""
+        """The global batch must split evenly: DDP averages the ranks' gradients with equal weights."""
         if self.distributed and batch_size % self.world_size:
             raise ConfigError(f"--batch-size {batch_size} is the global batch: it must divide among the "
                               f"{self.world_size} processes (a multiple of {self.world_size})")

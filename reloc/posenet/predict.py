@@ -123,11 +123,12 @@ class Predictor:
         checkpoint file ``path`` (exported on first use, rebuilt when the checkpoint changes) on ``threads``
         intra-op threads (default: torch's thread count). ``device`` a GPU (reloc.posenet.device): torch
         runs the model there (ONNX Runtime runs on the CPU here)."""
-        if resolve_device(device).type == "cuda":
+        where = resolve_device(device)
+        if where.type == "cuda":
             if backend == "onnxruntime":
                 raise ConfigError(f"--backend onnxruntime runs on the CPU: with --device {device} use --backend "
                                   "torch (or auto)")
-            return cls(ckpt.model.to(resolve_device(device)), ckpt.preprocessor(), bf16)
+            return cls(ckpt.model.to(where), ckpt.preprocessor(), bf16)
         if resolve_backend(backend, bf16) == "torch" or (backend == "auto" and path is None):
             return cls(ckpt.model, ckpt.preprocessor(), bf16)
         if path is None:

@@ -13,7 +13,6 @@ from __future__ import annotations
 import gc
 import json
 import time
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import MISSING, asdict, dataclass, field
 from functools import partial
 from pathlib import Path
@@ -52,6 +51,7 @@ from reloc.posenet.losses import make_loss, pose_loss
 from reloc.posenet.network import BACKBONES, HEADS, ModelConfig, PoseNet
 from reloc.posenet.predict import Predictor
 from reloc.posenet.preprocess import PreprocessConfig, Preprocessor, load_rgb, mean_image
+from reloc.stream.prefetch import Prefetcher
 
 
 def option(default=MISSING, help: str = "", factory=MISSING, **cli):
@@ -334,28 +334,25 @@ class Trainer:
         batches = [order[b * self.cfg.batch_size:(b + 1) * self.cfg.batch_size] for b in range(self.steps_per_epoch)]
         return [idx for idx in batches if len(idx) >= 2 * self.ranks.world_size]
 
-    def drawn_batches(self, batches: list[np.ndarray]):
-        """The augmented batches in order, this rank's share of each, on the device. On a GPU the next one
-        is drawn in a thread while the GPU computes (OpenCV and NumPy release the GIL); the one random
-        generator is used by one thread at a time, in the same order, so the batches are the same."""
-        share = self.ranks.share
-        to_device = dict(device=self.device, non_blocking=True)
+    def drawn_batches(self, batches: list[np.ndarray], prefetch: bool | None = None):
+        """The augmented batches in order, this rank's share of each, on the device. With ``prefetch``
+        (default: on a GPU; on a CPU the cores are the network's) the next ones are drawn in a reader
+        thread while the GPU computes (OpenCV and NumPy release the GIL); that one thread alone uses the
+        random generator, in the same order, so the batches are the same."""
+        gpu = self.device.type == "cuda"
 
         def draw(idx):
-            rows = share(len(idx))
-            tensors = [t[rows] for t in self.draw(idx, self.rng)]
-            return [t.pin_memory() if self.device.type == "cuda" else t for t in tensors]
+            tensors = [t[self.ranks.share(len(idx))] for t in self.draw(idx, self.rng)]
+            return [t.pin_memory() if gpu else t for t in tensors]
 
-        if self.device.type != "cuda":  # on a CPU the cores are the network's
-            for idx in batches:
-                yield [t.to(**to_device) for t in draw(idx)]
-            return
-        with ThreadPoolExecutor(1) as pool:
-            pending = pool.submit(draw, batches[0]) if batches else None
-            for b in range(len(batches)):
-                tensors = pending.result()
-                pending = pool.submit(draw, batches[b + 1]) if b + 1 < len(batches) else None
-                yield [t.to(**to_device) for t in tensors]
+        prefetch = gpu if prefetch is None else prefetch
+        drawn = Prefetcher(map(draw, batches), depth=1) if prefetch else map(draw, batches)
+        try:
+            for tensors in drawn:
+                yield [t.to(self.device, non_blocking=True) for t in tensors]
+        finally:
+            if isinstance(drawn, Prefetcher):
+                drawn.close()  # stopped early (max_steps): the reader lets go of the generator first
 
     def run_epoch(self) -> dict:
         """One pass over the training images in random order; the epoch's record for the history
@@ -371,8 +368,8 @@ class Trainer:
         self.scheduler.step()
         self.meta["train_seconds"] += time.perf_counter() - t0
         self.meta["epoch"] += 1
-        losses = self.ranks.mean({"loss": float(np.mean(losses)) if losses else float("nan"), **parts})
-        return {"epoch": self.meta["epoch"], **losses, "seconds": self.meta["train_seconds"]}
+        means = self.ranks.mean({"loss": float(np.mean(losses)) if losses else float("nan"), **parts})
+        return {"epoch": self.meta["epoch"], **means, "seconds": self.meta["train_seconds"]}
 
     def close(self) -> None:
         """Leave the process group. The DDP wrapper goes first: freed after the group, its C++ Reducer would

@@ -245,3 +245,16 @@ def test_googlenet_from_scratch_trains_with_the_other_defaults(sevenscenes, tmp_
                       epochs=1, max_steps=1, val_every=0)
     ckpt = load_checkpoint(train_mod.train(sevenscenes, tmp_path, cfg, val_split=None))
     assert ckpt.meta["model"]["backbone"] == "googlenet" and ckpt.meta["model"]["anchors"] > 0
+
+
+def test_batches_drawn_ahead_in_a_thread_are_the_batches_drawn_in_turn(tiny_scene, tmp_path):
+    """On a GPU the next batches are augmented in a reader thread while the GPU computes: the one random
+    generator is used in the same order, so the batches are exactly those drawn one after the other."""
+    trainer = train_mod.Trainer(tiny_scene, tmp_path, TrainConfig(**TINY, epochs=1), val_split=None)
+    drawn = {}
+    for prefetch in (False, True):
+        trainer.rng = np.random.default_rng(7)
+        drawn[prefetch] = list(trainer.drawn_batches(trainer.epoch_batches(), prefetch=prefetch))
+    assert len(drawn[True]) == len(drawn[False]) == 5  # 40 frames, batches of 8
+    for ahead, in_turn in zip(drawn[True], drawn[False]):
+        assert all(torch.equal(a, b) for a, b in zip(ahead, in_turn))
