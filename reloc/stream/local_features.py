@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+from scipy.spatial import cKDTree
 
 
 @dataclass
@@ -69,6 +70,31 @@ def match(a: np.ndarray, b: np.ndarray, ratio: float = 0.85) -> np.ndarray:
     d_second = np.sqrt(np.maximum(2 - 2 * s_second, 0))
     keep = mutual & (d_best < ratio * d_second)
     return np.stack([rows[keep], best[keep]], axis=1)
+
+
+def match_near(projected: np.ndarray, descriptors: np.ndarray, query: LocalFeatures, radius_px: float,
+               ratio: float = 0.9) -> np.ndarray:
+    """Search by projection: for each row (a map point's projection ``projected[r]`` and its descriptor),
+    the most similar query keypoint within ``radius_px``, kept when it is ``ratio`` times closer than the
+    next one there. A window holds few candidates, so look-alikes elsewhere in the image do not compete
+    (as they do in :func:`match`). (M, 2) pairs (row, query keypoint), one row per keypoint (the most
+    similar), most similar first."""
+    if len(query) == 0 or len(projected) == 0:
+        return np.zeros((0, 2), np.int64)
+    k = min(4, len(query))
+    distance, near = cKDTree(query.xy).query(projected, k=k, distance_upper_bound=radius_px)
+    distance, near = distance.reshape(len(projected), k), near.reshape(len(projected), k)
+    found = np.isfinite(distance)
+    near = np.where(found, near, 0)  # the tree marks "none" with len(query)
+    sim = np.einsum("rd,rkd->rk", descriptors, query.descriptors[near])
+    desc = np.where(found, np.sqrt(np.maximum(2 - 2 * sim, 0)), np.inf)  # unit rows: distance from similarity
+    order = np.argsort(desc, axis=1)
+    best = np.take_along_axis(desc, order[:, :1], 1)[:, 0]
+    second = np.take_along_axis(desc, order[:, 1:2], 1)[:, 0] if k > 1 else np.full(len(projected), np.inf)
+    keep = np.flatnonzero(np.isfinite(best) & (best < ratio * second))
+    pairs = np.c_[keep, np.take_along_axis(near, order[:, :1], 1)[keep, 0]]
+    pairs = pairs[np.argsort(best[keep], kind="stable")]
+    return pairs[np.sort(np.unique(pairs[:, 1], return_index=True)[1])]
 
 
 def unit_rows(x: np.ndarray) -> np.ndarray:

@@ -20,6 +20,7 @@ Entity paths (3D data under ``world``, in the dataset's own coordinates and unit
   refine/map_fix_age             Scalars, milliseconds: how old the map answer under the refined pose is
   log                            TextLog: warnings (skipped frames, frames dropped for arriving late
                                  (live), filter restarts) and the summary
+  log/map_failure                TextLog: why a frame's map localisation failed (refine.FAILURES)
 Timelines: ``frame`` (the frame's number in its source) and ``video_time`` (the source's own clock).
 """
 
@@ -53,6 +54,7 @@ LATENCY = "latency"  # + /<stage>
 KEYPOINTS = "world/camera/image/keypoints"
 INLIERS = "refine/inliers"  # + /<source>
 MAP_FIX_AGE = "refine/map_fix_age"
+MAP_FAILURE = "log/map_failure"  # under log: the warnings view shows it
 LOG = "log"
 
 KINDS = ("raw", "refined", "filtered", "ground_truth")
@@ -293,6 +295,9 @@ class Recorder:
         if self._pinhole_size is not None:
             keypoints = keypoints * (self._pinhole_size[0] / frame_shape[1])
         self.rec.log(KEYPOINTS, rr.Points2D(keypoints, colors=SOURCE_COLORS[refined.source], radii=2.0))
+        if refined.map_failure is not None:
+            self.rec.log(MAP_FAILURE, rr.TextLog(f"map localisation failed: {refined.map_failure}",
+                                                 level=rr.TextLogLevel.WARN))
 
     def _segment(self, kind: str, position: np.ndarray) -> None:
         previous = self._last.get(kind)

@@ -5,11 +5,16 @@ Per frame (:class:`Refiner.step`), given PoseNet's prediction:
     pose and PoseNet disagree beyond a gate, and every ``keyframe_every`` frames): the ``retrieve`` map
     images nearest by the model's feature, their descriptors matched with the frame's local features,
     then PnP + RANSAC and Levenberg-Marquardt refinement on the 2D-3D matches (and the focal length
-    estimated with the pose where that explains clearly more matches: a zoomed or unknown camera);
+    estimated with the pose where that explains clearly more matches: a zoomed or unknown camera). Too
+    few inliers for a trusted pose: the few give a tentative one, the retrieved images' points are
+    projected there and matched within a small window (search by projection, as ORB-SLAM relocalises),
+    and the pose is solved again on those;
   * tracking (the other frames): the last inlier keypoints followed by pyramidal Lucas-Kanade, with a
     forward-backward check, and PnP on the tracked 2D-3D pairs. Lucas-Kanade starts at the points'
     projections at the pose a constant-velocity model predicts (:class:`ConstantVelocity`), so steps
-    longer than its window reaches are followed, and from where the points were if that fails.
+    longer than its window reaches are followed, and from where the points were if that fails. A track
+    that has turned more than ``track_turn_deg`` from its map fix goes back to the map: points followed
+    across a large change of viewpoint drift.
 Every result says its source (``map``, ``tracked`` or ``posenet``), its inliers and the covariance of its
 position and orientation (from the PnP Jacobian), so the filter can weigh it. When both fail the frame
 keeps PoseNet's pose: no frame is dropped.
@@ -31,8 +36,10 @@ from reloc.geometry import Pose, pose_from_world_to_camera, position_error, quat
 from reloc.stream.local_features import (
     OPENCV_CONTRAST_THRESHOLD,
     LocalFeatureExtractor,
+    LocalFeatures,
     grey,
     match,
+    match_near,
     nearest_by_cosine,
 )
 from reloc.stream.map_store import Map, resized, working_size
@@ -46,12 +53,20 @@ MIN_ROTATION_STD_DEG = 0.02
 class RefineConfig:
     retrieve: int = 4  # map images matched against a keyframe
     keyframe_every: int = 10  # frames between two map localisations while tracking holds
+    # ... or sooner, once the tracked camera has turned this far from its map fix: points followed across
+    # a large change of viewpoint drift (0.1-0.3 u on an orbit where the map gives 0.01 u)
+    track_turn_deg: float = 10.0
     # When a map localisation's answer is used: 0 at once (inside the frame that asked); N > 0 exactly N
     # frames later (the deterministic mode of tests and benchmarks); "live" (``live=True``) whenever the
     # worker has it, never waited for.
     latency_frames: int = 0
     live: bool = False
     min_inliers: int = 30  # fewer PnP inliers: the pose is not trusted
+    # Below min_inliers a pose with this many is a start for search by projection (ORB-SLAM's relocalisation):
+    # the map points of the retrieved images are projected there and matched within search_px; the
+    # pose is then solved again on those matches and kept only with min_inliers.
+    tentative_inliers: int = 12
+    search_px: float = 10.0
     min_tracked: int = 40  # fewer points left after tracking: localise against the map instead
     ransac_px: float = 4.0  # RANSAC inlier threshold at the working resolution
     ransac_iterations: int = 500
@@ -78,6 +93,7 @@ class Refined:
     keypoints: np.ndarray | None = None  # (N, 2) inlier pixels in the frame, for the recording
     fix_time_s: float | None = None  # the time of the frame of the map localisation this pose rests on
     late: LateFix | None = None  # live: a map answer for an earlier frame, to fuse at its own time
+    map_failure: str | None = None  # why the map localisation answered in this frame failed (FAILURES)
 
     @property
     def noise(self) -> MeasurementNoise | None:
@@ -204,7 +220,7 @@ def pnp_covariance(obj, img, rvec, tvec, K, dist) -> tuple[np.ndarray, float]:
 
 NOT_LOCALISED = (None, np.zeros((0, 2)), np.zeros((0, 3)))  # MapLocalizer.localize's answer on failure
 # Why a map localisation failed: too few keypoints in the frame, too few of them matched to the retrieved
-# map images (at least min_inliers 3D points), PnP found no pose with min_inliers inliers, or the pose lies
+# map images (tentative_inliers 3D points), PnP found no pose with min_inliers inliers, or the pose lies
 # far from every map camera (a wrong lens or wrong matches).
 FAILURES = ("few keypoints", "few matches", "pnp", "off the map")
 
@@ -254,10 +270,12 @@ class MapLocalizer:
         points = self.map.point_index[rows[m[:, 1]]]
         # one 2D keypoint per 3D point: the same point is often matched through several map images
         _, first = np.unique(points, return_index=True)
-        if len(first) < self.config.min_inliers:
+        if len(first) < self.config.tentative_inliers:
             return self._failed("few matches")
         xy, xyz = query.xy[m[first, 0]], self.map.points3D[points[first]]
         solution = solve_pnp(xy, xyz, camera, self.config)
+        if solution is None:
+            xy, xyz, solution = self.searched_by_projection(query, rows, camera, xy, xyz)
         other_lens = with_estimated_focal(xy, xyz, camera, self.config, solution)
         if other_lens is not None:
             solution, camera = other_lens, other_lens.camera
@@ -266,6 +284,29 @@ class MapLocalizer:
         if not self.near_the_map(solution.pose):
             return self._failed("off the map")
         return solution, xy[solution.inliers], xyz[solution.inliers]
+
+    def searched_by_projection(self, query: LocalFeatures, rows: np.ndarray, camera: Camera, xy: np.ndarray,
+                               xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray, PnPSolution | None]:
+        """Too few inliers for a pose: from a tentative pose (``tentative_inliers``), every 3D point of
+        the retrieved images (``rows``) is projected and matched with the most similar query keypoint
+        within ``search_px`` (passing a ratio test among those), and the pose solved again from the
+        tentative one on those matches. (matches' pixels, their points, solution or None)."""
+        c = self.config
+        tentative = solve_pnp(xy, xyz, camera, replace(c, min_inliers=c.tentative_inliers))
+        if tentative is None:
+            return xy, xyz, None
+        K, dist = camera.intrinsics.matrix(), camera.distortion
+        points = self.map.point_index[rows]
+        in_front = (cv2.Rodrigues(tentative.rvec)[0] @ self.map.points3D[points].T + tentative.tvec).T[:, 2] > 0
+        rows, points = rows[in_front], points[in_front]
+        if len(rows) == 0:
+            return xy, xyz, None
+        projected = reprojection(self.map.points3D[points], tentative.rvec, tentative.tvec, K, dist)
+        pairs = match_near(projected, self.descriptors[rows], query, c.search_px)
+        pairs[:, 0] = points[pairs[:, 0]]  # (map point, query keypoint)
+        pairs = pairs[np.sort(np.unique(pairs[:, 0], return_index=True)[1])]  # one keypoint per point
+        xy, xyz = query.xy[pairs[:, 1]], self.map.points3D[pairs[:, 0]]
+        return xy, xyz, solve_pnp(xy, xyz, camera, c, (tentative.rvec, tentative.tvec))
 
     def _failed(self, why: str) -> tuple:
         self.last_failure = why
@@ -420,10 +461,12 @@ class Refiner:
         self.worker = ThreadPoolExecutor(1, thread_name_prefix="reloc-map") if background else None
         self.job: MapJob | None = None
         self.since_map = 0
+        self.fix_pose: Pose | None = None  # the map fix the track rests on
         self.last_pose: Pose | None = None  # the last geometric pose of this segment (a retrieval prior)
         self.fix_time_s: float | None = None  # the frame time of the map answer the track rests on
         self.lens: Camera | None = None  # the focal length map localisation found, when not the frame's
         self.failures: Counter[str] = Counter()  # failed map localisations by cause (FAILURES)
+        self.map_failure: str | None = None  # the cause of this frame's failed map localisation
 
     def close(self) -> None:
         if self.worker is not None:
@@ -433,7 +476,7 @@ class Refiner:
         self.tracker.reset()
         self.motion.reset()
         self.job = None  # a localisation of the previous segment is not used
-        self.last_pose = self.fix_time_s = None
+        self.last_pose = self.fix_time_s = self.fix_pose = None
 
     def frame_camera(self, intrinsics: Intrinsics | None, distortion: np.ndarray | None = None) -> Camera:
         """The frame's own intrinsics (known: a dataset's, per image) with its own distortion or the map's,
@@ -447,6 +490,7 @@ class Refiner:
              intrinsics: Intrinsics | None = None, time_s: float = 0.0,
              distortion: np.ndarray | None = None) -> Refined:
         image, camera = self.localizer.working_view(rgb, self.frame_camera(intrinsics, distortion))
+        self.map_failure = None
         if new_segment:
             self.reset()
         solution = source = late = None  # source is only read once there is a solution
@@ -461,7 +505,9 @@ class Refiner:
         if solution is None and self.tracker.active:
             solution, source = self.tracker.track(image, camera, self.motion.predict()), "tracked"
             self.since_map += 1
-        due = self.since_map >= self.config.keyframe_every - 1
+        turned = source == "tracked" and solution is not None and self.fix_pose is not None and \
+            rotation_error_deg(solution.pose, self.fix_pose) > self.config.track_turn_deg
+        due = self.since_map >= self.config.keyframe_every - 1 or turned
         if self.job is None and (solution is None or due or self.disagrees(solution.pose, posenet)):
             images = [image]  # the worker reads what the main thread appends (live)
             self.job = MapJob(self.submit(images, camera, feature), images, time_s)
@@ -472,11 +518,17 @@ class Refiner:
         self.motion.update(solution)
         if solution is None:
             return Refined(posenet, "posenet", fix_time_s=self.fix_time_s if self.tracker.active else None,
-                           late=late)
+                           late=late, map_failure=self.map_failure)
         self.last_pose = solution.pose
         scale = rgb.shape[1] / image.shape[1]  # keypoints are reported in the frame's own pixels
         return Refined(solution.pose, source, len(solution.inliers), solution.position_cov,
-                       solution.rotation_std_deg, self.tracker.xy * scale, self.fix_time_s, late)
+                       solution.rotation_std_deg, self.tracker.xy * scale, self.fix_time_s, late,
+                       self.map_failure)
+
+    def failed(self, cause: str) -> None:
+        """A map localisation answered in this frame failed: counted for the summary, named for the frame."""
+        self.failures[cause] += 1
+        self.map_failure = cause
 
     def submit(self, images: list[np.ndarray], camera: Camera, feature: np.ndarray) -> Future:
         args = (images[0], camera, feature, self.last_pose)
@@ -514,7 +566,7 @@ class Refiner:
         job, self.job = self.job, None
         carried: Carried | None = job.result.result()
         if carried is None:
-            self.failures[self.localizer.last_failure] += 1
+            self.failed(self.localizer.last_failure)
             return None, None
         fix = carried.fix
         late = LateFix(job.time_s, Refined(fix.pose, "map", len(fix.inliers), fix.position_cov,
@@ -532,6 +584,7 @@ class Refiner:
         if solution is None:  # the worker tracked up to this very frame
             solution = carried.tracker.solution
         self.tracker, self.since_map, self.fix_time_s = carried.tracker, 0, job.time_s
+        self.fix_pose = fix.pose
         return solution, late
 
     def take_up(self, camera: Camera) -> PnPSolution | None:
@@ -540,11 +593,12 @@ class Refiner:
         job, self.job = self.job, None
         solution, xy, xyz = job.result.result()
         if solution is None:
-            self.failures[self.localizer.last_failure] += 1  # the worker is idle: no other call ran since
+            self.failed(self.localizer.last_failure)  # the worker is idle: no other call ran since
             return None
         if solution.camera is not None:  # a zoomed or unknown camera: track with its lens from now on
             self.lens = camera = solution.camera
         self.tracker.start(job.images[0], xy, xyz, solution)
+        self.fix_pose = solution.pose
         for later in job.images[1:]:
             solution = self.tracker.track(later, camera)
             if solution is None:

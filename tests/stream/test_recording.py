@@ -62,8 +62,9 @@ def test_refinement_is_logged_with_its_source_inliers_and_keypoints(tmp_path):
         pose = Pose([0.1 * i, 0.0, 1.0], [1.0, 0, 0, 0])
         rec.log_frame(i, i / 30, np.zeros((48, 64, 3), np.uint8), pose, None, None, {}, None)
         keypoints = None if source == "posenet" else np.array([[10.0, 20.0], [30.0, 40.0]])
-        rec.log_refinement(i, i / 30, Refined(pose, source, 0 if keypoints is None else 50, keypoints=keypoints),
-                           (48, 64, 3))
+        failure = "pnp" if source == "posenet" else None  # the frame's map localisation failed
+        rec.log_refinement(i, i / 30, Refined(pose, source, 0 if keypoints is None else 50, keypoints=keypoints,
+                                              map_failure=failure), (48, 64, 3))
         rec.log_latency(i, i / 30, {"total": 12.0}, None if source == "posenet" else 100.0 * i)
     rec.close()
     verify(path)
@@ -73,6 +74,7 @@ def test_refinement_is_logged_with_its_source_inliers_and_keypoints(tmp_path):
     assert sorted(f for f in frames["/refine/inliers/map"] if f >= 0) == [0, 3]
     assert [f for f in frames["/refine/inliers/tracked"] if f >= 0] == [1]
     assert sorted(f for f in frames["/world/camera/image/keypoints"] if f >= 0) == [0, 1, 2, 3]
+    assert [f for f in frames["/log/map_failure"] if f >= 0] == [2]  # under log: in the warnings view
 
 
 def test_frames_larger_than_the_limit_are_downscaled_and_jpeg_encoded(tmp_path):

@@ -17,8 +17,10 @@ from reloc.geometry import Pose, position_error, rotation_error_deg, rotmat_to_q
 from reloc.stream.local_features import (
     OPENCV_CONTRAST_THRESHOLD,
     LocalFeatureExtractor,
+    LocalFeatures,
     match,
     nearest_by_cosine,
+    unit_rows,
 )
 from reloc.stream.map_store import Map, MapConfig, MapError, build_map
 from reloc.stream.refine import (
@@ -352,6 +354,8 @@ def test_a_failed_map_localisation_names_its_cause(plane_map):
 
     out = refiner.step(np.full((H, W, 3), 128, np.uint8), camera_pose(0.0), feature, True, K)
     assert out.source == "posenet" and refiner.failures == {"few keypoints": 1}
+    assert out.map_failure == "few keypoints"  # the frame says why, for the recording
+    assert refiner.step(render(texture(), camera_pose(0.0)), camera_pose(0.0), feature, True, K).map_failure is None
 
 
 def test_a_low_contrast_scene_is_mapped_and_localised(tmp_path):
@@ -387,3 +391,50 @@ def test_photos_through_cameras_of_their_own_are_mapped_and_localised_with_them(
     out = refiner.step(render(texture(), truth, other), camera_pose(0.3), np.eye(1, 16, 4, dtype=np.float32)[0],
                        True, other)
     assert out.source == "map" and position_error(out.pose, truth) < 0.02
+
+
+def test_a_frame_of_look_alike_features_is_localised_by_search_around_projections(plane_map):
+    """A repeated texture (a tiled floor): most of the frame's descriptors are as close to another map
+    point as to their own, so the ratio test keeps too few matches for a pose ("few matches"). The few it
+    keeps give a tentative pose; around their projections the look-alikes are elsewhere, so each point
+    finds its own keypoint and the frame is localised."""
+    truth = camera_pose(0.05, 0.0, 1.0)
+    rows = plane_map.rows(3)
+    points, first = np.unique(plane_map.point_index[rows], return_index=True)
+    rows = rows[first]
+    R, t = truth.world_to_camera()
+    xy = cv2.projectPoints(plane_map.points3D[points], cv2.Rodrigues(R)[0], t, K.matrix(), None)[0].reshape(-1, 2)
+    inside = (xy[:, 0] > 0) & (xy[:, 0] < W) & (xy[:, 1] > 0) & (xy[:, 1] < H)
+    xy, rows = xy[inside].astype(np.float32), rows[inside]
+    own = plane_map.descriptors[rows].astype(np.float32)
+    look_alike = unit_rows(own + np.roll(own, 1, axis=0))  # halfway to another point's descriptor
+    clear = 20  # enough for a tentative pose, too few for a trusted one
+    frame = LocalFeatures(xy, np.r_[own[:clear], look_alike[clear:]])
+    assert len(frame) > 100
+    feature = np.eye(1, 16, 3, dtype=np.float32)[0]
+    image = np.zeros((H, W), np.uint8)  # not looked at: the frame's features are given
+
+    strict = Refiner(plane_map, 10.0, RefineConfig(tentative_inliers=30)).localizer
+    strict.extract = lambda _: frame
+    assert strict.localize(image, Camera(K), feature)[0] is None and strict.last_failure == "few matches"
+    localizer = Refiner(plane_map, 10.0).localizer
+    localizer.extract = lambda _: frame
+    solution = localizer.localize(image, Camera(K), feature)[0]
+    assert solution is not None and len(solution.inliers) > 3 * clear
+    assert position_error(solution.pose, truth) < 0.01 and rotation_error_deg(solution.pose, truth) < 0.1
+
+
+def test_a_track_that_turns_away_from_its_map_fix_goes_back_to_the_map(plane_map):
+    """The camera turns 4° a frame: tracked while within 10° of its map fix, then localised against the map
+    again (points followed across a large change of viewpoint drift); with the rule off it stays tracked."""
+    tex = texture()
+    feature = np.eye(1, 16, 3, dtype=np.float32)[0]
+    poses = [camera_pose(0.01 * k, 0.0, 4.0 * k) for k in range(4)]
+    sources = {}
+    for turn in (float("inf"), RefineConfig().track_turn_deg):
+        refiner = Refiner(plane_map, extent=10.0, config=RefineConfig(track_turn_deg=turn))
+        outs = [refiner.step(render(tex, p), p, feature, k == 0, K) for k, p in enumerate(poses)]
+        sources[turn] = [o.source for o in outs]
+        assert all(position_error(o.pose, p) < 0.02 for o, p in zip(outs, poses))
+    assert sources == {float("inf"): ["map", "tracked", "tracked", "tracked"],
+                       RefineConfig().track_turn_deg: ["map", "tracked", "tracked", "map"]}

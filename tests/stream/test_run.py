@@ -44,9 +44,9 @@ def cli(*args: str) -> int:
 
 def test_run_poses_are_exactly_evaluates_poses(scene, model, tmp_path):
     """Same frames, same checkpoint: the streaming pipeline and reloc.evaluate predict the same poses,
-    i.e. run preprocesses exactly as evaluation does."""
-    assert cli(f"{scene}:test", "--model", model, "--filter", "none", "--trajectory", tmp_path / "t.txt",
-               "--no-recording") == 0
+    i.e. run preprocesses exactly as evaluation does (PoseNet's own poses: no map, no filter)."""
+    assert cli(f"{scene}:test", "--model", model, "--filter", "none", "--refine", "none", "--trajectory",
+               tmp_path / "t.txt", "--no-recording") == 0
     _, streamed = read_tum(tmp_path / "t.txt")
     ckpt = load_checkpoint(model)
     preds, _ = predict_dataset(Predictor.from_checkpoint(ckpt), open_dataset(scene, "test"),
