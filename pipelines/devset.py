@@ -21,11 +21,15 @@ import os
 import subprocess
 import sys
 import time
+from collections import Counter
 from pathlib import Path
+from statistics import median
 
 from common import ROOT, cpu_model  # also puts the project root on sys.path
 
+from reloc.colmap import load_pycolmap
 from reloc.datasets import open_dataset
+from reloc.datasets.readers import find_colmap_model
 from reloc.label.keyframes import natural_key
 from reloc.posenet.checkpoint import load_checkpoint
 
@@ -48,6 +52,23 @@ def split_view(capture: Path, view: Path) -> Path:
     return view
 
 
+def labels_points_per_image(view: Path, names: list[str]) -> float | None:
+    """The capture's own SfM model (where it has a COLMAP one), as a map of the images ``names`` would hold
+    it: per image (median), its points that at least two of those images see. None without one."""
+    model = find_colmap_model(view)
+    if model is None:
+        return None
+    rec = load_pycolmap().Reconstruction(str(model))
+    train = set(names)
+    seen: dict[int, list[int]] = {}
+    for image in rec.images.values():
+        if image.name in train:
+            ids = {p.point3D_id for p in image.points2D if p.has_point3D()}
+            seen[image.image_id] = list(ids)
+    views = Counter(i for ids in seen.values() for i in ids)
+    return float(median(sum(views[i] >= 2 for i in ids) for ids in seen.values()))
+
+
 def reloc(*args: str) -> None:
     subprocess.run([sys.executable, "-m", *args, "--quiet"], cwd=ROOT, check=True)
 
@@ -65,7 +86,9 @@ def evaluate(name: str, capture: Path, out: Path, skip_train: bool) -> dict:
     reloc("reloc.run", f"{view}:test", "--model", str(model), "--no-recording", "--summary", str(summary))
     s = json.loads(summary.read_text())
     extent = float(load_checkpoint(model).meta["scene"]["extent"])
-    return {"name": name, "summary": s, "extent": extent, "train_min": train_min,
+    the_map = json.loads((out / "map" / "map.json").read_text())
+    points = the_map["points_per_image_median"], labels_points_per_image(view, the_map["names"])
+    return {"name": name, "summary": s, "extent": extent, "train_min": train_min, "points": points,
             "frames": (len(open_dataset(view, "train").frames), len(open_dataset(view, "test").frames))}
 
 
@@ -79,13 +102,16 @@ def row(r: dict) -> str:
     share = s.get("source_share", {})
     sources = " / ".join(f"{100 * share.get(k, 0):.0f}" for k in ("map", "tracked", "posenet"))
     failures = ", ".join(f"{k} {v}" for k, v in s.get("map_failures", {}).items()) or "none"
+    ours, labels = r["points"]
+    points = f"{ours:.0f}" + ("" if labels is None else f" ({labels:.0f})")
     return (f"| {r['name']} | {r['frames'][0]} / {r['frames'][1]} | {extent:.2f} | {err('raw')} | "
-            f"{err('refined')} | {err('filtered')} | {sources} | {failures} | {1000 / s['fps']:.0f} |")
+            f"{err('refined')} | {err('filtered')} | {sources} | {failures} | {points} | {1000 / s['fps']:.0f} |")
 
 
 def table(results: list[dict]) -> str:
     head = ("| capture | train / test frames | extent (u) | PoseNet | refined | fused | map / tracked / PoseNet % "
-            "| map failures | ms/frame |\n|---|---|---|---|---|---|---|---|---|")
+            "| map failures | map points per image (the capture's SfM model) | ms/frame |\n"
+            "|---|---|---|---|---|---|---|---|---|---|")
     return "\n".join([head, *(row(r) for r in results)])
 
 
