@@ -54,6 +54,11 @@ def root_sift(desc: np.ndarray) -> np.ndarray:
     return np.sqrt(d)  # unit length in L2 by construction
 
 
+def unit_distance(similarity: np.ndarray) -> np.ndarray:
+    """The Euclidean distance of unit vectors from their dot product."""
+    return np.sqrt(np.maximum(2 - 2 * similarity, 0))
+
+
 def match(a: np.ndarray, b: np.ndarray, ratio: float = 0.85) -> np.ndarray:
     """(M, 2) index pairs (row of ``a``, row of ``b``): mutual nearest neighbours that pass Lowe's ratio
     test on the descriptor distance."""
@@ -66,8 +71,7 @@ def match(a: np.ndarray, b: np.ndarray, ratio: float = 0.85) -> np.ndarray:
     mutual = np.ascontiguousarray(sim.T).argmax(axis=1)[best] == rows  # column argmax, cache-friendly
     sim[rows, best] = -np.inf
     s_second = sim.max(axis=1)
-    d_best = np.sqrt(np.maximum(2 - 2 * s_best, 0))
-    d_second = np.sqrt(np.maximum(2 - 2 * s_second, 0))
+    d_best, d_second = unit_distance(s_best), unit_distance(s_second)
     keep = mutual & (d_best < ratio * d_second)
     return np.stack([rows[keep], best[keep]], axis=1)
 
@@ -87,7 +91,7 @@ def match_near(projected: np.ndarray, descriptors: np.ndarray, query: LocalFeatu
     found = np.isfinite(distance)
     near = np.where(found, near, 0)  # the tree marks "none" with len(query)
     sim = np.einsum("rd,rkd->rk", descriptors, query.descriptors[near])
-    desc = np.where(found, np.sqrt(np.maximum(2 - 2 * sim, 0)), np.inf)  # unit rows: distance from similarity
+    desc = np.where(found, unit_distance(sim), np.inf)
     order = np.argsort(desc, axis=1)
     best = np.take_along_axis(desc, order[:, :1], 1)[:, 0]
     second = np.take_along_axis(desc, order[:, 1:2], 1)[:, 0] if k > 1 else np.full(len(projected), np.inf)

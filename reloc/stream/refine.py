@@ -583,8 +583,7 @@ class Refiner:
                 return None, late
         if solution is None:  # the worker tracked up to this very frame
             solution = carried.tracker.solution
-        self.tracker, self.since_map, self.fix_time_s = carried.tracker, 0, job.time_s
-        self.fix_pose = fix.pose
+        self.tracker, self.since_map, self.fix_time_s, self.fix_pose = carried.tracker, 0, job.time_s, fix.pose
         return solution, late
 
     def take_up(self, camera: Camera) -> PnPSolution | None:
@@ -598,12 +597,12 @@ class Refiner:
         if solution.camera is not None:  # a zoomed or unknown camera: track with its lens from now on
             self.lens = camera = solution.camera
         self.tracker.start(job.images[0], xy, xyz, solution)
-        self.fix_pose = solution.pose
+        fix_pose = solution.pose
         for later in job.images[1:]:
             solution = self.tracker.track(later, camera)
             if solution is None:
                 return None
-        self.since_map, self.fix_time_s = 0, job.time_s
+        self.since_map, self.fix_time_s, self.fix_pose = 0, job.time_s, fix_pose
         return solution
 
     def disagrees(self, pose: Pose, posenet: Pose) -> bool:
