@@ -50,6 +50,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="video: drop frames whose camera would move or turn more than this many times the "
                         "median step of the video (frames registered from far-away points or from a "
                         "look-alike place), then grow them back from their neighbours; 0 = off")
+    p.add_argument("--densify-rounds", type=cli.non_negative_int, default=d.densify_rounds,
+                   help="video: where steps are implausible or frames unregistered, take the sharpest frame "
+                        "from the middle of each gap between keyframes there and map again, up to this "
+                        "many times (0 = off)")
     p.add_argument("--allow-inconsistent", action="store_true",
                    help="write the dataset even when steps a hand-held camera cannot make are left "
                         "(default: refuse and name them); label.json lists them")
@@ -80,6 +84,7 @@ def config_from_args(args) -> LabelConfig:
             raise LabelError(f"--known-distance: {dist!r} is not a number") from None
     return LabelConfig(fps=args.fps, max_size=args.max_size, min_registered=args.min_registered,
                        align_up=args.align_up, speed_factor=args.speed_factor,
+                       densify_rounds=args.densify_rounds,
                        allow_inconsistent=args.allow_inconsistent, scale=args.scale, known_distance=known,
                        units=args.units, keep_database=args.keep_database, overwrite=args.overwrite,
                        verbose=args.verbose, rrd=args.rrd, sfm=o)

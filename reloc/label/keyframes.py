@@ -63,6 +63,35 @@ def sharpest_per_window(frames: Iterable[SourceFrame], fps: float) -> Iterator[K
         yield best
 
 
+def sharpest_in_ranges(path: Path, ranges: list[tuple[int, int]]) -> list[Keyframe]:
+    """The sharpest frame of each (first, last) range of video frame numbers (inclusive, disjoint), in
+    one pass over the video: the frames a densified stretch adds between two keyframes. Ranges without a
+    decodable frame give none."""
+    best: dict[int, Keyframe] = {}
+    starts = sorted(ranges)
+    if not starts:
+        return []
+    try:
+        video = VideoSource(path)
+    except SourceError as e:
+        raise KeyframeError(str(e)) from None
+    try:
+        k = 0
+        for frame in video:
+            while k < len(starts) and frame.index > starts[k][1]:
+                k += 1
+            if k == len(starts):
+                break
+            if frame.rgb is None or frame.index < starts[k][0]:
+                continue
+            s = sharpness(frame.rgb)
+            if k not in best or s > best[k].sharpness:
+                best[k] = Keyframe(frame.index, s, frame.rgb)
+    finally:
+        video.close()
+    return [best[k] for k in sorted(best)]
+
+
 def natural_key(name: str) -> list:
     """frame_2 before frame_10."""
     return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", name)]

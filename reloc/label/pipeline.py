@@ -34,6 +34,7 @@ from __future__ import annotations
 import json
 import multiprocessing
 import os
+import resource
 import shutil
 import tempfile
 import time
@@ -47,13 +48,19 @@ import cv2
 import numpy as np
 
 from reloc import log
-from reloc.colmap import camera_poses, reconstruction_stats, reset_random_state, set_colmap_logging
+from reloc.colmap import (
+    camera_poses,
+    load_pycolmap,
+    reconstruction_stats,
+    reset_random_state,
+    set_colmap_logging,
+)
 from reloc.errors import RelocError, output_error
 from reloc.geometry import Pose, rotation_taking
-from reloc.label import neighbours, sequence
-from reloc.label.keyframes import KeyframeError, count_distinct, keyframes, thumbnail
+from reloc.label import densify, neighbours, sequence
+from reloc.label.keyframes import KeyframeError, count_distinct, keyframes, sharpest_in_ranges, thumbnail
 from reloc.label.sfm import SfmError, SfmOptions, database
-from reloc.label.sfm.extract import extract_features
+from reloc.label.sfm.extract import camera_of, extract_features
 from reloc.label.sfm.mapping import (
     reconstruct,
     refine_lens,
@@ -90,6 +97,11 @@ class LabelConfig:
     # let the twins in), far enough for a connected model
     chain_window: int = 3
     min_consecutive_overlap: float = 0.9  # an image folder is time-ordered when this share of neighbours match
+    # a video whose steps are still implausible (or whose frames stay unregistered) gets more of its frames
+    # there, up to this many times (each halves the gaps: 4 takes 2 Hz keyframes of a 30 fps video to
+    # every frame); 0 = off
+    densify_rounds: int = 4
+    densify_max_factor: float = 4.0  # ...as long as the video keeps at most this many times its keyframes
     scale: float = 1.0
     known_distance: tuple[str, str, float] | None = None  # two frame names and their distance
     units: str | None = None
@@ -101,6 +113,12 @@ class LabelConfig:
 
 
 # ----------------------------------------------------------------------------- stages
+def cpu_time() -> float:
+    """CPU seconds of this process and of its finished worker processes (features, matching, chain)."""
+    children = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return time.process_time() + children.ru_utime + children.ru_stime
+
+
 class Stages:
     """Wall time and CPU time (all threads) per stage, and a progress bar for each. CPU time is the
     number to compare across runs on a shared machine; wall time depends on the load."""
@@ -111,13 +129,13 @@ class Stages:
     @contextmanager
     def stage(self, name: str, total: int | None = None, unit: str = "it"):
         bar = log.progress(total=total, desc=f"{name:<10}", unit=unit, leave=True)
-        t0, c0 = time.perf_counter(), time.process_time()
+        t0, c0 = time.perf_counter(), cpu_time()
         try:
             yield bar
         finally:
             bar.close()
             self.seconds[name] = self.seconds.get(name, 0.0) + time.perf_counter() - t0
-            self.cpu_seconds[name] = self.cpu_seconds.get(name, 0.0) + time.process_time() - c0
+            self.cpu_seconds[name] = self.cpu_seconds.get(name, 0.0) + cpu_time() - c0
 
 
 def resize_longest(rgb: np.ndarray, max_size: int) -> np.ndarray:
@@ -126,6 +144,12 @@ def resize_longest(rgb: np.ndarray, max_size: int) -> np.ndarray:
         return rgb
     s = max_size / max(h, w)
     return cv2.resize(rgb, (round(w * s), round(h * s)), interpolation=cv2.INTER_AREA)
+
+
+def write_image(path: Path, rgb: np.ndarray) -> None:
+    params = [cv2.IMWRITE_JPEG_QUALITY, 95] if path.suffix.lower() in (".jpg", ".jpeg") else []
+    if not cv2.imwrite(str(path), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), params):
+        raise output_error(path, RuntimeError("cv2.imwrite failed"))
 
 
 def write_frames(source: Path, images_dir: Path, prefix: str, cfg: LabelConfig, stages: Stages) -> list[str]:
@@ -145,9 +169,7 @@ def write_frames(source: Path, images_dir: Path, prefix: str, cfg: LabelConfig, 
                                      f"{first_shape[1]}x{first_shape[0]}; all frames of one video must "
                                      "have the same size")
                 first_shape = rgb.shape
-                params = [cv2.IMWRITE_JPEG_QUALITY, 95] if name.lower().endswith((".jpg", ".jpeg")) else []
-                if not cv2.imwrite(str(images_dir / name), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), params):
-                    raise output_error(images_dir / name, RuntimeError("cv2.imwrite failed"))
+                write_image(images_dir / name, rgb)
                 names.append(name)
                 thumbs.append(thumbnail(rgb))
                 bar.update(1)
@@ -162,10 +184,16 @@ def write_frames(source: Path, images_dir: Path, prefix: str, cfg: LabelConfig, 
     return names
 
 
-def block_split(names: list[str], block: int, every: int) -> tuple[list[str], list[str]]:
+def block_split(names: list[str], block: int, every: int,
+                times: dict[str, float] | None = None) -> tuple[list[str], list[str]]:
     """Blocks of ``block`` consecutive frames; every ``every``-th block (the last of each group) is test.
-    Like the rooftop reference: frames 31-40, 71-80, ... of a 1-based sequence are test."""
-    test = [n for i, n in enumerate(names) if (i // block) % every == every - 1]
+    Like the rooftop reference: frames 31-40, 71-80, ... of a 1-based sequence are test. With ``times``
+    (keyframe periods; a densified stretch has frames between keyframes) a block is ``block`` periods:
+    added frames join the block of the keyframe before them."""
+    def period(i: int, n: str) -> int:
+        return int(np.floor(times[n] + 1e-9)) if times else i
+
+    test = [n for i, n in enumerate(names) if (period(i, n) // block) % every == every - 1]
     test_set = set(test)
     return [n for n in names if n not in test_set], test
 
@@ -244,9 +272,10 @@ def has_pose(model, name: str) -> bool:
 
 
 def match_everything(db: Path, work: Path, names: list[str], test_names: list[str], cfg: LabelConfig,
-                     stages: Stages) -> dict:
+                     stages: Stages) -> tuple[dict, set[tuple[str, str]]]:
     """Video neighbours within each video, then retrieval: loop closures for every loop_period-th frame,
-    and for every test-video frame its most similar frames (which ties the two videos together)."""
+    and for every test-video frame its most similar frames (which ties the two videos together). Returns
+    the counts and every pair matched."""
     o = cfg.sfm
     pairs = unique_pairs(sequential_pairs(names, o.overlap, o.quadratic_overlap)
                          + sequential_pairs(test_names, o.overlap, o.quadratic_overlap))
@@ -261,8 +290,9 @@ def match_everything(db: Path, work: Path, names: list[str], test_names: list[st
         loops = [p for p in unique_pairs(retrieval_pairs(db, queries, num_images, o)) if p not in matched]
         with stages.stage("loops", len(loops), "pair") as bar:
             match_pairs(db, loops, work, o, progress=bar.update)
-    return {"sequential_pairs": len(pairs), "retrieval_queries": len(queries), "retrieval_pairs": len(loops),
-            "verified_pairs": len(verified_name_pairs(db, o.min_num_matches))}
+    counts = {"sequential_pairs": len(pairs), "retrieval_queries": len(queries), "retrieval_pairs": len(loops),
+              "verified_pairs": len(verified_name_pairs(db, o.min_num_matches))}
+    return counts, set(pairs) | set(loops)
 
 
 @dataclass
@@ -276,6 +306,7 @@ class Checks:
     stretched_runs_regrown: dict[str, list[dict]] = field(default_factory=dict)  # by mapping pass
     checked_pairs_model_used: dict | None = None  # the full model folded; the checked pairs' did not
     chain_model_used: dict | None = None  # every model with loop closures folded; the chain was kept
+    densified: list[dict] = field(default_factory=list)  # a video's stretches that got more frames, by round
     implausible_steps: list[dict] = field(default_factory=list)
     consistent: bool = True
 
@@ -283,7 +314,7 @@ class Checks:
         report = {"time_ordered": self.time_ordered, "order": self.order}
         optional = {"consecutive_overlap": self.consecutive_overlap, "long_range_pairs": self.long_range_pairs,
                     "checked_pairs_model_used": self.checked_pairs_model_used,
-                    "chain_model_used": self.chain_model_used}
+                    "chain_model_used": self.chain_model_used, "densified": self.densified or None}
         report |= {k: v for k, v in optional.items() if v is not None}
         report |= {f"stretched_runs_regrown{tag}": runs for tag, runs in self.stretched_runs_regrown.items()}
         return report | {"implausible_steps": self.implausible_steps, "consistent": self.consistent}
@@ -299,6 +330,8 @@ class Labelling:
     cfg: LabelConfig
     stages: Stages
     checks: Checks
+    # in keyframe periods: a densified video's, or a folder's from the numbers in its names (else rows)
+    times: dict[str, float] | None = None
 
 
 @dataclass
@@ -338,29 +371,40 @@ def repair(run: Labelling, db: Path, model, tag: str = "") -> dict[str, str]:
     ordered = run.checks.time_ordered
     jumps = ordered and cfg.speed_factor > 0
     if ordered:
-        stretched = sequence.stretched_runs(model, names)
+        stretched = sequence.stretched_runs(model, names, times=run.times)
         run.checks.stretched_runs_regrown[tag] = [{"frames": [r[0], r[-1]], "count": len(r),
                                                    "speed_ratio": round(ratio, 2)} for r, ratio in stretched]
         for r, _ in stretched:
             sequence.deregister(model, r)
-    rejected = sequence.reject_jumps(model, names, cfg.speed_factor) if jumps else {}
+    rejected = sequence.reject_jumps(model, names, cfg.speed_factor, run.times) if jumps else {}
     missing = sum(not has_pose(model, n) for n in names)
     if missing:  # frames left out or rejected: grow them back from their registered neighbours
         with run.stages.stage(f"reregister{tag}", missing, "image") as bar:
             register_missing(db, model, names, cfg.sfm, progress=bar.update)
         if jumps:
             rejected = {n: r for n, r in rejected.items() if not has_pose(model, n)}
-            rejected |= sequence.reject_jumps(model, names, cfg.speed_factor)
+            rejected |= sequence.reject_jumps(model, names, cfg.speed_factor, run.times)
     return rejected
 
 
-def verify_against_chain(run: Labelling, db: Path) -> ChainModel:
-    """Map the sequence's near neighbours alone (the chain model) and delete the long-range pairs (loop
-    closures, far sequential steps) that it does not confirm; the checks get the verdict."""
-    with run.stages.stage("chain", len(run.names), "image") as bar:
-        chain_db = database.chain_database(db, run.work / "chain.db", run.names, run.cfg.chain_window)
-        _, chains = reconstruct(chain_db, run.images, run.work / "chain", run.cfg.sfm, run.names,
-                                progress=bar.update)
+def map_chain(chain_db: Path, images: Path, out_dir: Path, opts: SfmOptions, names: list[str]) -> None:
+    """The chain model, in a process of its own: its pieces written to ``out_dir/0, 1, ...``, largest
+    first."""
+    set_colmap_logging(False)
+    _, chains = reconstruct(chain_db, images, out_dir / "mapping", opts, names)
+    for k, piece in enumerate(chains):
+        (out_dir / str(k)).mkdir(parents=True)
+        piece.write(str(out_dir / str(k)))
+
+
+def read_models(folder: Path) -> list:
+    pycolmap = load_pycolmap()
+    return [pycolmap.Reconstruction(str(folder / str(k))) for k in range(len(list(folder.glob("[0-9]*"))))]
+
+
+def screen_long_range_pairs(run: Labelling, db: Path, chain_db: Path, chains: list) -> ChainModel:
+    """Delete the long-range pairs (loop closures, far sequential steps) that the chain model does not
+    confirm; the checks get the verdict."""
     verdict = neighbours.verify_long_range_pairs(db, chains, run.names, run.cfg.chain_window)
     unverifiable = verdict.pop("unverifiable_pairs")  # too many names for label.json
     run.checks.long_range_pairs = verdict
@@ -385,6 +429,78 @@ def refold(run: Labelling, db: Path, chain: ChainModel, folds: list) -> tuple[Ma
     rejected = repair(run, chain.database, chain.models[0], "/chain")
     words = "folds every model with loop closures (the neighbours' chain, which may drift, was kept) by"
     return Mapped(chain.models[0], chain.models, rejected), [replace(f, turn_words=words) for f in folds]
+
+
+def map_with_checks(run: Labelling, db: Path, tag: str = "") -> tuple[Mapped, list]:
+    """Map and repair. On time-ordered input the chain model (the near neighbours alone) is mapped at the
+    same time in a second process; the long-range pairs it contradicts are then deleted and, if there are
+    any, the full model is mapped again without them; where the model folds, it is mapped once more from
+    the checked pairs. Returns the pass and the folds left."""
+    if not run.checks.time_ordered:
+        return map_and_repair(run, db, run.work / "models", tag), []
+    o = run.cfg.sfm
+    chain_db = database.chain_database(db, run.work / "chain.db", run.names, run.cfg.chain_window)
+    context = multiprocessing.get_context("spawn")  # a fork would inherit this process's COLMAP state
+    pool = ProcessPoolExecutor(max_workers=1, mp_context=context)
+    try:
+        chain_job = pool.submit(map_chain, chain_db, run.images, run.work / "chain", o, run.names)
+        mapped = map_and_repair(run, db, run.work / "models", tag)
+        with run.stages.stage(f"chain{tag}", None, "model"):  # what is left of it, and its CPU time
+            chain_job.result()
+            pool.shutdown()
+    finally:
+        pool.shutdown(cancel_futures=True)
+    chain = screen_long_range_pairs(run, db, chain_db, read_models(run.work / "chain"))
+    if run.checks.long_range_pairs["contradicted"]:
+        mapped = map_and_repair(run, db, run.work / "models_screened", f"{tag}/screened")
+    folds = neighbours.disagreements_with_neighbours(db, mapped.model, run.names, o.min_num_matches)
+    if folds and chain.models[0].num_reg_images() >= mapped.model.num_reg_images():
+        return refold(run, db, chain, folds)
+    return mapped, []
+
+
+def steps_left(run: Labelling, db: Path, model) -> list:
+    """The steps between consecutive frames of a time-ordered input that a hand-held camera cannot make:
+    too far or too sharp a turn, or a turn against the neighbours' own matches."""
+    factor = run.cfg.speed_factor or sequence.STEP_FACTOR
+    return (sequence.implausible_steps(model, run.names, factor, run.times)
+            + neighbours.disagreements_with_neighbours(db, model, run.names, run.cfg.sfm.min_num_matches))
+
+
+def registered_names(model) -> set[str]:
+    return {im.name for im in model.images.values() if im.has_pose}
+
+
+def more_frames(run: Labelling, db: Path, source: Path, stretches: list, matched: set,
+                keyframes_at_start: int) -> list[str]:
+    """Densify a video's troubled stretches (``reloc.label.densify``): the sharpest frame of each gap's
+    middle is written, its features extracted with the video's camera, and it is matched with its
+    neighbours in time like any keyframe (``matched``: the pairs done so far, updated). ``run.names`` and
+    ``run.times`` take the new frames. Returns their names; none when the stretches hold every frame
+    already, or the video would keep more than densify_max_factor times its keyframes."""
+    ranges = [r for s in stretches for r in densify.frame_ranges_between(run.names, s)]
+    if not ranges or len(run.names) + len(ranges) > run.cfg.densify_max_factor * keyframes_at_start:
+        return []
+    o = run.cfg.sfm
+    with run.stages.stage("densify", len(ranges), "frame") as bar:
+        times = run.times or {n: float(k) for k, n in enumerate(run.names)}
+        added = []
+        for frame in sharpest_in_ranges(source, ranges):
+            name = f"frame_{frame.index:06d}.jpg"
+            write_image(run.images / name, resize_longest(frame.rgb, run.cfg.max_size))
+            times[name] = densify.time_between(run.names, times, frame.index)
+            added.append(name)
+            bar.update(1)
+        if not added:
+            return []
+        extract_features(db, run.images, added, o, camera_id=camera_of(db, run.names[0]))
+        run.names[:] = sorted(run.names + added, key=densify.frame_number)
+        run.times = times
+        pairs = [p for p in unique_pairs(sequential_pairs(run.names, o.overlap, o.quadratic_overlap))
+                 if p not in matched]
+        match_pairs(db, pairs, run.work, o)
+        matched |= set(pairs)
+    return added
 
 
 def time_order(source: Path, db: Path, names: list[str], cfg: LabelConfig) -> Checks:
@@ -420,17 +536,27 @@ def build_dataset(source: Path, tmp: Path, cfg: LabelConfig, test_source: Path |
         extract_features(db, images, names, o, progress=bar.update)
         if test_names:  # one camera per video
             extract_features(db, images, test_names, o, progress=bar.update)
-    matching = match_everything(db, work, names, test_names, cfg, stages)
+    matching, matched = match_everything(db, work, names, test_names, cfg, stages)
     checks = time_order(source, db, names, cfg)
     ordered = checks.time_ordered
-    run = Labelling(images, work, names, cfg, stages, checks)
-    chain = verify_against_chain(run, db) if ordered else None
-    fold_steps = []
-
-    mapped = map_and_repair(run, db, work / "models")
-    if (ordered and (folds := neighbours.disagreements_with_neighbours(db, mapped.model, names, o.min_num_matches))
-            and chain.models[0].num_reg_images() >= mapped.model.num_reg_images()):
-        mapped, fold_steps = refold(run, db, chain, folds)
+    # a folder's photos are timed by the numbers in their names (a gap in the numbering is a gap in time)
+    times = sequence.folder_times(names) if ordered and not source.is_file() else None
+    run = Labelling(images, work, names, cfg, stages, checks, times)
+    mapped, fold_steps = map_with_checks(run, db)
+    densified, keyframes_at_start = [], len(names)
+    for round_ in range(1, cfg.densify_rounds + 1 if source.is_file() else 1):
+        stretches = densify.troubled_stretches(run.names, registered_names(mapped.model),
+                                               steps_left(run, db, mapped.model) + fold_steps)
+        where = [{"frames": [run.names[s.first], run.names[s.last]], "why": s.why} for s in stretches]
+        added = more_frames(run, db, source, stretches, matched, keyframes_at_start)
+        if not added:
+            break
+        densified.append({"round": round_, "frames_added": len(added), "stretches": where})
+        run = replace(run, work=work / f"densified_{round_}", checks=time_order(source, db, run.names, cfg))
+        run.work.mkdir()
+        mapped, fold_steps = map_with_checks(run, db, f"/densified_{round_}")
+    names, checks = run.names, run.checks
+    checks.densified = densified
     model, models, rejected = mapped.model, mapped.models, mapped.rejected
     n_reg = sum(1 for im in model.images.values() if im.has_pose)
     if n_reg < cfg.min_registered * len(names):
@@ -447,10 +573,7 @@ def build_dataset(source: Path, tmp: Path, cfg: LabelConfig, test_source: Path |
         if test_source.is_file() and cfg.speed_factor > 0:  # the test video is time-ordered too
             rejected |= sequence.reject_jumps(model, test_names, cfg.speed_factor)
     factor = cfg.speed_factor or sequence.STEP_FACTOR
-    steps = []
-    if ordered:
-        steps = sequence.implausible_steps(model, names, factor) + neighbours.disagreements_with_neighbours(
-            db, model, names, o.min_num_matches) + fold_steps
+    steps = steps_left(run, db, model) + fold_steps if ordered else []
     if test_names and test_source.is_file():
         steps += sequence.implausible_steps(model, test_names, factor)
     checks.implausible_steps = sequence.steps_report(steps)
@@ -466,7 +589,8 @@ def build_dataset(source: Path, tmp: Path, cfg: LabelConfig, test_source: Path |
             train, test = names, test_names
             split_rule = "train: the frames of the main video; test: the frames of --test-video"
         else:
-            train, test = block_split(names, cfg.test_block, cfg.test_every)
+            train, test = block_split(names, cfg.test_block, cfg.test_every,
+                                      run.times if source.is_file() else None)  # a densified video
             split_rule = (f"blocks of {cfg.test_block} consecutive frames (in input order); every "
                           f"{cfg.test_every}th block is test")
         train, test = [n for n in train if n in poses], [n for n in test if n in poses]
@@ -593,6 +717,9 @@ def format_report(r: dict, out: Path) -> str:
         if "chain_model_used" in checks:
             lines.append("  the full model folded onto itself: the near neighbours' model (no loop closures) "
                          "was written instead")
+        for d in checks.get("densified") or []:
+            lines.append(f"  densified (round {d['round']}): {d['frames_added']} frame(s) added in "
+                         + ", ".join(f"{s['frames'][0]}..{s['frames'][1]}" for s in d["stretches"]))
         lines.append("  every step between consecutive frames is plausible" if not steps else
                      f"  {len(steps)} implausible step(s) left (--allow-inconsistent)")
     else:

@@ -14,9 +14,11 @@ No database, no matches: the checks that compare a model with what the frames' m
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import re
+from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass
 from itertools import pairwise
+from pathlib import Path
 
 import numpy as np
 
@@ -36,7 +38,7 @@ class Step:
 
     first: str
     second: str
-    frames_apart: int
+    frames_apart: float  # in keyframe periods
     rotation_deg: float
     distance: float
     rotation_bound_deg: float
@@ -53,17 +55,21 @@ class Step:
 
 
 # ----------------------------------------------------------------------------- plausible motion
-def ordered_poses(rec, order: Sequence[str]) -> list[tuple[int, str, Pose]]:
+def ordered_poses(rec, order: Sequence[str], times: Mapping[str, float] | None = None
+                  ) -> list[tuple[float, str, Pose]]:
+    """(time, name, pose) of the registered frames of ``order``. Time is counted in keyframe periods:
+    the position in ``order`` unless ``times`` gives it (a densified stretch has frames between them)."""
     by_name = {im.name: im for im in rec.images.values() if im.has_pose}
-    return [(k, n, camera_pose(by_name[n])) for k, n in enumerate(order) if n in by_name]
+    return [(times[n] if times else k, n, camera_pose(by_name[n])) for k, n in enumerate(order)
+            if n in by_name]
 
 
-def steps_per_frame(poses: Sequence[Pose], numbers: Sequence[int]) -> np.ndarray:
+def steps_per_frame(poses: Sequence[Pose], numbers: Sequence[float]) -> np.ndarray:
     """The distance between consecutive poses, per frame of the gap between their numbers."""
     return np.array([np.linalg.norm(b.position - a.position) for a, b in pairwise(poses)]) / np.diff(numbers)
 
 
-def median_step(poses: Sequence[Pose], numbers: Sequence[int]) -> tuple[float, float]:
+def median_step(poses: Sequence[Pose], numbers: Sequence[float]) -> tuple[float, float]:
     """Median distance and rotation (degrees) per frame of the sequence; the distance floored so that a
     camera that mostly stands still still gets a bound."""
     d = steps_per_frame(poses, numbers)
@@ -73,35 +79,44 @@ def median_step(poses: Sequence[Pose], numbers: Sequence[int]) -> tuple[float, f
     return max(float(np.median(d)), 1e-3 * float(spread)), float(np.median(r))
 
 
-def step_bounds(speed: float, turn_rate: float, gap: int, factor: float = STEP_FACTOR) -> tuple[float, float]:
-    """The largest plausible (distance, rotation in degrees) over ``gap`` frames."""
-    credit = min(gap, MAX_GAP_CREDIT)
+def step_bounds(speed: float, turn_rate: float, gap: float, factor: float = STEP_FACTOR,
+                rows_apart: int | None = None) -> tuple[float, float]:
+    """The largest plausible (distance, rotation in degrees) over ``gap`` keyframe periods. The credit for
+    the gap is capped at MAX_GAP_CREDIT periods where frames of the input lie between the two (left
+    unregistered, or out of the chain); between neighbouring frames of the input (``rows_apart`` 1) it is
+    the whole gap: a folder whose numbering skips photos (fox: 0054 -> 0068) had no frames there."""
+    credit = gap if rows_apart == 1 else min(gap, MAX_GAP_CREDIT)
     return factor * speed * credit, max(MAX_ROTATION_STEP_DEG, factor * turn_rate * credit)
 
 
-def implausible_steps(rec, order: Sequence[str], factor: float = STEP_FACTOR) -> list[Step]:
+def implausible_steps(rec, order: Sequence[str], factor: float = STEP_FACTOR,
+                      times: Mapping[str, float] | None = None) -> list[Step]:
     """Every step between consecutive registered frames of ``order`` in the reconstruction ``rec`` that
     a hand-held camera cannot make (:func:`steps_beyond_bounds`)."""
-    return steps_beyond_bounds(ordered_poses(rec, order), factor)
+    rows = {n: k for k, n in enumerate(order)}
+    return steps_beyond_bounds(ordered_poses(rec, order, times), factor, rows)
 
 
-def steps_beyond_bounds(ordered: Sequence[tuple[int, str, Pose]], factor: float = STEP_FACTOR) -> list[Step]:
-    """``ordered``: (frame number, name, pose) in time order. The steps that move or turn more than
-    ``factor`` times the sequence's typical motion (or turn more than MAX_ROTATION_STEP_DEG)."""
+def steps_beyond_bounds(ordered: Sequence[tuple[float, str, Pose]], factor: float = STEP_FACTOR,
+                        rows: Mapping[str, int] | None = None) -> list[Step]:
+    """``ordered``: (time, name, pose) in time order; ``rows``: each name's position in the input (default:
+    its time). The steps that move or turn more than ``factor`` times the sequence's typical motion (or
+    turn more than MAX_ROTATION_STEP_DEG)."""
     if len(ordered) < 3:
         return []
     numbers, _, poses = zip(*ordered)
     speed, turn = median_step(poses, numbers)
     steps = []
     for (ka, na, pa), (kb, nb, pb) in pairwise(ordered):
-        max_d, max_r = step_bounds(speed, turn, kb - ka, factor)
+        rows_apart = rows[nb] - rows[na] if rows else None
+        max_d, max_r = step_bounds(speed, turn, kb - ka, factor, rows_apart)
         d, r = float(np.linalg.norm(pb.position - pa.position)), rotation_error_deg(pa, pb)
         if d > max_d or r > max_r:
             steps.append(Step(na, nb, kb - ka, r, d, max_r, max_d))
     return steps + turn_reversals(ordered, turn, factor)
 
 
-def turn_reversals(ordered: Sequence[tuple[int, str, Pose]], turn_rate: float,
+def turn_reversals(ordered: Sequence[tuple[float, str, Pose]], turn_rate: float,
                    factor: float = STEP_FACTOR) -> list[Step]:
     """Steps where the camera's turn changes abruptly from the previous step's: each step of a look-alike
     fold can have a plausible size (a 52° turn one way on an orbit that turns 38° the other way a
@@ -112,7 +127,7 @@ def turn_reversals(ordered: Sequence[tuple[int, str, Pose]], turn_rate: float,
 
     out = []
     for (ka, _, pa), (kb, nb, pb), (kc, nc, pc) in zip(ordered, ordered[1:], ordered[2:]):
-        if kb - ka != 1 or kc - kb != 1:  # only across frames registered in a row
+        if not (0 < kb - ka <= 1 and 0 < kc - kb <= 1):  # only across frames registered in a row
             continue
         change = float(np.linalg.norm(turn_vector(pb, pc) - turn_vector(pa, pb)))
         bound = max(MAX_ROTATION_STEP_DEG, factor * turn_rate)
@@ -121,8 +136,9 @@ def turn_reversals(ordered: Sequence[tuple[int, str, Pose]], turn_rate: float,
     return out
 
 
-def consistent_chain(poses: Sequence[Pose], numbers: Sequence[int], speed: float, turn_rate: float,
-                     factor: float = STEP_FACTOR, window: int = 60) -> list[int]:
+def consistent_chain(poses: Sequence[Pose], numbers: Sequence[float], speed: float, turn_rate: float,
+                     factor: float = STEP_FACTOR, window: int = 60,
+                     rows: Sequence[int] | None = None) -> list[int]:
     """Indices of the longest chain of frames, in order, along which every link is a plausible step
     (:func:`step_bounds`). Dynamic programming over the ``window`` previous frames, so a frame may be
     skipped; the gap credit is capped so that a piece of the video placed far away cannot be joined to
@@ -134,7 +150,8 @@ def consistent_chain(poses: Sequence[Pose], numbers: Sequence[int], speed: float
         for i in range(max(0, j - window), j):
             if length[i] + 1 <= length[j]:
                 continue
-            max_d, max_r = step_bounds(speed, turn_rate, numbers[j] - numbers[i], factor)
+            rows_apart = rows[j] - rows[i] if rows is not None else None
+            max_d, max_r = step_bounds(speed, turn_rate, numbers[j] - numbers[i], factor, rows_apart)
             if (np.linalg.norm(poses[j].position - poses[i].position) <= max_d
                     and rotation_error_deg(poses[i], poses[j]) <= max_r):
                 length[j], previous[j] = length[i] + 1, i
@@ -145,32 +162,34 @@ def consistent_chain(poses: Sequence[Pose], numbers: Sequence[int], speed: float
     return chain[::-1]
 
 
-def off_the_path(poses: Sequence[Pose], numbers: Sequence[int], keep: set[int], speed: float,
+def off_the_path(poses: Sequence[Pose], numbers: Sequence[float], keep: set[int], speed: float,
                  max_offset: float = 2.5) -> list[int]:
     """Kept frames whose centre lies more than ``max_offset`` median steps from the midpoint of their two
     direct neighbours: a single misplaced frame, too close for the step test (a hand-held camera cannot
     leave its path and come back within two frames; a sharp turn at full speed gives about 0.7 steps)."""
     out = []
     for k in range(1, len(poses) - 1):
-        if {k - 1, k, k + 1} <= keep and numbers[k + 1] - numbers[k - 1] == 2:
+        if {k - 1, k, k + 1} <= keep and numbers[k + 1] - numbers[k - 1] <= 2:
             midpoint = (poses[k - 1].position + poses[k + 1].position) / 2
             if np.linalg.norm(poses[k].position - midpoint) > max_offset * speed:
                 out.append(k)
     return out
 
 
-def reject_jumps(rec, order: Sequence[str], factor: float = STEP_FACTOR) -> dict[str, str]:
+def reject_jumps(rec, order: Sequence[str], factor: float = STEP_FACTOR,
+                 times: Mapping[str, float] | None = None) -> dict[str, str]:
     """Deregister the frames of one video that jump away from their neighbours in time: keep the longest
     chain of plausible steps, and drop single frames off the path. A frame that sees only far-away
     points (a pan across a skyline) can be registered with the right rotation and a position many steps
     off, and a frame matched to a look-alike place (a symmetric object seen from the other side) with a
     flipped orientation. Returns {name: reason} for the frames removed."""
-    ordered = ordered_poses(rec, order)
+    ordered = ordered_poses(rec, order, times)
     if len(ordered) < 3:
         return {}
     numbers, names, poses = zip(*ordered)
     speed, turn = median_step(poses, numbers)
-    keep = set(consistent_chain(poses, numbers, speed, turn, factor))
+    row = {n: k for k, n in enumerate(order)}
+    keep = set(consistent_chain(poses, numbers, speed, turn, factor, rows=[row[n] for n in names]))
     keep -= set(off_the_path(poses, numbers, keep, speed))
     rejected = {name: ("pose rejected: it jumps or turns away from the neighbouring frames (registered "
                        "from far-away points or from a look-alike place)")
@@ -184,17 +203,18 @@ STRETCH_MIN_STEPS = 10  # ... for this many steps is a stretch; the rooftop walk
 
 
 def stretched_runs(rec, order: Sequence[str], speed: float = STRETCH_SPEED,
-                   min_steps: int = STRETCH_MIN_STEPS) -> list[tuple[list[str], float]]:
+                   min_steps: int = STRETCH_MIN_STEPS, times: Mapping[str, float] | None = None
+                   ) -> list[tuple[list[str], float]]:
     """Runs of consecutive registered frames of one video whose steps (running median over 5) are all at
     least ``speed`` times the sequence's median step, for ``min_steps`` steps or more: (names, the run's
     median speed ratio). Translation averaging fixes the scale of collinear forward motion only through the
     points it shares with the rest; rooftop's first stairs came out 1.7-4.5x too long for 3 seeds of 3
     (12-82 % of the extent off) with a reprojection error as low as the right model's
     (docs/experiments.md)."""
-    return runs_faster_than_the_walk(ordered_poses(rec, order), speed, min_steps)
+    return runs_faster_than_the_walk(ordered_poses(rec, order, times), speed, min_steps)
 
 
-def runs_faster_than_the_walk(ordered: Sequence[tuple[int, str, Pose]], speed: float = STRETCH_SPEED,
+def runs_faster_than_the_walk(ordered: Sequence[tuple[float, str, Pose]], speed: float = STRETCH_SPEED,
                               min_steps: int = STRETCH_MIN_STEPS) -> list[tuple[list[str], float]]:
     """:func:`stretched_runs` of (frame number, name, pose) in time order."""
     if len(ordered) < min_steps + 2:
@@ -224,3 +244,20 @@ def deregister(rec, names: Sequence[str]) -> None:
 def steps_report(steps: Sequence[Step]) -> list[dict]:
     return [{"frames": [s.first, s.second], "what": s.describe()} | {
         k: round(v, 4) for k, v in asdict(s).items() if isinstance(v, float) and np.isfinite(v)} for s in steps]
+
+
+def folder_times(names: Sequence[str]) -> dict[str, float] | None:
+    """Times (in typical gaps) of an image folder's photos from the last number in each name, when these
+    rise in name order: a folder that skips numbers (frames left out of a video) has longer gaps there.
+    None when the names carry no such numbers (then the position in name order is the time)."""
+    numbers = []
+    for name in names:
+        found = re.findall(r"\d+", Path(name).stem)
+        if not found:
+            return None
+        numbers.append(int(found[-1]))
+    gaps = np.diff(numbers)
+    if len(numbers) < 3 or (gaps <= 0).any():
+        return None
+    unit = float(np.median(gaps))
+    return {n: (k - numbers[0]) / unit for n, k in zip(names, numbers)}

@@ -23,12 +23,15 @@ from reloc.geometry import (
     umeyama_sim3,
 )
 from reloc.label.__main__ import main
+from reloc.label.densify import Stretch, frame_ranges_between, time_between, troubled_stretches
 from reloc.label.keyframes import count_distinct, sharpest_per_window, sharpness, thumbnail, video_keyframes
 from reloc.label.neighbours import disagreements_with_neighbours, verify_long_range_pairs
 from reloc.label.pipeline import LabelConfig, LabelError, block_split, estimated_up, label
 from reloc.label.sequence import (
+    Step,
     consistent_chain,
     deregister,
+    folder_times,
     off_the_path,
     runs_faster_than_the_walk,
     steps_beyond_bounds,
@@ -56,6 +59,35 @@ def test_block_split_mimics_the_rooftop_reference(rooftop):
     train, test = block_split(names, block=10, every=4)
     assert test == (rooftop / "test.txt").read_text().split()
     assert train == (rooftop / "train.txt").read_text().split()
+
+
+def test_added_frames_join_the_block_of_the_keyframe_before_them():
+    names = [f"frame_{15 * k:06d}.jpg" for k in range(40)]
+    times = {n: float(k) for k, n in enumerate(names)}
+    plain = block_split(names, block=10, every=4)
+    extra = {"frame_000457.jpg": 30.5, "frame_000442.jpg": 29.5}  # inside the first test block, before it
+    names = sorted(names + list(extra))
+    train, test = block_split(names, block=10, every=4, times=times | extra)
+    assert test == sorted(plain[1] + ["frame_000457.jpg"]) and "frame_000442.jpg" in train
+
+
+def test_troubled_stretches_reach_one_keyframe_past_each_bad_step_and_missing_run():
+    order = [f"frame_{15 * k:06d}.jpg" for k in range(12)]
+    registered = set(order) - {order[6], order[7]}
+    bad = Step(order[2], order[3], 1, 90.0, 0.1, 60.0, 1.0)
+    stretches = troubled_stretches(order, registered, [bad])
+    assert [(s.first, s.last) for s in stretches] == [(1, 4), (5, 8)]
+    assert "turns 90°" in stretches[0].why and "2 frame(s) not registered" in stretches[1].why
+    merged = troubled_stretches(order, registered, [bad, Step(order[4], order[5], 1, 90.0, 0.1, 60.0, 1.0)])
+    assert [(s.first, s.last) for s in merged] == [(1, 8)]  # overlapping stretches become one
+
+
+def test_each_gap_of_a_stretch_is_split_in_its_middle_until_every_frame_is_there():
+    order = ["frame_000000.jpg", "frame_000015.jpg", "frame_000017.jpg", "frame_000018.jpg"]
+    assert frame_ranges_between(order, Stretch(0, 3, "")) == [(4, 11), (16, 16)]  # the 1-frame gap: none
+    assert frame_ranges_between(order[2:], Stretch(0, 1, "")) == []
+    times = {n: float(k) for k, n in enumerate(order)}
+    assert time_between(order, times, 5) == pytest.approx(1 / 3)
 
 
 def test_sequential_pairs_window_and_quadratic_steps():
@@ -112,6 +144,26 @@ def test_a_flipped_piece_of_an_orbit_is_not_joined():
     assert reversals == {("19", "20"), ("20", "21"), ("27", "28"), ("28", "29")}
 
 
+def test_a_gap_in_a_folders_numbering_is_time_not_a_jump():
+    # photos 0-19 and 35-54 of a walk at 0.3 a frame: the folder has no photos 20-34 (fox skips numbers so)
+    numbers = [k for k in range(55) if not 20 <= k < 35]
+    names = [f"{k:04d}.jpg" for k in numbers]
+    poses = walk([[0.3 * k, 0, 0] for k in numbers])
+    times = folder_times(names)
+    assert times["0035.jpg"] - times["0019.jpg"] == 16
+    rows = {n: k for k, n in enumerate(names)}
+    ordered = list(zip([times[n] for n in names], names, poses))
+    assert steps_beyond_bounds(ordered, rows=rows) == []
+    assert len(consistent_chain(poses, [times[n] for n in names], 0.3, 1.0, rows=list(range(40)))) == 40
+    # counted by position, the gap is one step of 4.8: a jump
+    assert [(s.first, s.second) for s in steps_beyond_bounds(list(zip(range(40), names, poses)))] == [
+        ("0019.jpg", "0035.jpg")]
+    # a frame of the input between them (left unregistered) caps the credit again
+    del rows["0019.jpg"]
+    assert steps_beyond_bounds(ordered[:19] + ordered[20:], rows=rows | {"0018.jpg": 18, "0035.jpg": 20})
+    assert folder_times(["1_0.jpg", "1_1.jpg", "2_0.jpg"]) is None  # numbers that do not rise: positions
+
+
 def test_a_steady_turn_is_plausible():
     numbers = list(range(40))
     angles = np.radians([9.0 * k for k in numbers])  # an orbit at 9 degrees a frame, looking inwards
@@ -149,6 +201,33 @@ def test_video_keyframes_are_numbered_by_video_frame(tmp_path, rooftop, make_vid
 
 
 # ----------------------------------------------------------------------------- SfM on real frames
+def test_features_and_matches_are_the_same_on_one_worker_and_on_two(rooftop, tmp_path):
+    """Each chunk of images or pairs is one single-threaded COLMAP call in some worker process; the
+    database comes out the same whatever the number of workers (and so does everything after it)."""
+    from reloc.colmap import load_pycolmap
+    from reloc.label.sfm.extract import extract_features
+    from reloc.label.sfm.match import match_pairs
+
+    names = STRETCH[:20]
+    pairs = sequential_pairs(names, 3)
+    contents = []
+    for workers in (1, 2):
+        work = tmp_path / f"workers_{workers}"
+        work.mkdir()
+        opts = SfmOptions(workers=workers)
+        extract_features(work / "database.db", rooftop / "images", names, opts)  # 2 chunks of 16 and 4
+        match_pairs(work / "database.db", pairs * 2, work, opts)  # 2 chunks, the second already done
+        with load_pycolmap().Database.open(str(work / "database.db")) as db:
+            ids = {im.name: im.image_id for im in db.read_all_images()}
+            contents.append(([db.read_keypoints(ids[n]) for n in names],
+                             [db.read_descriptors(ids[n]).data for n in names],
+                             [db.read_two_view_geometry(ids[a], ids[b]).inlier_matches for a, b in pairs]))
+        assert not list(work.rglob("worker_*.db"))
+    for one, two in zip(*contents):
+        assert len(one) == len(two) and all(np.array_equal(a, b) for a, b in zip(one, two))
+    assert sum(len(m) for m in contents[0][2]) > 1000
+
+
 WALK_OPTIONS = SfmOptions(overlap=6, loop_candidates=4)  # a short walk: fewer neighbours and loop candidates
 @pytest.fixture(scope="module")
 def small_walk(rooftop, tmp_path_factory):
@@ -504,9 +583,19 @@ def test_existing_output_is_not_overwritten(tmp_path, rooftop):
 
 
 # ----------------------------------------------------------------------------- look-alikes
-def test_an_orbit_of_a_symmetric_object_is_refused_naming_the_folded_steps(tmp_path):
-    """A four-fold symmetric object on a repeated floor (reloc/synthetic/orbit.py): views 90° apart match
-    better than neighbours, and structure from motion folds the orbit (written anyway with
+@pytest.fixture(scope="module")
+def orbit_video(tmp_path_factory):
+    """8 s around a four-fold symmetric object on a repeated floor (reloc/synthetic/orbit.py), 320x240:
+    at 2 Hz its 16 keyframes are 22.5° apart, and views 90° apart match better than neighbours."""
+    from reloc.synthetic import orbit as synth_orbit
+
+    path = tmp_path_factory.mktemp("orbit") / "orbit.mp4"
+    truth = synth_orbit.write_orbit_video(path, 240, size=(320, 240))
+    return path, truth
+
+
+def test_an_orbit_of_a_symmetric_object_is_refused_naming_the_folded_steps(orbit_video, tmp_path):
+    """Keyframes only (no densification): structure from motion folds the orbit (written anyway with
     --allow-inconsistent, the poses are off by up to half the extent and 98°). reloc.label refuses: it lists
     the steps between consecutive frames that break a hand-held camera's bounds (each one beyond its stated
     bound, at least one of them a turn), says how to go on, and writes nothing. How far the fold turns
@@ -514,12 +603,11 @@ def test_an_orbit_of_a_symmetric_object_is_refused_naming_the_folded_steps(tmp_p
     AVX-512 Xeon with its own and with AVX2 kernels, 25-70° on CI's machine; so the size is not asserted."""
     import re
 
-    from reloc.synthetic import orbit as synth_orbit
-
-    synth_orbit.write_orbit_video(tmp_path / "orbit.mp4", 240, size=(320, 240))
+    video, _ = orbit_video
+    shutil.copy(video, tmp_path / "orbit.mp4")
     out = tmp_path / "orbit"
     with pytest.raises(LabelError) as refused:
-        label(tmp_path / "orbit.mp4", out, LabelConfig(sfm=SfmOptions(threads=1)))
+        label(tmp_path / "orbit.mp4", out, LabelConfig(densify_rounds=0, sfm=SfmOptions(threads=1)))
     header, *lines = str(refused.value).splitlines()
     n_steps = int(re.fullmatch(r".*orbit\.mp4: the trajectory has (\d+) step\(s\) between consecutive frames "
                                r"that a hand-held camera cannot make:", header)[1])
@@ -542,3 +630,30 @@ def test_an_orbit_of_a_symmetric_object_is_refused_naming_the_folded_steps(tmp_p
                 turns.append(float(value))
     assert turns, steps  # the fold shows as a turn no hand-held camera makes between two frames
     assert not out.exists() and not leftovers(tmp_path)
+
+
+def test_the_folded_stretches_of_the_orbit_are_labelled_once_densified(orbit_video, tmp_path):
+    """The same video with the defaults: the stretches around the folded steps get frames from the middle
+    of each gap (matched neighbours there are 11° apart, not 22.5°), and the whole orbit comes out right.
+    Measured on an AMD EPYC with seeds 0, 1, 2 (other seeds stand in for other CPUs' last bits): 28, 25 and
+    26 frames, all registered and consistent, centre RMSE 0.09, 0.70 and 0.63 % of the extent, rotation
+    median 0.15, 0.62 and 0.35°."""
+    video, truth = orbit_video
+    out = tmp_path / "orbit"
+    report = label(video, out, LabelConfig(sfm=SfmOptions(threads=1)))
+    densified = report["checks"]["densified"]
+    assert densified and densified[0]["frames_added"] > 0 and densified[0]["stretches"][0]["why"]
+    assert report["frames"] > 16 and report["registered"] >= 0.95 * report["frames"]
+    assert report["checks"]["consistent"]
+    ours = {f.name: f.pose for f in open_dataset(out, "all").frames}
+    names = sorted(ours)
+    index = [int(Path(n).stem.split("_")[1]) for n in names]
+    A, B = np.array([ours[n].position for n in names]), np.array([truth[i].position for i in index])
+    sim = umeyama_sim3(A, B)
+    extent = np.ptp(B, axis=0).max()
+    err = np.linalg.norm(sim.apply_points(A) - B, axis=1)
+    assert np.sqrt((err**2).mean()) < 0.015 * extent, (err, extent)
+    rotation = [rotation_error_deg(sim.apply_pose(ours[n]), truth[i]) for n, i in zip(names, index)]
+    assert np.median(rotation) < 1.0
+    train, test = (out / "train.txt").read_text().split(), (out / "test.txt").read_text().split()
+    assert sorted(train + test) == names

@@ -31,6 +31,9 @@ class SfmOptions:
     # same input gave poses ~1e-3 units apart (the suite's small walk, docs/experiments.md); labelling
     # must give the same dataset twice. --threads 2 trades that for speed.
     threads: int = 1
+    # features and matching run in this many processes of `threads` each (0: one per core), with the same
+    # result for any number (reloc.label.sfm.workers)
+    workers: int = 0
     max_image_size: int = 1600  # SIFT runs on images downscaled to this longest side
     max_num_features: int = 8192
     # SIFT's default DoG threshold (0.0067) keeps too few low-contrast near-field features at video
