@@ -41,6 +41,10 @@ bench-choices:
 bench-label MODE="folder" *ARGS:
     {{py}} pipelines/rooftop_label.py {{MODE}} {{ARGS}}
 
+# label the development captures (docs/devset.md) and compare with their references (NAMES=lab_room: held out)
+bench-label-devset NAMES="beer_video,fox,desk_bottle,beer" *ARGS:
+    {{py}} pipelines/label_devset.py --names {{NAMES}} {{ARGS}}
+
 # labelling a four-fold symmetric object on a repeated floor: an orbit video or a ring of stills (--small)
 bench-label-synthetic MODE="orbit" *ARGS:
     {{py}} pipelines/label_synthetic.py {{MODE}} {{ARGS}}

@@ -141,7 +141,7 @@ def print_result(mode: str, result: dict, report: dict | None) -> None:
               f"{report['points3D']} points, models {report['models_found']}")
         print("wall time             " + ", ".join(f"{k} {v:.0f}s" for k, v in report["seconds"].items()))
         if "cpu_seconds" in report:
-            print("CPU time (all threads) " + ", ".join(f"{k} {v:.0f}s" for k, v in report["cpu_seconds"].items()))
+            print("CPU time (all processes) " + ", ".join(f"{k} {v:.0f}s" for k, v in report["cpu_seconds"].items()))
         print(f"load average          {result['load_before']} (before), {result['load_after']} (after); "
               f"{os.cpu_count()} cores")
     if "repeatability" in result:
@@ -180,7 +180,8 @@ def main() -> int:
     p.add_argument("dataset", nargs="?", help="with 'check': the dataset folder to compare")
     p.add_argument("--out", type=Path, help="output dataset (default: datasets/rooftop_label for folder, a "
                    "temporary folder for video)")
-    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--threads", type=int, default=SfmOptions.threads,
+                   help="COLMAP threads per worker process (reloc.label --threads; workers: one per core)")
     p.add_argument("--known-intrinsics", action="store_true",
                    help="give the capture's calibration (transforms.json, scaled to 480x270) as a user would "
                         "with --camera-model OPENCV --camera-params; default: estimated")

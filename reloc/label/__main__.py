@@ -59,7 +59,11 @@ def build_parser() -> argparse.ArgumentParser:
                         "(default: refuse and name them); label.json lists them")
     p.add_argument("--min-registered", type=cli.unit_interval, default=d.min_registered,
                    help="fail when the largest model has fewer than this fraction of the frames")
-    p.add_argument("--threads", type=cli.non_negative_int, default=s.threads)
+    p.add_argument("--workers", type=cli.non_negative_int, default=s.workers,
+                   help="processes for features and matching (0: one per core); any number gives the same "
+                        "dataset")
+    p.add_argument("--threads", type=cli.non_negative_int, default=s.threads,
+                   help="COLMAP threads per process: more than 1 is not bit-repeatable on a loaded CPU")
     p.add_argument("--seed", type=int, default=s.seed)
     p.add_argument("--rrd", help="also save a Rerun recording of the reconstruction here")
     p.add_argument("--no-database", dest="keep_database", action="store_false",
@@ -71,7 +75,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def config_from_args(args) -> LabelConfig:
-    o = SfmOptions(threads=args.threads, max_image_size=args.max_size,
+    o = SfmOptions(threads=args.threads, workers=args.workers, max_image_size=args.max_size,
                    camera_model=args.camera_model, camera_params=args.camera_params, overlap=args.overlap,
                    quadratic_overlap=not args.no_quadratic, loop_candidates=args.loop_candidates,
                    seed=args.seed)

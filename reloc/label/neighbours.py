@@ -56,7 +56,8 @@ CHAIN_CONTRADICTION_DEG = 45.0
 
 
 def verify_long_range_pairs(database: Path, chains: Sequence, order: Sequence[str], window: int,
-                            max_rotation_deg: float = CHAIN_CONTRADICTION_DEG, min_inliers: int = 15) -> dict:
+                            max_rotation_deg: float = CHAIN_CONTRADICTION_DEG, min_inliers: int = 15,
+                            delete: bool = True) -> dict:
     """Check every verified pair of frames more than ``window`` apart in ``order`` against the chain
     models (the pieces the near neighbours alone hold together): where both frames lie in one piece, the
     pair's matches place each frame by PnP on the chain points the other frame sees; a placement turned
@@ -64,7 +65,7 @@ def verify_long_range_pairs(database: Path, chains: Sequence, order: Sequence[st
     from ``database``. Only the orientation is compared: it is what a look-alike flips, and it stays well
     determined when the matched points are far away (the position then is not: true rooftop pairs
     placed 5-6 median steps off). Pairs the chain cannot place (too few of their matches see chain
-    points) and pairs between pieces (what joins them) are kept. Returns counts, the deleted pairs and
+    points) and pairs between pieces (what joins them) are kept. ``delete=False``: judge only. Returns counts, the deleted pairs and
     the unverifiable ones (``unverifiable_pairs``, names)."""
     pycolmap = load_pycolmap()
     position = {n: k for k, n in enumerate(order)}
@@ -103,7 +104,8 @@ def verify_long_range_pairs(database: Path, chains: Sequence, order: Sequence[st
             if worst[0] > max_rotation_deg:
                 removed.append({"pair": [na, nb], "rotation_deg": round(worst[0], 1),
                                 "offset": round(worst[1], 4)})
-    delete_pairs(database, [tuple(r["pair"]) for r in removed])
+    if delete:
+        delete_pairs(database, [tuple(r["pair"]) for r in removed])
     return {"window": window, "checked": checked, "contradicted": len(removed),
             "unverifiable_kept": len(unverifiable), "between_pieces_kept": between, "removed_pairs": removed,
             "unverifiable_pairs": unverifiable,

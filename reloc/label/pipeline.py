@@ -387,28 +387,38 @@ def repair(run: Labelling, db: Path, model, tag: str = "") -> dict[str, str]:
     return rejected
 
 
-def map_chain(chain_db: Path, images: Path, out_dir: Path, opts: SfmOptions, names: list[str]) -> None:
-    """The chain model, in a process of its own: its pieces written to ``out_dir/0, 1, ...``, largest
-    first."""
+def chain_verdict(snapshot: Path, chain_db: Path, images: Path, out_dir: Path, opts: SfmOptions,
+                  names: list[str], window: int) -> dict:
+    """In a process of its own: map the chain model (the near neighbours of ``snapshot``, a copy of the
+    database before mapping) into ``out_dir/0, 1, ...`` (largest piece first) and judge the long-range
+    pairs against it; the verdict is returned, nothing is deleted."""
     set_colmap_logging(False)
+    database.chain_database(snapshot, chain_db, names, window)
     _, chains = reconstruct(chain_db, images, out_dir / "mapping", opts, names)
     for k, piece in enumerate(chains):
         (out_dir / str(k)).mkdir(parents=True)
         piece.write(str(out_dir / str(k)))
+    return neighbours.verify_long_range_pairs(snapshot, chains, names, window, delete=False)
+
+
+def map_to_disk(db: Path, images: Path, out_dir: Path, opts: SfmOptions, names: list[str], answer) -> None:
+    """In a process of its own: global mapping of ``db``, its models written to ``out_dir/0, 1, ...``
+    (largest first); ``answer`` (a pipe) gets None, or the SfmError's message."""
+    set_colmap_logging(False)
+    try:
+        _, models = reconstruct(db, images, out_dir / "mapping", opts, names)
+    except SfmError as e:
+        answer.send(str(e))
+        return
+    for k, model in enumerate(models):
+        (out_dir / str(k)).mkdir(parents=True)
+        model.write(str(out_dir / str(k)))
+    answer.send(None)
 
 
 def read_models(folder: Path) -> list:
     pycolmap = load_pycolmap()
     return [pycolmap.Reconstruction(str(folder / str(k))) for k in range(len(list(folder.glob("[0-9]*"))))]
-
-
-def screen_long_range_pairs(run: Labelling, db: Path, chain_db: Path, chains: list) -> ChainModel:
-    """Delete the long-range pairs (loop closures, far sequential steps) that the chain model does not
-    confirm; the checks get the verdict."""
-    verdict = neighbours.verify_long_range_pairs(db, chains, run.names, run.cfg.chain_window)
-    unverifiable = verdict.pop("unverifiable_pairs")  # too many names for label.json
-    run.checks.long_range_pairs = verdict
-    return ChainModel(chains, chain_db, unverifiable)
 
 
 def refold(run: Labelling, db: Path, chain: ChainModel, folds: list) -> tuple[Mapped, list]:
@@ -432,28 +442,55 @@ def refold(run: Labelling, db: Path, chain: ChainModel, folds: list) -> tuple[Ma
 
 
 def map_with_checks(run: Labelling, db: Path, tag: str = "") -> tuple[Mapped, list]:
-    """Map and repair. On time-ordered input the chain model (the near neighbours alone) is mapped at the
-    same time in a second process; the long-range pairs it contradicts are then deleted and, if there are
-    any, the full model is mapped again without them; where the model folds, it is mapped once more from
-    the checked pairs. Returns the pass and the folds left."""
+    """Map and repair. On time-ordered input the chain model (the near neighbours alone) is mapped and
+    judges the long-range pairs in one process while the full model is mapped in another, on a copy of
+    the database: where the chain contradicts no pair (rooftop: none of 1,181) that model stands, else it
+    is stopped and the full model mapped without the contradicted pairs. Where the model folds, it is
+    mapped once more from the checked pairs. Returns the pass and the folds left."""
     if not run.checks.time_ordered:
         return map_and_repair(run, db, run.work / "models", tag), []
     o = run.cfg.sfm
-    chain_db = database.chain_database(db, run.work / "chain.db", run.names, run.cfg.chain_window)
+    snapshot, chain_db, guess_db = (run.work / n for n in ("screen.db", "chain.db", "guess.db"))
+    shutil.copy(db, snapshot)  # as matched: the chain judges the long-range pairs on this one
+    shutil.copy(db, guess_db)  # the full model, mapped before the verdict, on a copy of its own
     context = multiprocessing.get_context("spawn")  # a fork would inherit this process's COLMAP state
+    answer, sender = context.Pipe(duplex=False)
+    guess = context.Process(target=map_to_disk, args=(guess_db, run.images, run.work / "models", o, run.names,
+                                                      sender))
+    guess.start()
     pool = ProcessPoolExecutor(max_workers=1, mp_context=context)
     try:
-        chain_job = pool.submit(map_chain, chain_db, run.images, run.work / "chain", o, run.names)
-        mapped = map_and_repair(run, db, run.work / "models", tag)
-        with run.stages.stage(f"chain{tag}", None, "model"):  # what is left of it, and its CPU time
-            chain_job.result()
+        with run.stages.stage(f"chain{tag}", None, "model"):  # the chain and its verdict, beside the guess
+            verdict = pool.submit(chain_verdict, snapshot, chain_db, run.images, run.work / "chain", o,
+                                  run.names, run.cfg.chain_window).result()
             pool.shutdown()
+        if verdict["contradicted"]:  # the guess mapped pairs that must go: stop it, map without them
+            guess.terminate()
+            database.delete_pairs(db, [tuple(r["pair"]) for r in verdict["removed_pairs"]])
+            mapped = map_and_repair(run, db, run.work / "models_screened", f"{tag}/screened")
+        else:  # the guess is the model: its database (calibrated by the mapping) becomes the database
+            with run.stages.stage(f"mapping{tag}", len(run.names), "image") as bar:
+                while not answer.poll(1.0):
+                    if not guess.is_alive():
+                        raise SfmError(f"global mapping stopped (exit code {guess.exitcode})")
+                failure = answer.recv()
+                guess.join()
+                if failure:
+                    raise SfmError(failure)
+                os.replace(guess_db, db)
+                models = read_models(run.work / "models")
+                bar.update(models[0].num_reg_images())
+            mapped = Mapped(models[0], models, repair(run, db, models[0], tag))
     finally:
         pool.shutdown(cancel_futures=True)
-    chain = screen_long_range_pairs(run, db, chain_db, read_models(run.work / "chain"))
-    if run.checks.long_range_pairs["contradicted"]:
-        mapped = map_and_repair(run, db, run.work / "models_screened", f"{tag}/screened")
-    folds = neighbours.disagreements_with_neighbours(db, mapped.model, run.names, o.min_num_matches)
+        if guess.is_alive():
+            guess.terminate()
+        guess.join()
+    unverifiable = verdict.pop("unverifiable_pairs")  # too many names for label.json
+    run.checks.long_range_pairs = verdict
+    chain = ChainModel(read_models(run.work / "chain"), chain_db, unverifiable)
+    with run.stages.stage(f"checks{tag}", None, "model"):
+        folds = neighbours.disagreements_with_neighbours(db, mapped.model, run.names, o.min_num_matches)
     if folds and chain.models[0].num_reg_images() >= mapped.model.num_reg_images():
         return refold(run, db, chain, folds)
     return mapped, []
@@ -518,9 +555,13 @@ def refuse_if_inconsistent(source: Path, steps: list, cfg: LabelConfig) -> None:
         return
     listed = "\n".join(f"  {s.describe()}" for s in steps[:20])
     more = f"\n  ... and {len(steps) - 20} more" if len(steps) > 20 else ""
+    # a video's failing stretches were densified already; photos may come from a video that can be
+    again = ("record the stretch again more slowly" if source.is_file() else
+             "label the video the photos come from, if there is one (frames are added where a stretch "
+             "fails), or take more photos there")
     raise LabelError(f"{source}: the trajectory has {len(steps)} step(s) between consecutive frames that a "
                      f"hand-held camera cannot make:\n{listed}{more}\nnothing was written; give the "
-                     "intrinsics (--camera-params) if you know them, record the stretch again more slowly, "
+                     f"intrinsics (--camera-params) if you know them, {again}, "
                      "or write the dataset anyway with --allow-inconsistent (label.json then lists the steps)")
 
 
@@ -545,8 +586,9 @@ def build_dataset(source: Path, tmp: Path, cfg: LabelConfig, test_source: Path |
     mapped, fold_steps = map_with_checks(run, db)
     densified, keyframes_at_start = [], len(names)
     for round_ in range(1, cfg.densify_rounds + 1 if source.is_file() else 1):
-        stretches = densify.troubled_stretches(run.names, registered_names(mapped.model),
-                                               steps_left(run, db, mapped.model) + fold_steps)
+        with stages.stage("checks", None, "model"):
+            steps = steps_left(run, db, mapped.model) + fold_steps
+        stretches = densify.troubled_stretches(run.names, registered_names(mapped.model), steps)
         where = [{"frames": [run.names[s.first], run.names[s.last]], "why": s.why} for s in stretches]
         added = more_frames(run, db, source, stretches, matched, keyframes_at_start)
         if not added:
@@ -573,7 +615,8 @@ def build_dataset(source: Path, tmp: Path, cfg: LabelConfig, test_source: Path |
         if test_source.is_file() and cfg.speed_factor > 0:  # the test video is time-ordered too
             rejected |= sequence.reject_jumps(model, test_names, cfg.speed_factor)
     factor = cfg.speed_factor or sequence.STEP_FACTOR
-    steps = steps_left(run, db, model) + fold_steps if ordered else []
+    with stages.stage("checks", None, "model"):
+        steps = steps_left(run, db, model) + fold_steps if ordered else []
     if test_names and test_source.is_file():
         steps += sequence.implausible_steps(model, test_names, factor)
     checks.implausible_steps = sequence.steps_report(steps)

@@ -289,8 +289,8 @@ def test_labelling_again_in_one_process_overwrites_with_the_same_poses(small_wal
 
 
 def test_labelling_in_a_new_process_writes_the_same_poses(small_walk, tmp_path):
-    """``python -m reloc.label`` in a process of its own writes poses.txt byte for byte as the fixture's
-    call did in this one (the printed digits: 1e-9)."""
+    """``python -m reloc.label`` in a process of its own, with one worker process, writes poses.txt byte
+    for byte as the fixture's call (one worker a core) did in this one (the printed digits: 1e-9)."""
     import subprocess
     import sys
 
@@ -299,7 +299,7 @@ def test_labelling_in_a_new_process_writes_the_same_poses(small_walk, tmp_path):
     o = WALK_OPTIONS
     subprocess.run([sys.executable, "-m", "reloc.label", str(root / "train"), "--test-video", str(root / "test"),
                     "--out", str(tmp_path / "walk"), "--overlap", str(o.overlap), "--loop-candidates",
-                    str(o.loop_candidates), "--quiet"], check=True, capture_output=True)
+                    str(o.loop_candidates), "--workers", "1", "--quiet"], check=True, capture_output=True)
     assert (tmp_path / "walk" / "poses.txt").read_text() == (out / "poses.txt").read_text()
 
 
