@@ -465,7 +465,7 @@ def map_with_checks(run: Labelling, db: Path, tag: str = "") -> tuple[Mapped, li
                                   run.names, run.cfg.chain_window).result()
             pool.shutdown()
         if verdict["contradicted"]:  # the guess mapped pairs that must go: stop it, map without them
-            guess.terminate()
+            guess.kill()  # SIGKILL: glog would print a stack trace on SIGTERM; its database is a copy
             database.delete_pairs(db, [tuple(r["pair"]) for r in verdict["removed_pairs"]])
             mapped = map_and_repair(run, db, run.work / "models_screened", f"{tag}/screened")
         else:  # the guess is the model: its database (calibrated by the mapping) becomes the database
@@ -484,7 +484,7 @@ def map_with_checks(run: Labelling, db: Path, tag: str = "") -> tuple[Mapped, li
     finally:
         pool.shutdown(cancel_futures=True)
         if guess.is_alive():
-            guess.terminate()
+            guess.kill()
         guess.join()
     unverifiable = verdict.pop("unverifiable_pairs")  # too many names for label.json
     run.checks.long_range_pairs = verdict
