@@ -395,9 +395,7 @@ def chain_verdict(snapshot: Path, chain_db: Path, images: Path, out_dir: Path, o
     set_colmap_logging(False)
     database.chain_database(snapshot, chain_db, names, window)
     _, chains = reconstruct(chain_db, images, out_dir / "mapping", opts, names)
-    for k, piece in enumerate(chains):
-        (out_dir / str(k)).mkdir(parents=True)
-        piece.write(str(out_dir / str(k)))
+    write_models(chains, out_dir)
     return neighbours.verify_long_range_pairs(snapshot, chains, names, window, delete=False)
 
 
@@ -410,10 +408,15 @@ def map_to_disk(db: Path, images: Path, out_dir: Path, opts: SfmOptions, names: 
     except SfmError as e:
         answer.send(str(e))
         return
-    for k, model in enumerate(models):
-        (out_dir / str(k)).mkdir(parents=True)
-        model.write(str(out_dir / str(k)))
+    write_models(models, out_dir)
     answer.send(None)
+
+
+def write_models(models: list, folder: Path) -> None:
+    """Models (largest first) to ``folder/0, 1, ...``, for :func:`read_models` in another process."""
+    for k, model in enumerate(models):
+        (folder / str(k)).mkdir(parents=True)
+        model.write(str(folder / str(k)))
 
 
 def read_models(folder: Path) -> list:
