@@ -38,6 +38,7 @@ from reloc.datasets import open_dataset
 from reloc.posenet.checkpoint import load_checkpoint
 from reloc.posenet.predict import Predictor
 from reloc.posenet.preprocess import load_rgb
+from reloc.stream.refine import SOURCES
 from reloc.stream.relocalize import RunOptions, load_map, run
 from reloc.stream.sources import VideoSource
 from reloc.stream.timing import streaming_threads
@@ -109,7 +110,7 @@ def row(name: str, s: dict, alone: dict) -> str:
     return (f"| {name} | {s['frames']} | {s['frames_late_dropped']} | {s['fps']:.1f} | {lat} | "
             f"{alone['p50']:.1f} | {s['position_median_filtered']:.3f} {s['units']} / "
             f"{s['rotation_median_filtered']:.2f}° | " + " / ".join(f"{100 * s['source_share'].get(k, 0):.0f}"
-                                                             for k in ("map", "tracked", "posenet")) + " % |")
+                                                             for k in SOURCES) + " % |")
 
 
 def main() -> int:
@@ -126,7 +127,7 @@ def main() -> int:
           f"{' '.join(f'{x:.2f}' for x in os.getloadavg())}")
     results = {"cpu": cpu_model(), "cpu_count": os.cpu_count(), "load_before": os.getloadavg(), "runs": {}}
     print("| clip, size, refinement, mode | frames | dropped late | fps | latency p50 / p95 / p99 / max ms "
-          "| model alone ms | fused median | map / tracked / PoseNet |\n|---|---|---|---|---|---|---|---|")
+          "| model alone ms | fused median | map / projected / tracked / PoseNet |\n|---|---|---|---|---|---|---|---|")
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
         for clip in args.clips.split(","):

@@ -32,6 +32,7 @@ from reloc.datasets import open_dataset
 from reloc.datasets.readers import find_colmap_model
 from reloc.label.keyframes import natural_key
 from reloc.posenet.checkpoint import load_checkpoint
+from reloc.stream.refine import SOURCES
 
 TUNING = ("desk_bottle", "beer", "fox")
 POSE_FILES = ("images", "sparse", "transforms.json")
@@ -100,7 +101,7 @@ def row(r: dict) -> str:
         return f"{pos:.3f} ({100 * pos / extent:.1f} %) / {rot:.2f}°"
 
     share = s.get("source_share", {})
-    sources = " / ".join(f"{100 * share.get(k, 0):.0f}" for k in ("map", "tracked", "posenet"))
+    sources = " / ".join(f"{100 * share.get(k, 0):.0f}" for k in SOURCES)
     failures = ", ".join(f"{k} {v}" for k, v in s.get("map_failures", {}).items()) or "none"
     ours, labels = r["points"]
     points = f"{ours:.0f}" + ("" if labels is None else f" ({labels:.0f})")
@@ -109,7 +110,7 @@ def row(r: dict) -> str:
 
 
 def table(results: list[dict]) -> str:
-    head = ("| capture | train / test frames | extent (u) | PoseNet | refined | fused | map / tracked / PoseNet % "
+    head = ("| capture | train / test frames | extent (u) | PoseNet | refined | fused | map / projected / tracked / PoseNet % "
             "| map failures | map points per image (the capture's SfM model) | ms/frame |\n"
             "|---|---|---|---|---|---|---|---|---|---|")
     return "\n".join([head, *(row(r) for r in results)])

@@ -19,7 +19,7 @@ from pathlib import Path
 from reloc.log import logger
 from reloc.posenet.checkpoint import CheckpointError, load_checkpoint
 from reloc.posenet.trainer import TrainConfig, train
-from reloc.stream.map_store import MAP_META, build_map_for_model, map_folder_for
+from reloc.stream.map_store import build_map_for_model, is_current_map, map_folder_for
 from reloc.stream.sources import VideoSource
 from reloc.stream.tum import WithGroundTruth, read_tum
 from reloc.synthetic import scene as synth
@@ -63,7 +63,7 @@ def prepare(config: TrainConfig = DEMO_TRAIN, scene_step: int = 1,
         t0 = time.perf_counter()
         train(scene, model.parent, config, val_split=None)
         log.info(f"trained in {time.perf_counter() - t0:.0f} s")
-    if not (map_folder_for(model) / MAP_META).is_file():  # a cache from before maps were built
+    if not is_current_map(map_folder_for(model)):  # a cache from before maps were built, or of an older map
         build_map_for_model(scene, model)
     return scene, model
 

@@ -38,7 +38,7 @@ from reloc.posenet.preprocess import load_rgb
 from reloc.robust.corruptions import SEVERITIES
 from reloc.robust.make import CLEAN, corrupt_clip
 from reloc.robust.sequences import frame_numbers, stretches
-from reloc.stream.map_store import Map, build_map_for_model, folder_bytes, map_folder_for
+from reloc.stream.map_store import Map, build_map_for_model, folder_bytes, is_current_map, map_folder_for
 from reloc.stream.pose_filter import posenet_noise
 from reloc.stream.refine import MapLocalizer
 
@@ -164,8 +164,8 @@ def run_robustness(
     localizer, peer_info = None, {}
     if config.peer == "sift":
         map_dir = Path(map_dir) if map_dir else map_folder_for(model_path)
-        build = {"reused": map_dir.exists()}
-        if not map_dir.exists():
+        build = {"reused": is_current_map(map_dir)}
+        if not build["reused"]:
             t0 = time.perf_counter()
             build_map_for_model(dataset_path, model_path, map_dir)
             build["seconds"] = time.perf_counter() - t0

@@ -6,7 +6,9 @@ model's 2048-d feature per image for retrieval. Built by
 Build: features of every training image -> image pairs (neighbours in time and by retrieval feature) ->
 mutual-nearest matches -> epipolar check against the known relative pose -> tracks (connected matches)
 -> multi-view DLT triangulation -> points kept where every kept observation reprojects within a few
-pixels, in front of its camera, with enough parallax. Only observations with a 3D point are stored.
+pixels, in front of its camera, with enough parallax. Only observations with a 3D point are stored, each
+with its pixel in its image; the images themselves are kept too (grey, at the working size, as JPEG), for
+tracking against the map by projection (``reloc.stream.projection``).
 
 On disk (``map.npz`` plain arrays, ``map.json`` metadata; no pickle): loaded with checks, and refused
 with one clear error when it was built for another model.
@@ -19,6 +21,7 @@ import shutil
 import tempfile
 import time
 from dataclasses import asdict, dataclass, field, replace
+from itertools import pairwise
 from pathlib import Path
 
 import cv2
@@ -36,6 +39,7 @@ from reloc.stream.local_features import (
     OPENCV_CONTRAST_THRESHOLD,
     LocalFeatureExtractor,
     LocalFeatures,
+    grey,
     match,
     nearest_by_cosine,
 )
@@ -43,7 +47,8 @@ from reloc.stream.local_features import (
 MAP_ARRAYS = "map.npz"
 MAP_META = "map.json"
 MAP_FORMAT = "reloc-map"
-MAP_VERSION = 1
+MAP_VERSION = 2  # 2: observation pixels and the map images
+IMAGE_JPEG_QUALITY = 95  # q85: 20 % smaller, 10 % less precise tracking by projection (rooftop:test)
 
 
 class MapError(RelocError):
@@ -75,7 +80,13 @@ class Map:
     descriptors: np.ndarray  # (O, D) float16 unit rows
     point_index: np.ndarray  # (O,) row into points3D
     points3D: np.ndarray  # (P, 3)
+    keypoints: np.ndarray  # (O, 2) float32 pixel of each observation in its image (at the working size)
+    images: list[np.ndarray]  # per image: its grey working image, JPEG-encoded (uint8 bytes)
     info: dict = field(default_factory=dict)  # features, config, model hash, build statistics
+
+    def image(self, i: int) -> np.ndarray:
+        """Map image ``i``, grey, at the size its ``keypoints`` are in."""
+        return cv2.imdecode(self.images[i], cv2.IMREAD_GRAYSCALE)
 
     def rows(self, i: int) -> np.ndarray:
         """Indices of image ``i``'s observations (rows of ``descriptors`` and ``point_index``)."""
@@ -90,7 +101,9 @@ class Map:
             np.savez_compressed(staging / MAP_ARRAYS, positions=self.positions, quaternions=self.quaternions,
                                 retrieval=self.retrieval.astype(np.float16), offsets=self.offsets,
                                 descriptors=self.descriptors.astype(np.float16), point_index=self.point_index,
-                                points3D=self.points3D, distortion=self.camera.distortion)
+                                points3D=self.points3D, distortion=self.camera.distortion,
+                                keypoints=self.keypoints, image_bytes=np.concatenate(self.images),
+                                image_offsets=np.cumsum([0, *map(len, self.images)]))
             meta = {"format": MAP_FORMAT, "version": MAP_VERSION, "names": self.names,
                     "intrinsics": self.camera.intrinsics.to_dict(), **self.info}
             (staging / MAP_META).write_text(json.dumps(meta, indent=1))
@@ -118,14 +131,18 @@ class Map:
         except Exception as e:  # noqa: BLE001  (bad JSON, a truncated or corrupt zip, a foreign file)
             raise MapError(f"{folder}: the map cannot be read ({type(e).__name__}: {e})") from None
         if meta.get("format") != MAP_FORMAT or meta.get("version") != MAP_VERSION:
-            raise MapError(f"{folder}: not a reloc map of version {MAP_VERSION}; rebuild it with python -m reloc.map")
+            raise MapError(f"{folder}: not a reloc map of version {MAP_VERSION} (an older reloc's?); rebuild it "
+                           "with python -m reloc.map DATASET --model MODEL")
         if model_path is not None and meta.get("model_sha256") != checkpoint_sha256(model_path):
             raise MapError(f"{folder} was built for another model than {model_path}; rebuild it with "
                            f"python -m reloc.map DATASET --model {model_path}")
         try:
+            bounds = arrays["image_offsets"]
+            images = [arrays["image_bytes"][a:b] for a, b in pairwise(bounds)]
             m = cls(meta.pop("names"), Camera(Intrinsics.from_dict(meta.pop("intrinsics")), arrays["distortion"]),
                     arrays["positions"], arrays["quaternions"], arrays["retrieval"].astype(np.float32),
-                    arrays["offsets"], arrays["descriptors"], arrays["point_index"], arrays["points3D"], meta)
+                    arrays["offsets"], arrays["descriptors"], arrays["point_index"], arrays["points3D"],
+                    arrays["keypoints"], images, meta)
         except KeyError as e:
             raise MapError(f"{folder}: the map lacks {e}") from None
         m.check(folder)
@@ -134,7 +151,8 @@ class Map:
     def check(self, where: Path) -> None:
         n = len(self.names)
         ok = (len(self.offsets) == n + 1 and self.offsets[-1] == len(self.descriptors) == len(self.point_index)
-              and len(self.positions) == len(self.quaternions) == len(self.retrieval) == n
+              and len(self.positions) == len(self.quaternions) == len(self.retrieval) == len(self.images) == n
+              and len(self.keypoints) == len(self.point_index)
               and (len(self.point_index) == 0 or int(self.point_index.max()) < len(self.points3D))
               and np.isfinite(self.points3D).all())
         if not ok:
@@ -142,7 +160,8 @@ class Map:
 
     @property
     def size_bytes(self) -> int:
-        return sum(a.nbytes for a in (self.retrieval, self.descriptors, self.point_index, self.points3D))
+        arrays = (self.retrieval, self.descriptors, self.point_index, self.points3D, self.keypoints, *self.images)
+        return sum(a.nbytes for a in arrays)
 
 
 # ----------------------------------------------------------------------------- building
@@ -299,9 +318,10 @@ def build_map(dataset: Dataset, retrieval: np.ndarray, config: MapConfig = MapCo
         threshold, detected = scene_contrast_threshold(frames, config)
         config = replace(config, contrast_threshold=threshold)
     extract = LocalFeatureExtractor(config.max_keypoints, config.contrast_threshold)
-    feats, cameras = [], []
+    feats, cameras, images = [], [], []
     for k, frame in enumerate(progress(frames, desc="map: features", leave=False)):
         image = working_image(frame, config.max_width)
+        images.append(encoded_grey(image))
         # each image with its own camera: photo folders mix sizes and focal lengths
         own = Camera(frame.intrinsics or lens.intrinsics,
                      lens.distortion if frame.distortion is None else frame.distortion)
@@ -326,6 +346,7 @@ def build_map(dataset: Dataset, retrieval: np.ndarray, config: MapConfig = MapCo
     image_of = np.repeat(np.arange(len(feats)), np.diff(offsets))
     point_of, points = build_points(labels, image_of, np.concatenate(normalised), poses, focal, config)
     descriptors = np.concatenate([f.descriptors for f in feats])
+    keypoints = np.concatenate([f.xy for f in feats])
     kept = point_of >= 0
     new_offsets = np.concatenate([[0], np.cumsum(kept)])[offsets]  # kept rows before each image's first
     info = {"model_sha256": model_sha256, "dataset": str(dataset.root), "split": dataset.split,
@@ -336,7 +357,21 @@ def build_map(dataset: Dataset, retrieval: np.ndarray, config: MapConfig = MapCo
                         "triangulation": round(time.perf_counter() - t0 - t_features - t_matching, 2)}}
     return Map([f.name for f in frames], cameras[0], np.stack([p.position for p in poses]),
                np.stack([p.quaternion for p in poses]), np.asarray(retrieval, np.float32), new_offsets,
-               descriptors[kept].astype(np.float16), point_of[kept].astype(np.int32), points, info)
+               descriptors[kept].astype(np.float16), point_of[kept].astype(np.int32), points,
+               keypoints[kept].astype(np.float32), images, info)
+
+
+def encoded_grey(rgb: np.ndarray) -> np.ndarray:
+    return cv2.imencode(".jpg", grey(rgb), [cv2.IMWRITE_JPEG_QUALITY, IMAGE_JPEG_QUALITY])[1].ravel()
+
+
+def is_current_map(folder: str | Path) -> bool:
+    """Whether ``folder`` holds a map of this version (without reading its arrays)."""
+    try:
+        meta = json.loads((Path(folder) / MAP_META).read_text())
+    except (OSError, ValueError):
+        return False
+    return meta.get("format") == MAP_FORMAT and meta.get("version") == MAP_VERSION
 
 
 def checkpoint_sha256(model_path: str | Path) -> str:

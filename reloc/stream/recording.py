@@ -6,7 +6,7 @@ Entity paths (3D data under ``world``, in the dataset's own coordinates and unit
   world/camera                   Transform3D (the filtered pose; the raw one with --filter none) + Pinhole
   world/camera/image             the frame, JPEG-encoded (EncodedImage)
   world/ground_truth_camera      Transform3D + Pinhole of the true pose (sources with ground truth)
-  world/camera/image/keypoints   Points2D: the frame's PnP inliers, coloured by source (map / tracked)
+  world/camera/image/keypoints   Points2D: the frame's PnP inliers, coloured by source (map / projected / tracked)
   world/trajectory/raw           one line segment per frame (previous -> current position) ...
   world/trajectory/refined       ... PoseNet refined by the map (where refinement ran) ...
   world/trajectory/filtered      ... the 3D view shows all segments up to the time cursor,
@@ -14,7 +14,7 @@ Entity paths (3D data under ``world``, in the dataset's own coordinates and unit
   world/train_cameras            Points3D: the training camera centres stored in the checkpoint (static)
   errors/position/raw|refined|filtered   Scalars, scene units (sources with ground truth)
   errors/rotation/raw|refined|filtered   Scalars, degrees
-  refine/inliers/map|tracked|posenet     Scalars: PnP inliers of the frame, one series per pose source
+  refine/inliers/<source>        Scalars: PnP inliers of the frame, one series per pose source (refine.SOURCES)
   latency/<stage>                Scalars, milliseconds (stages of reloc.stream.timing.STAGES; live, "total"
                                  is from the frame's arrival to its pose)
   refine/map_fix_age             Scalars, milliseconds: how old the map answer under the refined pose is
@@ -60,7 +60,8 @@ LOG = "log"
 KINDS = ("raw", "refined", "filtered", "ground_truth")
 COLORS = {"raw": (230, 80, 60), "refined": (240, 170, 30), "filtered": (40, 140, 240),
           "ground_truth": (40, 180, 90)}
-SOURCE_COLORS = {"map": (240, 170, 30), "tracked": (200, 60, 220), "posenet": (230, 80, 60)}
+SOURCE_COLORS = {"map": (240, 170, 30), "projected": (40, 200, 200), "tracked": (200, 60, 220),
+                 "posenet": (230, 80, 60)}
 DEFAULT_HFOV_DEG = 60.0  # assumed horizontal field of view when neither source nor checkpoint has intrinsics
 RECORD_SIZE = 640  # long side of the recorded images: larger frames are shrunk before JPEG encoding (faster, smaller)
 

@@ -9,13 +9,17 @@ Per frame (:class:`Refiner.step`), given PoseNet's prediction:
     few inliers for a trusted pose: the few give a tentative one, the retrieved images' points are
     projected there and matched within a small window (search by projection, as ORB-SLAM relocalises),
     and the pose is solved again on those;
-  * tracking (the other frames): the last inlier keypoints followed by pyramidal Lucas-Kanade, with a
+  * tracking against the map by projection (every frame with a predicted pose, before the others): the
+    points of the map images nearest to the predicted pose are projected there and followed by
+    Lucas-Kanade from their map image into the frame, then PnP (:mod:`reloc.stream.projection`): as
+    drift-free as a map localisation at the cost of tracking, so most frames need no SIFT;
+  * tracking (where that fails): the last inlier keypoints followed by pyramidal Lucas-Kanade, with a
     forward-backward check, and PnP on the tracked 2D-3D pairs. Lucas-Kanade starts at the points'
     projections at the pose a constant-velocity model predicts (:class:`ConstantVelocity`), so steps
     longer than its window reaches are followed, and from where the points were if that fails. A track
     that has turned more than ``track_turn_deg`` from its map fix goes back to the map: points followed
     across a large change of viewpoint drift.
-Every result says its source (``map``, ``tracked`` or ``posenet``), its inliers and the covariance of its
+Every result says its source (one of ``SOURCES``), its inliers and the covariance of its
 position and orientation (from the PnP Jacobian), so the filter can weigh it. When both fail the frame
 keeps PoseNet's pose: no frame is dropped.
 """
@@ -44,9 +48,13 @@ from reloc.stream.local_features import (
 )
 from reloc.stream.map_store import Map, resized, working_size
 from reloc.stream.pose_filter import MeasurementNoise
+from reloc.stream.projection import ProjectionTracker
 
 MIN_POSITION_STD = 1e-3  # scene units: the map's own points are not better than this
 MIN_ROTATION_STD_DEG = 0.02
+# Where a refined pose came from: map localisation (SIFT, PnP), tracking against the map by projection,
+# tracking from the last frame, or PoseNet's own pose.
+SOURCES = ("map", "projected", "tracked", "posenet")
 
 
 @dataclass(frozen=True)
@@ -68,6 +76,13 @@ class RefineConfig:
     tentative_inliers: int = 12
     search_px: float = 10.0
     min_tracked: int = 40  # fewer points left after tracking: localise against the map instead
+    # Tracking against the map by projection: the points of this many map images nearest to the predicted
+    # pose, among those looking within project_turn_deg of its way (0 images: off)
+    project_images: int = 4
+    project_turn_deg: float = 30.0
+    project_window: int = 7  # Lucas-Kanade window (px) between a map image and the frame
+    project_points: int = 300  # points followed at most, spread over the frame (each costs ~10 us a level)
+    project_ransac_px: float = 2.0  # PnP inlier threshold on those tracks
     ransac_px: float = 4.0  # RANSAC inlier threshold at the working resolution
     ransac_iterations: int = 500
     fb_px: float = 1.0  # forward-backward error above which a tracked point is dropped
@@ -86,7 +101,7 @@ class RefineConfig:
 @dataclass
 class Refined:
     pose: Pose
-    source: str  # "map", "tracked" or "posenet"
+    source: str  # one of SOURCES
     inliers: int = 0
     position_cov: np.ndarray | None = None  # (3, 3) scene units²; None for PoseNet's own pose
     rotation_std_deg: float | None = None
@@ -402,6 +417,11 @@ class ConstantVelocity:
             self.step = (R @ R0.T, t - R @ R0.T @ t0)
         self.last = (R, t)
 
+    def last_pose(self) -> tuple[np.ndarray, np.ndarray]:
+        """(rvec, tvec) of the last frame."""
+        R, t = self.last
+        return cv2.Rodrigues(R)[0], t
+
     def predict(self) -> tuple[np.ndarray, np.ndarray] | None:
         """(rvec, tvec) of the next frame, or None without two consecutive poses."""
         if self.step is None:
@@ -455,6 +475,8 @@ class Refiner:
         self.config = config
         self.localizer = MapLocalizer(the_map, config)
         self.tracker = Tracker(config)
+        self.projector = ProjectionTracker(the_map, config)
+        self.projection_pnp = replace(config, ransac_px=config.project_ransac_px)  # PnP on its tracks
         self.motion = ConstantVelocity()
         self.extent = extent
         background = config.live or config.latency_frames > 0
@@ -502,6 +524,8 @@ class Refiner:
                     source = "map" if solution is not None else None
             elif len(self.job.images) > self.config.latency_frames:
                 solution, source = self.take_up(camera), "map"
+        if solution is None and self.config.project_images and self.motion.last is not None:
+            solution, source = self.projected(image, camera, time_s), "projected"
         if solution is None and self.tracker.active:
             solution, source = self.tracker.track(image, camera, self.motion.predict()), "tracked"
             self.since_map += 1
@@ -524,6 +548,18 @@ class Refiner:
         return Refined(solution.pose, source, len(solution.inliers), solution.position_cov,
                        solution.rotation_std_deg, self.tracker.xy * scale, self.fix_time_s, late,
                        self.map_failure)
+
+    def projected(self, image: np.ndarray, camera: Camera, time_s: float) -> PnPSolution | None:
+        """The frame tracked against the map by projection from the predicted pose (the last frame's when
+        there is no velocity yet); a map fix of its own, so the track restarts from it."""
+        predicted = self.motion.predict() or self.motion.last_pose()
+        xy, xyz = self.projector.follow(image, camera, *predicted)
+        solution = solve_pnp(xy, xyz, camera, self.projection_pnp, predicted)
+        if solution is None or not self.localizer.near_the_map(solution.pose):
+            return None
+        self.tracker.start(image, xy[solution.inliers], xyz[solution.inliers], solution)
+        self.since_map, self.fix_time_s, self.fix_pose = 0, time_s, solution.pose
+        return solution
 
     def failed(self, cause: str) -> None:
         """A map localisation answered in this frame failed: counted for the summary, named for the frame."""

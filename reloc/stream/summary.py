@@ -10,6 +10,7 @@ import numpy as np
 from reloc.geometry import Pose, pose_errors
 from reloc.outputs import write_text_atomic
 from reloc.stream.loop import FrameRecord, StreamResult
+from reloc.stream.refine import SOURCES
 from reloc.stream.timing import summarise
 
 # Always present in the JSON summary (null where not applicable, e.g. errors without ground truth).
@@ -88,7 +89,7 @@ def build_summary(result: StreamResult, source: str, model: str, units: str, fil
         "filter": filter_name,
         "filter_damped": sum(s in ("damped", "partial") for s in statuses),  # frames with a damped measurement
         "refine": refine,
-        "source_share": {k: sources.count(k) / n for k in ("map", "tracked", "posenet")} if n else {},
+        "source_share": {k: sources.count(k) / n for k in SOURCES} if n else {},
         "wall_s": result.wall_s,
         "interrupted": result.interrupted,
         "source": source,

@@ -22,7 +22,7 @@ from reloc.stream.local_features import (
     nearest_by_cosine,
     unit_rows,
 )
-from reloc.stream.map_store import Map, MapConfig, MapError, build_map
+from reloc.stream.map_store import Map, MapConfig, MapError, build_map, is_current_map
 from reloc.stream.refine import (
     ConstantVelocity,
     RefineConfig,
@@ -125,6 +125,8 @@ def test_map_save_load_round_trip_and_refusals(plane_map, tmp_path):
     assert loaded.names == plane_map.names
     np.testing.assert_array_equal(loaded.points3D, plane_map.points3D)
     np.testing.assert_array_equal(loaded.offsets, plane_map.offsets)
+    np.testing.assert_array_equal(loaded.keypoints, plane_map.keypoints)
+    np.testing.assert_array_equal(loaded.image(2), plane_map.image(2))
     assert loaded.camera.intrinsics == plane_map.camera.intrinsics
 
     other = tmp_path / "other.pt"
@@ -133,9 +135,50 @@ def test_map_save_load_round_trip_and_refusals(plane_map, tmp_path):
         Map.load(folder, other)
     with pytest.raises(MapError, match="no map in"):
         Map.load(tmp_path / "nowhere")
+    meta = json.loads((folder / "map.json").read_text())
+    (folder / "map.json").write_text(json.dumps({**meta, "version": 1}))  # an older reloc's map
+    with pytest.raises(MapError, match="rebuild it with python -m reloc.map DATASET --model MODEL"):
+        Map.load(folder)
+    assert not is_current_map(folder)
+    (folder / "map.json").write_text(json.dumps(meta))
+    assert is_current_map(folder)
     (folder / "map.npz").write_bytes(b"not a zip")
     with pytest.raises(MapError, match="cannot be read"):
         Map.load(folder)
+
+
+def test_the_map_keeps_each_observation_where_its_point_projects_in_its_image(plane_map):
+    """The stored pixels and images are what tracking by projection starts from: each observation's pixel
+    is within the triangulation's bound of its point's projection, and the stored image is the view."""
+    for i in (0, 5):
+        rows = plane_map.rows(i)
+        R, t = Pose(plane_map.positions[i], plane_map.quaternions[i]).world_to_camera()
+        xyz = plane_map.points3D[plane_map.point_index[rows]]
+        projected = cv2.projectPoints(xyz, cv2.Rodrigues(R)[0], t, K.matrix(), None)[0].reshape(-1, 2)
+        assert np.median(np.linalg.norm(projected - plane_map.keypoints[rows], axis=1)) < 1.0
+        view = cv2.cvtColor(render(texture(), Pose(plane_map.positions[i], plane_map.quaternions[i])),
+                            cv2.COLOR_RGB2GRAY)
+        assert np.mean(np.abs(plane_map.image(i).astype(float) - view)) < 2.0  # JPEG's loss only
+
+
+def test_frames_are_tracked_against_the_map_by_projection_without_drift(plane_map):
+    """After one map localisation every frame is tracked against the nearest map images by projection
+    (no SIFT, no chain of frame-to-frame tracks): 20 frames, steps of ~20 px and 1°, each within 0.01 u
+    and 0.1° of the truth; frame-to-frame tracking of the same frames goes back to the map each time the
+    track turns 10° or ages 10 frames."""
+    tex = texture()
+    poses = [camera_pose(-0.6 + 0.06 * k, 0.02 * np.sin(k), -8 + 0.8 * k) for k in range(20)]
+    feature = np.eye(1, 16, 3, dtype=np.float32)[0]
+    runs = {}
+    for images in (RefineConfig().project_images, 0):
+        refiner = Refiner(plane_map, extent=10.0, config=RefineConfig(project_images=images))
+        outs = [refiner.step(render(tex, p), Pose(p.position + 0.5, p.quaternion), feature, k == 0, K)
+                for k, p in enumerate(poses)]
+        runs[images] = [o.source for o in outs]
+        assert all(position_error(o.pose, p) < 0.01 and rotation_error_deg(o.pose, p) < 0.1
+                   for o, p in zip(outs, poses))
+    assert runs[RefineConfig().project_images] == ["map"] + ["projected"] * 19
+    assert runs[0].count("map") >= 2 and "projected" not in runs[0]
 
 
 def test_map_with_inconsistent_arrays_is_refused(plane_map, tmp_path):
@@ -188,7 +231,7 @@ def test_a_zoomed_camera_is_localised_with_its_own_focal_length():
 
 def test_tracking_keeps_the_pose_through_shifted_frames(plane_map):
     tex = texture()
-    refiner = Refiner(plane_map, extent=10.0, config=RefineConfig(latency_frames=0))
+    refiner = Refiner(plane_map, extent=10.0, config=RefineConfig(project_images=0))  # from the last frame
     poses = [camera_pose(-0.3 + 0.02 * k, 0.0, 0.5 * k) for k in range(6)]
     feature = np.eye(1, 16, 3, dtype=np.float32)[0]  # retrieves map image 3
     sources = []
@@ -218,7 +261,7 @@ def test_tracker_gives_up_on_a_blank_frame(plane_map):
 def test_a_frame_of_another_size_is_localised_not_tracked(plane_map):
     """Photo folders mix sizes (a held-out capture had widths 741-750): Lucas-Kanade cannot follow points
     between images of two sizes, so the tracker lets go and the frame goes to the map."""
-    refiner = Refiner(plane_map, extent=10.0, config=RefineConfig(latency_frames=0))
+    refiner = Refiner(plane_map, extent=10.0, config=RefineConfig(project_images=0))  # from the last frame
     feature = np.eye(1, 16, 3, dtype=np.float32)[0]
     refiner.step(render(texture(), camera_pose(0.0)), camera_pose(0.0), feature, True, K)
     assert refiner.tracker.active
@@ -334,8 +377,8 @@ def test_a_live_refiner_never_waits_for_the_map_and_hands_its_answer_back_late(p
     assert late is not None and late.time_s == 0.0  # the answer for frame 0, to fuse at frame 0's time
     assert position_error(late.pose.pose, poses[0]) < 0.02 and late.pose.noise.trusted
     for out, truth in zip(outs[first:], poses[first:]):
-        assert out.source in ("map", "tracked") and position_error(out.pose, truth) < 0.02
-        assert out.fix_time_s == 0.0  # every pose since rests on frame 0's answer
+        assert out.source in ("map", "projected", "tracked") and position_error(out.pose, truth) < 0.02
+    assert outs[first].fix_time_s == 0.0  # the first pose rests on frame 0's answer
 
 
 def test_a_failed_map_localisation_names_its_cause(plane_map):
@@ -432,7 +475,7 @@ def test_a_track_that_turns_away_from_its_map_fix_goes_back_to_the_map(plane_map
     poses = [camera_pose(0.01 * k, 0.0, 4.0 * k) for k in range(4)]
     sources = {}
     for turn in (float("inf"), RefineConfig().track_turn_deg):
-        refiner = Refiner(plane_map, extent=10.0, config=RefineConfig(track_turn_deg=turn))
+        refiner = Refiner(plane_map, extent=10.0, config=RefineConfig(track_turn_deg=turn, project_images=0))
         outs = [refiner.step(render(tex, p), p, feature, k == 0, K) for k, p in enumerate(poses)]
         sources[turn] = [o.source for o in outs]
         assert all(position_error(o.pose, p) < 0.02 for o, p in zip(outs, poses))
