@@ -57,7 +57,7 @@ def test_refinement_is_logged_with_its_source_inliers_and_keypoints(tmp_path):
 
     path = tmp_path / "r.rrd"
     rec = Recorder(path, scene(), has_truth=False, refine=True)
-    sources = ["map", "tracked", "posenet", "map"]
+    sources = ["map", "tracked", "posenet", "map", "projected"]
     for i, source in enumerate(sources):
         pose = Pose([0.1 * i, 0.0, 1.0], [1.0, 0, 0, 0])
         rec.log_frame(i, i / 30, np.zeros((48, 64, 3), np.uint8), pose, None, None, {}, None)
@@ -69,11 +69,12 @@ def test_refinement_is_logged_with_its_source_inliers_and_keypoints(tmp_path):
     rec.close()
     verify(path)
     frames = read_back(path)
-    assert sorted(f for f in frames["/refine/map_fix_age"] if f >= 0) == [0, 1, 3]  # poses resting on the map
+    assert sorted(f for f in frames["/refine/map_fix_age"] if f >= 0) == [0, 1, 3, 4]  # poses resting on the map
     assert len([f for f in frames["/world/trajectory/refined"] if f >= 0]) == len(sources) - 1
     assert sorted(f for f in frames["/refine/inliers/map"] if f >= 0) == [0, 3]
     assert [f for f in frames["/refine/inliers/tracked"] if f >= 0] == [1]
-    assert sorted(f for f in frames["/world/camera/image/keypoints"] if f >= 0) == [0, 1, 2, 3]
+    assert [f for f in frames["/refine/inliers/projected"] if f >= 0] == [4]
+    assert sorted(f for f in frames["/world/camera/image/keypoints"] if f >= 0) == [0, 1, 2, 3, 4]
     assert [f for f in frames["/log/map_failure"] if f >= 0] == [2]  # under log: in the warnings view
 
 
