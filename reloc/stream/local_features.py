@@ -1,6 +1,7 @@
 """Local features and matching: the one feature code path of the package (the map, map localisation, the
-SIFT peer), and cosine retrieval over global features (the nearest-neighbour baseline, the filter's
-confidence, the map's image retrieval).
+SIFT peer), cosine retrieval over global features (the nearest-neighbour baseline, the filter's
+confidence, the map's image retrieval), and the forward-backward Lucas-Kanade both trackers follow points
+with.
 
 SIFT (OpenCV), chosen by measurement over ORB (docs/experiments.md), is stored as RootSIFT (L1-normalised,
 square-rooted; Arandjelović & Zisserman 2012): unit vectors, so the similarity matrix of two sets is one
@@ -114,3 +115,23 @@ def nearest_by_cosine(query: np.ndarray, database: np.ndarray, k: int = 1) -> np
     top = np.argpartition(-sim, k - 1, axis=-1)[..., :k]
     order = np.argsort(-np.take_along_axis(sim, top, axis=-1), axis=-1, kind="stable")
     return np.take_along_axis(top, order, axis=-1)
+
+
+def lucas_kanade_both_ways(prev: np.ndarray, image: np.ndarray, points: np.ndarray, seeds: np.ndarray | None,
+                           window: int, levels: int, max_back_px: float) -> tuple[np.ndarray, np.ndarray]:
+    """(where pyramidal Lucas-Kanade followed ``points`` (N, 2) of ``prev`` into ``image``, which of them
+    held): each started at its seed (else where it was), then followed back, started where it came from;
+    a point holds when both ways converged and the way back ends within ``max_back_px`` of it."""
+    lk = {"winSize": (window, window), "maxLevel": levels,
+          "criteria": (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 20, 0.03)}
+    start = np.ascontiguousarray(points, np.float32).reshape(-1, 1, 2)
+    if seeds is None:
+        moved, ok, _ = cv2.calcOpticalFlowPyrLK(prev, image, start, None, **lk)
+        back, ok_back, _ = cv2.calcOpticalFlowPyrLK(image, prev, moved, None, **lk)
+    else:  # both ways from the seeds: the way back is as long as the way there
+        flow = cv2.OPTFLOW_USE_INITIAL_FLOW
+        seeded = np.ascontiguousarray(seeds, np.float32).reshape(-1, 1, 2)
+        moved, ok, _ = cv2.calcOpticalFlowPyrLK(prev, image, start, seeded, flags=flow, **lk)
+        back, ok_back, _ = cv2.calcOpticalFlowPyrLK(image, prev, moved, start.copy(), flags=flow, **lk)
+    error = np.linalg.norm((back - start).reshape(-1, 2), axis=1)
+    return moved.reshape(-1, 2), (ok.ravel() == 1) & (ok_back.ravel() == 1) & (error < max_back_px)

@@ -21,6 +21,7 @@ import shutil
 import tempfile
 import time
 from dataclasses import asdict, dataclass, field, replace
+from functools import cached_property
 from itertools import pairwise
 from pathlib import Path
 
@@ -32,7 +33,7 @@ from scipy.sparse.csgraph import connected_components
 from reloc.datasets import Dataset, Frame, Intrinsics, open_dataset
 from reloc.datasets.lens import Camera, dataset_camera
 from reloc.errors import RelocError, output_error
-from reloc.geometry import Pose, skew
+from reloc.geometry import Pose, quat_to_rotmat, skew
 from reloc.log import logger, progress
 from reloc.posenet.preprocess import load_rgb
 from reloc.stream.local_features import (
@@ -87,6 +88,18 @@ class Map:
     def image(self, i: int) -> np.ndarray:
         """Map image ``i``, grey, at the size its ``keypoints`` are in."""
         return cv2.imdecode(self.images[i], cv2.IMREAD_GRAYSCALE)
+
+    @cached_property
+    def optical_axes(self) -> np.ndarray:
+        """(I, 3) the viewing direction of each map camera, in the world."""
+        return np.stack([quat_to_rotmat(q)[:, 2] for q in self.quaternions])
+
+    def cameras_near(self, pose: Pose, k: int, max_turn_deg: float) -> list[int]:
+        """The ``k`` map cameras nearest to ``pose`` among those looking within ``max_turn_deg`` of its way,
+        nearest first."""
+        same_way = self.optical_axes @ pose.rotation[:, 2] > np.cos(np.radians(max_turn_deg))
+        distance = np.where(same_way, np.linalg.norm(self.positions - pose.position, axis=1), np.inf)
+        return [int(i) for i in np.argsort(distance)[:k] if np.isfinite(distance[i])]
 
     def rows(self, i: int) -> np.ndarray:
         """Indices of image ``i``'s observations (rows of ``descriptors`` and ``point_index``)."""

@@ -18,7 +18,8 @@ import cv2
 import numpy as np
 
 from reloc.datasets.lens import Camera
-from reloc.geometry import pose_from_world_to_camera, quat_to_rotmat
+from reloc.geometry import pose_from_world_to_camera
+from reloc.stream.local_features import lucas_kanade_both_ways
 from reloc.stream.map_store import Map
 
 
@@ -31,20 +32,7 @@ class ProjectionTracker:
     def __init__(self, the_map: Map, config):
         self.map = the_map
         self.config = config  # a RefineConfig
-        self.optical_axes = np.stack([quat_to_rotmat(q)[:, 2] for q in the_map.quaternions])
-        # a small window: the map image sees the patch from another viewpoint, and the larger the window the
-        # more its perspective differs (demo: 21 px 0.019 u, 11 px 0.014 u, 7 px 0.011 u, docs/experiments.md)
-        self.window = (config.project_window, config.project_window)
         self._cache: OrderedDict[tuple[int, tuple[int, int]], tuple[np.ndarray, np.ndarray]] = OrderedDict()
-
-    def nearest_images(self, rvec: np.ndarray, tvec: np.ndarray) -> list[int]:
-        """The ``project_images`` map cameras nearest to the pose (rvec, tvec) that look within
-        ``project_turn_deg`` of its way."""
-        pose = pose_from_world_to_camera(cv2.Rodrigues(rvec)[0], np.ravel(tvec))
-        same_way = self.optical_axes @ pose.rotation[:, 2] > np.cos(np.radians(self.config.project_turn_deg))
-        distance = np.where(same_way, np.linalg.norm(self.map.positions - pose.position, axis=1), np.inf)
-        nearest = np.argsort(distance)[:self.config.project_images]
-        return [int(i) for i in nearest if np.isfinite(distance[i])]
 
     def reference(self, i: int, size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
         """(map image ``i`` resized to ``size`` (w, h), its observations' pixels there). A frame of another
@@ -72,8 +60,10 @@ class ProjectionTracker:
         size = (image.shape[1], image.shape[0])
         K, dist = camera.intrinsics.matrix(), camera.distortion
         R = cv2.Rodrigues(rvec)[0]
+        nearest = self.map.cameras_near(pose_from_world_to_camera(R, np.ravel(tvec)), c.project_images,
+                                        c.project_turn_deg)
         candidates, seen = [], np.zeros(len(self.map.points3D), bool)
-        for i in self.nearest_images(rvec, tvec):
+        for i in nearest:
             ref = self.reference(i, size)
             points = self.map.point_index[self.map.rows(i)]
             xyz = self.map.points3D[points]
@@ -86,21 +76,17 @@ class ProjectionTracker:
         if not candidates:
             return np.zeros((0, 2), np.float32), np.zeros((0, 3))
         chosen = spread(np.concatenate([seed for _, _, seed, _ in candidates]), c.project_points)
-        lk = {"winSize": self.window, "maxLevel": c.klt_levels, "flags": cv2.OPTFLOW_USE_INITIAL_FLOW,
-              "criteria": (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 20, 0.03)}
         found_xy, found_points, offset = [], [], 0
         for ref_image, start, seed, points in candidates:
             mine = chosen[(chosen >= offset) & (chosen < offset + len(seed))] - offset
             offset += len(seed)
             if len(mine) == 0:
                 continue
-            start = start[mine].reshape(-1, 1, 2).astype(np.float32)
-            moved, ok, _ = cv2.calcOpticalFlowPyrLK(ref_image, image, start,
-                                                    seed[mine].reshape(-1, 1, 2).astype(np.float32), **lk)
-            back, ok_back, _ = cv2.calcOpticalFlowPyrLK(image, ref_image, moved, start.copy(), **lk)
-            fb = np.linalg.norm((back - start).reshape(-1, 2), axis=1)
-            keep = (ok.ravel() == 1) & (ok_back.ravel() == 1) & (fb < c.fb_px)
-            found_xy.append(moved.reshape(-1, 2)[keep])
+            # a small window: the map image sees the patch from another viewpoint, and the larger the window
+            # the more its perspective differs (demo: 21 px 0.019 u, 11 px 0.014 u, 7 px 0.011 u)
+            moved, keep = lucas_kanade_both_ways(ref_image, image, start[mine], seed[mine], c.project_window,
+                                                 c.klt_levels, c.fb_px)
+            found_xy.append(moved[keep])
             found_points.append(points[mine][keep])
         return np.concatenate(found_xy), self.map.points3D[np.concatenate(found_points)]
 

@@ -36,12 +36,13 @@ import numpy as np
 from reloc.colmap import load_pycolmap
 from reloc.datasets import Intrinsics
 from reloc.datasets.lens import Camera
-from reloc.geometry import Pose, pose_from_world_to_camera, position_error, quat_to_rotmat, rotation_error_deg
+from reloc.geometry import Pose, pose_from_world_to_camera, position_error, rotation_error_deg
 from reloc.stream.local_features import (
     OPENCV_CONTRAST_THRESHOLD,
     LocalFeatureExtractor,
     LocalFeatures,
     grey,
+    lucas_kanade_both_ways,
     match,
     match_near,
     nearest_by_cosine,
@@ -251,7 +252,6 @@ class MapLocalizer:
         self.extract = LocalFeatureExtractor(info.get("max_keypoints", 1024),
                                              info.get("contrast_threshold", OPENCV_CONTRAST_THRESHOLD))
         self.descriptors = the_map.descriptors.astype(np.float32)
-        self.optical_axes = np.stack([quat_to_rotmat(q)[:, 2] for q in the_map.quaternions])
         extent = float(np.linalg.norm(np.ptp(the_map.positions, axis=0)))
         self.max_distance = config.max_off_map * extent
         self.last_failure: str | None = None
@@ -267,9 +267,7 @@ class MapLocalizer:
         k = self.config.retrieve
         images = list(nearest_by_cosine(feature, self.map.retrieval, k))
         if prior is not None:
-            same_way = self.optical_axes @ prior.rotation[:, 2] > np.cos(np.radians(45))
-            distance = np.where(same_way, np.linalg.norm(self.map.positions - prior.position, axis=1), np.inf)
-            images += [int(i) for i in np.argsort(distance)[:k] if np.isfinite(distance[i])]
+            images += self.map.cameras_near(prior, k, max_turn_deg=45.0)
         return np.array(list(dict.fromkeys(images)))
 
     def localize(self, grey_image: np.ndarray, camera: Camera, feature: np.ndarray,
@@ -375,22 +373,11 @@ class Tracker:
         """(PnP solution or None, followed pixels, their 3D points): Lucas-Kanade from the last image to
         ``image``, forward and back, started at the points' projections at ``guess`` (else where they were)."""
         c = self.config
-        lk = {"winSize": (c.klt_window, c.klt_window), "maxLevel": c.klt_levels,
-              "criteria": (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 20, 0.03)}
-        prev = self.xy.reshape(-1, 1, 2)
-        if guess is None:
-            moved, ok, _ = cv2.calcOpticalFlowPyrLK(self.image, image, prev, None, **lk)
-            back, ok_back, _ = cv2.calcOpticalFlowPyrLK(image, self.image, moved, None, **lk)
-        else:  # both ways from the prediction: the way back is as long as the way there
-            K, dist = camera.intrinsics.matrix(), camera.distortion
-            seed = reprojection(self.xyz, *guess, K, dist).astype(np.float32).reshape(-1, 1, 2)
-            flow = cv2.OPTFLOW_USE_INITIAL_FLOW
-            moved, ok, _ = cv2.calcOpticalFlowPyrLK(self.image, image, prev, seed, flags=flow, **lk)
-            back, ok_back, _ = cv2.calcOpticalFlowPyrLK(image, self.image, moved, prev.copy(), flags=flow,
-                                                        **lk)
-        fb = np.linalg.norm((back - prev).reshape(-1, 2), axis=1)
-        keep = (ok.ravel() == 1) & (ok_back.ravel() == 1) & (fb < c.fb_px)
-        xy, xyz = moved.reshape(-1, 2)[keep], self.xyz[keep]
+        seeds = None
+        if guess is not None:
+            seeds = reprojection(self.xyz, *guess, camera.intrinsics.matrix(), camera.distortion)
+        moved, keep = lucas_kanade_both_ways(self.image, image, self.xy, seeds, c.klt_window, c.klt_levels, c.fb_px)
+        xy, xyz = moved[keep], self.xyz[keep]
         return solve_pnp(xy, xyz, camera, c, guess or (self.rvec, self.tvec)), xy, xyz
 
 
