@@ -22,7 +22,6 @@ import numpy as np
 from reloc.colmap import camera_pose, load_pycolmap
 from reloc.geometry import Pose, pose_from_world_to_camera, rotation_error_deg
 from reloc.label.sequence import Step, ordered_poses
-from reloc.label.sfm.database import delete_pairs
 from reloc.label.sfm.match import verified_name_pairs
 
 
@@ -56,16 +55,15 @@ CHAIN_CONTRADICTION_DEG = 45.0
 
 
 def verify_long_range_pairs(database: Path, chains: Sequence, order: Sequence[str], window: int,
-                            max_rotation_deg: float = CHAIN_CONTRADICTION_DEG, min_inliers: int = 15,
-                            delete: bool = True) -> dict:
+                            max_rotation_deg: float = CHAIN_CONTRADICTION_DEG, min_inliers: int = 15) -> dict:
     """Check every verified pair of frames more than ``window`` apart in ``order`` against the chain
     models (the pieces the near neighbours alone hold together): where both frames lie in one piece, the
     pair's matches place each frame by PnP on the chain points the other frame sees; a placement turned
-    more than ``max_rotation_deg`` from the chain's pose contradicts the chain, and the pair is deleted
-    from ``database``. Only the orientation is compared: it is what a look-alike flips, and it stays well
+    more than ``max_rotation_deg`` from the chain's pose contradicts the chain (:func:`contradicted_pairs`:
+    the pairs to delete; ``database`` is only read). Only the orientation is compared: it is what a look-alike flips, and it stays well
     determined when the matched points are far away (the position then is not: true rooftop pairs
     placed 5-6 median steps off). Pairs the chain cannot place (too few of their matches see chain
-    points) and pairs between pieces (what joins them) are kept. ``delete=False``: judge only. Returns counts, the deleted pairs and
+    points) and pairs between pieces (what joins them) stay. Returns counts, the contradicted pairs and
     the unverifiable ones (``unverifiable_pairs``, names)."""
     pycolmap = load_pycolmap()
     position = {n: k for k, n in enumerate(order)}
@@ -104,8 +102,6 @@ def verify_long_range_pairs(database: Path, chains: Sequence, order: Sequence[st
             if worst[0] > max_rotation_deg:
                 removed.append({"pair": [na, nb], "rotation_deg": round(worst[0], 1),
                                 "offset": round(worst[1], 4)})
-    if delete:
-        delete_pairs(database, [tuple(r["pair"]) for r in removed])
     return {"window": window, "checked": checked, "contradicted": len(removed),
             "unverifiable_kept": len(unverifiable), "between_pieces_kept": between, "removed_pairs": removed,
             "unverifiable_pairs": unverifiable,
@@ -167,3 +163,9 @@ def disagreements_with_neighbours(database: Path, rec, order: Sequence[str], min
             out.append(Step(a, b, position[b] - position[a], diff, 0.0, max_rotation_deg, float("inf"),
                             "differs from the rotation its own matches give by"))
     return out
+
+
+def contradicted_pairs(verdict: dict) -> list[tuple[str, str]]:
+    """The pairs (image names) a verdict of :func:`verify_long_range_pairs` found contradicted: to delete
+    from the database before mapping (``database.delete_pairs``)."""
+    return [tuple(r["pair"]) for r in verdict["removed_pairs"]]

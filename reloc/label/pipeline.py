@@ -391,12 +391,12 @@ def chain_verdict(snapshot: Path, chain_db: Path, images: Path, out_dir: Path, o
                   names: list[str], window: int) -> dict:
     """In a process of its own: map the chain model (the near neighbours of ``snapshot``, a copy of the
     database before mapping) into ``out_dir/0, 1, ...`` (largest piece first) and judge the long-range
-    pairs against it; the verdict is returned, nothing is deleted."""
+    pairs against it; the verdict is returned."""
     set_colmap_logging(False)
     database.chain_database(snapshot, chain_db, names, window)
     _, chains = reconstruct(chain_db, images, out_dir / "mapping", opts, names)
     write_models(chains, out_dir)
-    return neighbours.verify_long_range_pairs(snapshot, chains, names, window, delete=False)
+    return neighbours.verify_long_range_pairs(snapshot, chains, names, window)
 
 
 def map_to_disk(db: Path, images: Path, out_dir: Path, opts: SfmOptions, names: list[str], answer) -> None:
@@ -469,7 +469,7 @@ def map_with_checks(run: Labelling, db: Path, tag: str = "") -> tuple[Mapped, li
             pool.shutdown()
         if verdict["contradicted"]:  # the guess mapped pairs that must go: stop it, map without them
             guess.kill()  # SIGKILL: glog would print a stack trace on SIGTERM; its database is a copy
-            database.delete_pairs(db, [tuple(r["pair"]) for r in verdict["removed_pairs"]])
+            database.delete_pairs(db, neighbours.contradicted_pairs(verdict))
             mapped = map_and_repair(run, db, run.work / "models_screened", f"{tag}/screened")
         else:  # the guess is the model: its database (calibrated by the mapping) becomes the database
             with run.stages.stage(f"mapping{tag}", len(run.names), "image") as bar:

@@ -25,7 +25,7 @@ from reloc.geometry import (
 from reloc.label.__main__ import main
 from reloc.label.densify import Stretch, frame_ranges_between, time_between, troubled_stretches
 from reloc.label.keyframes import count_distinct, sharpest_per_window, sharpness, thumbnail, video_keyframes
-from reloc.label.neighbours import disagreements_with_neighbours, verify_long_range_pairs
+from reloc.label.neighbours import contradicted_pairs, disagreements_with_neighbours, verify_long_range_pairs
 from reloc.label.pipeline import LabelConfig, LabelError, block_split, estimated_up, label
 from reloc.label.sequence import (
     Step,
@@ -38,7 +38,7 @@ from reloc.label.sequence import (
     stretched_runs,
 )
 from reloc.label.sfm import SfmOptions
-from reloc.label.sfm.database import chain_database
+from reloc.label.sfm.database import chain_database, delete_pairs
 from reloc.label.sfm.mapping import refine_lens, register_missing
 from reloc.label.sfm.pairs import sequential_pairs, unique_pairs
 from reloc.stream.sources import SourceFrame
@@ -465,7 +465,7 @@ def test_long_range_pairs_that_contradict_the_chain_are_removed(small_walk, tmp_
     database = shutil.copy(out / "database.db", tmp_path / "database.db")
     chain = pycolmap.Reconstruction(str(out / "sparse" / "0"))
     order = sorted(n for n in camera_poses(chain) if not n.startswith("test/"))
-    before = verify_long_range_pairs(shutil.copy(database, tmp_path / "copy.db"), [chain], order, window=6)
+    before = verify_long_range_pairs(database, [chain], order, window=6)
     assert before["removed_pairs"] == [] and before["checked"] >= 5  # the true pairs agree with the chain
     with pycolmap.Database.open(str(database)) as db:
         ids = {im.name: im.image_id for im in db.read_all_images()}
@@ -477,6 +477,7 @@ def test_long_range_pairs_that_contradict_the_chain_are_removed(small_walk, tmp_
     b = max(order, key=lambda n: sum(n in pair for pair in far))  # the frame with most long-range pairs
     turned_in_place(chain, b, 90.0)
     result = verify_long_range_pairs(database, [chain], order, window=6)
+    delete_pairs(database, contradicted_pairs(result))  # as labelling does before mapping again
     removed = [r["pair"] for r in result["removed_pairs"]]
     assert removed and all(b in pair for pair in removed)
     assert all(r["rotation_deg"] == pytest.approx(90, abs=5) for r in result["removed_pairs"])
