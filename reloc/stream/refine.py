@@ -56,6 +56,7 @@ MIN_ROTATION_STD_DEG = 0.02
 # Where a refined pose came from: map localisation (SIFT, PnP), tracking against the map by projection,
 # tracking from the last frame, or PoseNet's own pose.
 SOURCES = ("map", "projected", "tracked", "posenet")
+SEED_TURN_DEG = 45.0  # map images looking farther from the seeding pose's way are not seeded from
 
 
 @dataclass(frozen=True)
@@ -84,6 +85,10 @@ class RefineConfig:
     project_window: int = 7  # Lucas-Kanade window (px) between a map image and the frame
     project_points: int = 300  # points followed at most, spread over the frame (each costs ~10 us a level)
     project_ransac_px: float = 2.0  # PnP inlier threshold on those tracks
+    # Map localisation first tries the points of this many map images nearest to the last pose (else to
+    # PoseNet's), seeded by an ORB homography instead of a predicted pose, then SIFT where that fails
+    # (0: SIFT alone)
+    seed_images: int = 2
     ransac_px: float = 4.0  # RANSAC inlier threshold at the working resolution
     ransac_iterations: int = 500
     fb_px: float = 1.0  # forward-backward error above which a tracked point is dropped
@@ -464,6 +469,7 @@ class Refiner:
         self.tracker = Tracker(config)
         self.projector = ProjectionTracker(the_map, config)
         self.projection_pnp = replace(config, ransac_px=config.project_ransac_px)  # PnP on its tracks
+        self.seeder = ProjectionTracker(the_map, config)  # map localisation's own: it may run in the worker
         self.motion = ConstantVelocity()
         self.extent = extent
         background = config.live or config.latency_frames > 0
@@ -521,7 +527,7 @@ class Refiner:
         due = self.since_map >= self.config.keyframe_every - 1 or turned
         if self.job is None and (solution is None or due or self.disagrees(solution.pose, posenet)):
             images = [image]  # the worker reads what the main thread appends (live)
-            self.job = MapJob(self.submit(images, camera, feature), images, time_s)
+            self.job = MapJob(self.submit(images, camera, feature, posenet), images, time_s)
             if self.worker is None:
                 mapped = self.take_up(camera)
                 if mapped is not None:
@@ -553,22 +559,48 @@ class Refiner:
         self.failures[cause] += 1
         self.map_failure = cause
 
-    def submit(self, images: list[np.ndarray], camera: Camera, feature: np.ndarray) -> Future:
-        args = (images[0], camera, feature, self.last_pose)
+    def submit(self, images: list[np.ndarray], camera: Camera, feature: np.ndarray, posenet: Pose) -> Future:
+        args = (images[0], camera, feature, self.last_pose or posenet, self.last_pose)
         if self.config.live:
             return self.worker.submit(self.localize_and_carry, images, *args)
         if self.worker is not None:
-            return self.worker.submit(self.localizer.localize, *args)
+            return self.worker.submit(self.map_localize, *args)
         done: Future = Future()
-        done.set_result(self.localizer.localize(*args))
+        done.set_result(self.map_localize(*args))
         return done
 
+    def map_localize(self, image: np.ndarray, camera: Camera, feature: np.ndarray, near: Pose,
+                     prior: Pose | None) -> tuple[PnPSolution | None, np.ndarray, np.ndarray]:
+        """The frame against the map: the map images nearest to ``near`` seeded by ORB (``seeded``), else
+        SIFT (``MapLocalizer.localize``, retrieval by ``feature`` and near ``prior``)."""
+        found = self.seeded(image, camera, near)
+        return found if found[0] is not None else self.localizer.localize(image, camera, feature, prior)
+
+    def seeded(self, image: np.ndarray, camera: Camera, near: Pose) -> tuple:
+        """Map localisation without SIFT (~30 ms where SIFT takes ~75, rooftop's test frames, AMD EPYC):
+        the points of the ``seed_images`` map images nearest to ``near`` (the last pose, else PoseNet's),
+        seeded by an ORB homography and followed by Lucas-Kanade, give a first pose; tracking by projection
+        from it gives the pose. As precise as SIFT (rooftop's test frames from PoseNet's pose: median 0.011 u,
+        SIFT 0.017 u) on fewer frames (49 of 70, SIFT 66): SIFT takes the rest."""
+        if not self.config.seed_images:
+            return NOT_LOCALISED
+        images = self.seeder.map.cameras_near(near, self.config.seed_images, SEED_TURN_DEG)
+        xy, xyz = self.seeder.follow_matched(image, images)
+        first = solve_pnp(xy, xyz, camera, self.projection_pnp)
+        if first is None:
+            return NOT_LOCALISED
+        xy, xyz = self.seeder.follow(image, camera, first.rvec, first.tvec)
+        solution = solve_pnp(xy, xyz, camera, self.projection_pnp, (first.rvec, first.tvec))
+        if solution is None or not self.localizer.near_the_map(solution.pose):
+            return NOT_LOCALISED
+        return solution, xy[solution.inliers], xyz[solution.inliers]
+
     def localize_and_carry(self, images: list[np.ndarray], image: np.ndarray, camera: Camera,
-                           feature: np.ndarray, prior: Pose | None) -> Carried | None:
+                           feature: np.ndarray, near: Pose, prior: Pose | None) -> Carried | None:
         """Live, in the worker: localise ``images[0]``, then track the answer through the frames the main
         thread appended meanwhile, in at most two rounds (on a loaded CPU tracking may not outpace the
         camera: the worker would chase the newest frame for ever)."""
-        solution, xy, xyz = self.localizer.localize(image, camera, feature, prior)
+        solution, xy, xyz = self.map_localize(image, camera, feature, near, prior)
         if solution is None:
             return None
         camera = solution.camera or camera

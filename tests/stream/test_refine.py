@@ -351,13 +351,13 @@ def test_a_live_refiner_never_waits_for_the_map_and_hands_its_answer_back_late(p
     poses = [camera_pose(-0.2 + 0.002 * k, 0.0, 0.05 * k) for k in range(300)]  # until the answer comes
     feature = np.eye(1, 16, 3, dtype=np.float32)[0]
     refiner = Refiner(plane_map, extent=10.0, config=RefineConfig(live=True))
-    localize = refiner.localizer.localize
+    localize = refiner.map_localize
 
     def slow_localize(*args, **kwargs):
         time.sleep(0.2)
         return localize(*args, **kwargs)
 
-    monkeypatch.setattr(refiner.localizer, "localize", slow_localize)
+    monkeypatch.setattr(refiner, "map_localize", slow_localize)
     outs = []
     try:
         for k, p in enumerate(poses):
@@ -379,6 +379,34 @@ def test_a_live_refiner_never_waits_for_the_map_and_hands_its_answer_back_late(p
     for out, truth in zip(outs[first:], poses[first:]):
         assert out.source in ("map", "projected", "tracked") and position_error(out.pose, truth) < 0.02
     assert outs[first].fix_time_s == 0.0  # the first pose rests on frame 0's answer
+
+
+def test_a_frame_far_from_any_prediction_is_localised_by_seeded_projection_without_sift(plane_map, monkeypatch):
+    """A frame 0.3 u and 12 degrees from the pose it is searched near (beyond what projection from that
+    pose reaches) is found by the map points seeded through an ORB homography, as precisely as the map
+    gives (0.01 u, 0.1 degrees), without a SIFT detection; with seeding off, SIFT does it."""
+    truth = camera_pose(0.25, 0.05, 6.0)
+    near = camera_pose(-0.05, 0.0, -6.0)
+    image = cv2.cvtColor(render(texture(), truth), cv2.COLOR_RGB2GRAY)
+    feature = np.eye(1, 16, 3, dtype=np.float32)[0]
+    refiner = Refiner(plane_map, extent=10.0, config=RefineConfig())
+    xy, xyz = refiner.projector.follow(image, Camera(K), *near_pose(near))
+    assert solve_pnp(xy, xyz, Camera(K), refiner.projection_pnp, near_pose(near)) is None  # out of its reach
+    calls = []
+    monkeypatch.setattr(refiner.localizer, "localize", lambda *a, **k: calls.append(a) or (None, None, None))
+    solution, xy, xyz = refiner.map_localize(image, Camera(K), feature, near, None)
+    assert not calls and solution is not None
+    assert position_error(solution.pose, truth) < 0.01 and rotation_error_deg(solution.pose, truth) < 0.1
+    assert len(xy) == len(xyz) == len(solution.inliers) >= RefineConfig().min_inliers
+
+    sift_only = Refiner(plane_map, extent=10.0, config=RefineConfig(seed_images=0))
+    solution, _, _ = sift_only.map_localize(image, Camera(K), feature, near, None)
+    assert solution is not None and position_error(solution.pose, truth) < 0.01
+
+
+def near_pose(pose: Pose) -> tuple[np.ndarray, np.ndarray]:
+    R, t = pose.world_to_camera()
+    return cv2.Rodrigues(R)[0], t.reshape(3, 1)
 
 
 def test_a_failed_map_localisation_names_its_cause(plane_map):
