@@ -37,6 +37,7 @@ from reloc.colmap import load_pycolmap
 from reloc.datasets import Intrinsics
 from reloc.datasets.lens import Camera
 from reloc.geometry import Pose, pose_from_world_to_camera, position_error, rotation_error_deg
+from reloc.posenet.preprocess import shrink
 from reloc.stream.local_features import (
     OPENCV_CONTRAST_THRESHOLD,
     LocalFeatureExtractor,
@@ -47,7 +48,7 @@ from reloc.stream.local_features import (
     match_near,
     nearest_by_cosine,
 )
-from reloc.stream.map_store import Map, resized, working_size
+from reloc.stream.map_store import Map, working_size
 from reloc.stream.pose_filter import MeasurementNoise
 from reloc.stream.projection import ProjectionTracker
 
@@ -257,14 +258,16 @@ class MapLocalizer:
         self.extract = LocalFeatureExtractor(info.get("max_keypoints", 1024),
                                              info.get("contrast_threshold", OPENCV_CONTRAST_THRESHOLD))
         self.descriptors = the_map.descriptors.astype(np.float32)
+        self.working_width = min(config.max_width, the_map.camera.intrinsics.width)
         extent = float(np.linalg.norm(np.ptp(the_map.positions, axis=0)))
         self.max_distance = config.max_off_map * extent
         self.last_failure: str | None = None
 
     def working_view(self, rgb: np.ndarray, camera: Camera) -> tuple[np.ndarray, Camera]:
-        """The frame as matching and tracking see it: grey, at most ``max_width`` wide, with its camera."""
-        size = working_size(rgb.shape[1], rgb.shape[0], self.config.max_width)
-        return grey(resized(rgb, size)), camera.at_size(*size)
+        """The frame as matching and tracking see it: grey, at most ``max_width`` wide and no wider than
+        the map's images (a larger frame holds no detail the map could match), with its camera."""
+        size = working_size(rgb.shape[1], rgb.shape[0], self.working_width)
+        return shrink(grey(rgb), size), camera.at_size(*size)  # grey first: a third of the pixels to shrink
 
     def candidate_images(self, feature: np.ndarray, prior: Pose | None) -> np.ndarray:
         """The map images nearest by the model's feature, and with a recent pose the map cameras nearest

@@ -1,5 +1,6 @@
 """Backbones, pretrained weights, losses, preprocessing."""
 
+import cv2
 import numpy as np
 import pytest
 import torch
@@ -8,7 +9,7 @@ from reloc.posenet.backbones.efficientnet_lite import efficientnet_lite0, pretra
 from reloc.posenet.losses import BetaLoss, LearnedWeightingLoss, make_loss, orientation_term, pose_loss
 from reloc.posenet.network import BACKBONES, HEADS, ModelConfig, PoseNet, farthest_point_anchors
 from reloc.posenet.predict import Predictor
-from reloc.posenet.preprocess import PreprocessConfig, Preprocessor, dense_offsets, load_rgb
+from reloc.posenet.preprocess import PreprocessConfig, Preprocessor, dense_offsets, load_rgb, shrink
 
 
 def test_pretrained_weights_load_strictly_and_are_confident_on_real_frames(rooftop):
@@ -126,6 +127,21 @@ def test_preprocess_resizes_short_side_and_crops_centre():
     assert 100 <= len(offsets) <= 160 and len(set(offsets)) == len(offsets)
     assert pre.crops_to_tensor(resized, offsets).shape == (len(offsets), 3, 224, 224)
     assert Preprocessor(PreprocessConfig(256, 224, squash=True)).resize(img).shape == (256, 256, 3)
+
+
+def test_a_large_frame_is_shrunk_by_halves_first_close_to_the_direct_area_filter(rooftop):
+    """A phone-sized frame (a rooftop image upscaled to 1920x1080, as the streaming benchmark does) to the
+    model's 184x184 is halved first (OpenCV's fast path); the result is the direct area filter's within
+    2 grey levels at 99 % of its pixels (0.3 on average). A frame less than 4x larger is resized directly, as the training images were
+    (480x270: the very same pixels)."""
+    from reloc.datasets import open_dataset
+
+    small = load_rgb(open_dataset(rooftop, "test").frames[0].image_path)
+    big = cv2.resize(small, (1920, 1080), interpolation=cv2.INTER_CUBIC)
+    difference = np.abs(shrink(big, (184, 184)).astype(int) - cv2.resize(big, (184, 184), interpolation=cv2.INTER_AREA))
+    assert np.percentile(difference, 99) <= 2 and difference.mean() < 0.5
+    np.testing.assert_array_equal(shrink(small, (184, 184)), cv2.resize(small, (184, 184), interpolation=cv2.INTER_AREA))
+    assert shrink(small, small.shape[1::-1]) is small
 
 
 def turn_about_z(angles: np.ndarray) -> np.ndarray:

@@ -404,6 +404,22 @@ def test_a_frame_far_from_any_prediction_is_localised_by_seeded_projection_witho
     assert solution is not None and position_error(solution.pose, truth) < 0.01
 
 
+def test_a_frame_larger_than_the_map_images_is_matched_at_their_size(plane_map):
+    """A 640x480 frame of a map of 320x240 images is tracked and localised at 320x240 (the map holds no
+    finer detail: a phone's 1080p frame need not be matched at 640 px), with its lens scaled to that
+    size, and its pose is as precise as a frame of the map's own size."""
+    big = Intrinsics(520.0, 520.0, 320.0, 240.0, 2 * W, 2 * H)
+    truth = camera_pose(0.1, 0.02, 2.0)
+    rgb = render(texture(), truth, big)
+    refiner = Refiner(plane_map, extent=10.0, config=RefineConfig())
+    image, camera = refiner.localizer.working_view(rgb, Camera(big))
+    assert image.shape == (H, W) and camera.intrinsics.fx == pytest.approx(K.fx)
+    out = refiner.step(rgb, Pose(truth.position + 0.3, truth.quaternion), np.eye(1, 16, 3, dtype=np.float32)[0],
+                       True, big)
+    assert out.source == "map" and position_error(out.pose, truth) < 0.01 and rotation_error_deg(out.pose, truth) < 0.1
+    assert np.all(out.keypoints < [2 * W, 2 * H]) and out.keypoints.max() > W  # reported in the frame's pixels
+
+
 def near_pose(pose: Pose) -> tuple[np.ndarray, np.ndarray]:
     R, t = pose.world_to_camera()
     return cv2.Rodrigues(R)[0], t.reshape(3, 1)
