@@ -267,7 +267,7 @@ class MapLocalizer:
         """The frame as matching and tracking see it: grey, at most ``max_width`` wide and no wider than
         the map's images (a larger frame holds no detail the map could match), with its camera."""
         size = working_size(rgb.shape[1], rgb.shape[0], self.working_width)
-        return shrink(grey(rgb), size), camera.at_size(*size)  # grey first: a third of the pixels to shrink
+        return grey(shrink(rgb, size)), camera.at_size(*size)  # as the map's images were made
 
     def candidate_images(self, feature: np.ndarray, prior: Pose | None) -> np.ndarray:
         """The map images nearest by the model's feature, and with a recent pose the map cameras nearest
