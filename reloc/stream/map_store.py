@@ -87,7 +87,11 @@ class Map:
 
     def image(self, i: int) -> np.ndarray:
         """Map image ``i``, grey, at the size its ``keypoints`` are in."""
-        return cv2.imdecode(self.images[i], cv2.IMREAD_GRAYSCALE)
+        image = cv2.imdecode(self.images[i], cv2.IMREAD_GRAYSCALE)
+        if image is None:  # a map written by a broken build (the file itself is checked by its zip CRCs)
+            raise MapError(f"map image {self.names[i]} cannot be decoded: the map is damaged; rebuild it with "
+                           "python -m reloc.map DATASET --model MODEL")
+        return image
 
     @cached_property
     def optical_axes(self) -> np.ndarray:

@@ -181,6 +181,16 @@ def test_frames_are_tracked_against_the_map_by_projection_without_drift(plane_ma
     assert runs[0].count("map") >= 2 and "projected" not in runs[0]
 
 
+def test_a_map_image_that_cannot_be_decoded_is_named_in_one_error(plane_map):
+    """Tracking by projection decodes map images as it needs them: bytes that are no JPEG (a broken build)
+    end in a MapError naming the image and the command that rebuilds the map, not a traceback."""
+    from dataclasses import replace
+
+    broken = replace(plane_map, images=[np.frombuffer(b"not a jpeg" * 20, np.uint8)] * len(plane_map.images))
+    with pytest.raises(MapError, match=r"map image view_00\.png cannot be decoded.*python -m reloc\.map"):
+        broken.image(0)
+
+
 def test_map_with_inconsistent_arrays_is_refused(plane_map, tmp_path):
     folder = plane_map.save(tmp_path / "map")
     meta = json.loads((folder / "map.json").read_text())
