@@ -35,7 +35,7 @@ from reloc.datasets.lens import Camera, dataset_camera
 from reloc.errors import RelocError, output_error
 from reloc.geometry import Pose, quat_to_rotmat, skew
 from reloc.log import logger, progress
-from reloc.posenet.preprocess import load_rgb
+from reloc.posenet.preprocess import load_rgb, shrink
 from reloc.stream.local_features import (
     OPENCV_CONTRAST_THRESHOLD,
     LocalFeatureExtractor,
@@ -190,12 +190,6 @@ def working_size(width: int, height: int, max_width: int) -> tuple[int, int]:
     return max_width, round(height * max_width / width)
 
 
-def resized(rgb: np.ndarray, size: tuple[int, int]) -> np.ndarray:
-    if rgb.shape[1] == size[0]:
-        return rgb
-    return cv2.resize(rgb, size, interpolation=cv2.INTER_AREA)
-
-
 def image_pairs(n: int, retrieval: np.ndarray, config: MapConfig) -> list[tuple[int, int]]:
     pairs = {(i, j) for i in range(n) for j in range(i + 1, min(n, i + 1 + config.temporal_neighbours))}
     if n > 1 and config.retrieval_neighbours:
@@ -298,7 +292,7 @@ LADDER_SAMPLE = 20  # training images the choice looks at
 def working_image(frame: Frame, max_width: int) -> np.ndarray:
     """The frame's image at most ``max_width`` wide, as features are detected on it."""
     rgb = load_rgb(frame.image_path)
-    return resized(rgb, working_size(rgb.shape[1], rgb.shape[0], max_width))
+    return shrink(rgb, working_size(rgb.shape[1], rgb.shape[0], max_width))  # as frames are (working_view)
 
 
 def scene_contrast_threshold(frames: list[Frame], config: MapConfig) -> tuple[float, dict[int, LocalFeatures]]:
