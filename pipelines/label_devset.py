@@ -31,12 +31,12 @@ import numpy as np
 from common import ROOT, cpu_model
 
 from reloc.datasets import open_dataset
-from reloc.geometry import Pose, rotation_error_deg, umeyama_sim3
+from reloc.geometry import Pose, pose_from_world_to_camera, rotation_error_deg, umeyama_sim3
 from reloc.label.keyframes import natural_key
 from reloc.label.pipeline import LabelConfig, LabelError, label
 
-TUNING = ("beer_video", "fox", "desk_bottle", "beer")
-HELD_OUT = ("lab_room",)
+TUNING = ("beer_video", "fox", "desk_bottle", "beer", "temple_ring", "temple_sparse_ring")
+HELD_OUT = ("lab_room", "dino_ring", "dino_sparse_ring")
 
 
 @dataclass(frozen=True)
@@ -45,6 +45,7 @@ class Capture:
     reference: str  # the folder with the reference poses (docs/devset.md)
     kind: str
     reference_frame_step: int = 0  # a video: reference image k is video frame k * step
+    middlebury: bool = False  # the reference is a Middlebury *_par.txt in the image folder (K, R, t per image)
 
 
 CAPTURES = {
@@ -53,11 +54,35 @@ CAPTURES = {
     "desk_bottle": Capture("desk_bottle/images", "desk_bottle", "arc of stills (video frames), 946x532"),
     "beer": Capture("beer/images", "beer", "orbit of stills (every 10th video frame), 720x1280"),
     "lab_room": Capture("lab_room/images", "lab_room", "indoor walk in bursts of stills, ~745x1000"),
+    # Middlebury multi-view stereo rings (Seitz et al. 2006; /work/devdata/RING_SOURCES.md): a gantry's
+    # photos on a ring around a small object, 640x480; the sparse rings are 16 of the full rings' photos
+    "temple_ring": Capture("temple_ring", "temple_ring", "ring of 47 stills of a plaster temple, 640x480",
+                           middlebury=True),
+    "temple_sparse_ring": Capture("temple_sparse_ring", "temple_sparse_ring",
+                                  "ring of 16 stills of the temple, 640x480", middlebury=True),
+    "dino_ring": Capture("dino_ring", "dino_ring", "ring of 48 stills of a textureless dinosaur, 640x480",
+                         middlebury=True),
+    "dino_sparse_ring": Capture("dino_sparse_ring", "dino_sparse_ring", "ring of 16 stills of the dinosaur",
+                                middlebury=True),
 }
 
 
 def reference_poses(root: Path, capture: Capture) -> dict[str, Pose]:
+    if capture.middlebury:
+        return middlebury_poses(root / capture.reference)
     return {Path(f.name).name: f.pose for f in open_dataset(root / capture.reference, "all").frames}
+
+
+def middlebury_poses(folder: Path) -> dict[str, Pose]:
+    """``NAME_par.txt``: a count, then per image ``name k11..k33 r11..r33 t1 t2 t3`` with x = K [R t] X."""
+    (par,) = folder.glob("*_par.txt")
+    poses = {}
+    for line in par.read_text().split("\n")[1:]:
+        if line.strip():
+            name, *v = line.split()
+            v = np.array(v, float)
+            poses[name] = pose_from_world_to_camera(v[9:18].reshape(3, 3), v[18:21])
+    return poses
 
 
 def interpolated(a: Pose, b: Pose, t: float) -> Pose:

@@ -8,6 +8,8 @@ from __future__ import annotations
 import os
 import sys
 
+import numpy as np
+
 from reloc.geometry import Pose, pose_from_world_to_camera
 
 # a COLMAP pinhole-family camera's parameters -> OPENCV's (fx, fy, cx, cy, k1, k2, p1, p2)
@@ -62,6 +64,11 @@ def camera_pose(image) -> Pose:
     """A registered pycolmap image -> camera-to-world Pose (OpenCV axes, like COLMAP's)."""
     m = image.cam_from_world().matrix()
     return pose_from_world_to_camera(m[:, :3], m[:, 3])
+
+
+def observed_point_ids(image) -> np.ndarray:
+    """Per keypoint of a registered image, the id of the 3D point it observes (-1: none)."""
+    return np.array([p.point3D_id if p.has_point3D() else -1 for p in image.points2D], dtype=np.int64)
 
 
 def camera_poses(rec) -> dict[str, Pose]:

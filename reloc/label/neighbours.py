@@ -19,22 +19,17 @@ from pathlib import Path
 
 import numpy as np
 
-from reloc.colmap import camera_pose, load_pycolmap
+from reloc.colmap import camera_pose, load_pycolmap, observed_point_ids
 from reloc.geometry import Pose, pose_from_world_to_camera, rotation_error_deg
 from reloc.label.sequence import Step, ordered_poses
 from reloc.label.sfm.match import verified_name_pairs
-
-
-def _observed_points(image) -> np.ndarray:
-    """Per keypoint of a registered image, the id of the 3D point it observes (-1: none)."""
-    return np.array([p.point3D_id if p.has_point3D() else -1 for p in image.points2D], dtype=np.int64)
 
 
 def _pose_from_pair(chain, source, target_camera, keypoints: np.ndarray, matches: np.ndarray,
                     min_inliers: int) -> Pose | None:
     """The target frame's pose in the chain model from one pair's matches: the target keypoints matched
     to source keypoints that observe chain points, by PnP. None when too few support it."""
-    observed = _observed_points(source)
+    observed = observed_point_ids(source)
     ids = observed[matches[:, 0]]
     keep = ids >= 0
     if keep.sum() < min_inliers:
@@ -115,14 +110,22 @@ def consecutive_overlap(database: Path, order: Sequence[str], min_inliers: int) 
     return sum((a, b) in pairs or (b, a) in pairs for a, b in pairwise(order)) / (len(order) - 1)
 
 
-def neighbour_rotations(database: Path, rec, order: Sequence[str], min_inliers: int) -> dict:
-    """(a, b) -> rotation from camera a to camera b (cam_b_from_cam_a) of every two consecutive
-    registered frames of ``order``, from their own verified matches alone (essential matrix, or the
-    homography where the pair is planar or a pure rotation) with the model's calibrated cameras."""
+# a fold is a disagreement with every one of this many estimates of the pair's own rotation (RANSAC seeds
+# 0, 1, ...): a pair that sees a plane decomposes its homography into two valid motions, and on the
+# rooftop video 8 of 30 seeds gave the wrong one for frames 220 -> 221 (22-23° off; every estimate of the
+# essential matrix agreed with the model to 0.4°), which refused the video
+ROTATION_TRIES = 5
+
+
+def neighbour_pairs(database: Path, rec, order: Sequence[str], min_inliers: int):
+    """For every two consecutive registered frames of ``order`` with ``min_inliers`` verified matches:
+    ``(a, b, measure)``, where ``measure(seed)`` estimates the rotation from camera a to camera b
+    (cam_b_from_cam_a) from the pair's own matches alone (essential matrix, or the homography where the
+    pair is planar or a pure rotation) with the model's calibrated cameras; None when no pose is found."""
     pycolmap = load_pycolmap()
     ordered = [(n, rec.find_image_with_name(n)) for n in order]
     ordered = [(n, im) for n, im in ordered if im is not None and im.has_pose]
-    out, last = {}, {}  # last: the keypoints of the previous pair's second frame, this pair's first
+    last = {}  # the keypoints of the previous pair's second frame, this pair's first
     with pycolmap.Database.open(str(database)) as db:
         ids = {im.name: im.image_id for im in db.read_all_images()}
         for (a, image_a), (b, image_b) in pairwise(ordered):
@@ -135,31 +138,49 @@ def neighbour_rotations(database: Path, rec, order: Sequence[str], min_inliers: 
                           np.ascontiguousarray(db.read_keypoints(ids[n])[:, :2], dtype=np.float64)
                           for n in (a, b))
             last = {b: xy_b}
-            camera_a, camera_b = rec.cameras[image_a.camera_id], rec.cameras[image_b.camera_id]
-            geometry = pycolmap.estimate_calibrated_two_view_geometry(
-                camera_a, xy_a, camera_b, xy_b, np.ascontiguousarray(matches, dtype=np.uint32))
-            if (pycolmap.estimate_two_view_geometry_pose(camera_a, xy_a, camera_b, xy_b, geometry)
-                    and geometry.cam2_from_cam1 is not None):
-                out[(a, b)] = geometry.cam2_from_cam1.rotation.matrix()
-    return out
+            cameras = rec.cameras[image_a.camera_id], rec.cameras[image_b.camera_id]
+            yield a, b, _rotation_measure(cameras, xy_a, xy_b, np.ascontiguousarray(matches, dtype=np.uint32))
+
+
+def _rotation_measure(cameras, xy_a: np.ndarray, xy_b: np.ndarray, matches: np.ndarray):
+    def measure(seed: int) -> np.ndarray | None:
+        pycolmap = load_pycolmap()
+        options = pycolmap.TwoViewGeometryOptions()
+        options.ransac.random_seed = seed
+        geometry = pycolmap.estimate_calibrated_two_view_geometry(cameras[0], xy_a, cameras[1], xy_b, matches,
+                                                                  options)
+        if (pycolmap.estimate_two_view_geometry_pose(cameras[0], xy_a, cameras[1], xy_b, geometry)
+                and geometry.cam2_from_cam1 is not None):
+            return geometry.cam2_from_cam1.rotation.matrix()
+        return None
+
+    return measure
 
 
 def disagreements_with_neighbours(database: Path, rec, order: Sequence[str], min_inliers: int,
-                                  max_rotation_deg: float = 20.0) -> list[Step]:
+                                  max_rotation_deg: float = 20.0, tries: int = ROTATION_TRIES) -> list[Step]:
     """Consecutive frames whose relative rotation in ``rec`` differs from the one their own matches give
-    by more than ``max_rotation_deg``: where a look-alike folded the trajectory onto itself. Every step of
-    a complete fold can have a plausible size (a 70° turn where the truth has 19°), but not the
-    neighbours' own rotation, which a pair of frames fixes even without parallax. (A chain model mapped
-    from the neighbours alone was the referee before; on the rooftop walk it drifted by up to 20° and
-    raised false alarms: docs/experiments.md.)"""
+    by more than ``max_rotation_deg`` in each of ``tries`` estimates: where a look-alike folded the
+    trajectory onto itself. Every step of a complete fold can have a plausible size (a 70° turn where the
+    truth has 19°), but not the neighbours' own rotation, which a pair of frames fixes even without
+    parallax. (A chain model mapped from the neighbours alone was the referee before; on the rooftop walk
+    it drifted by up to 20° and raised false alarms: docs/experiments.md.)"""
     poses = {n: p for _, n, p in ordered_poses(rec, order)}
     position = {n: k for k, n in enumerate(order)}
     out = []
-    for (a, b), measured in neighbour_rotations(database, rec, order, min_inliers).items():
+    for a, b, measure in neighbour_pairs(database, rec, order, min_inliers):
         ours = poses[b].rotation.T @ poses[a].rotation  # cam_b_from_cam_a of the model
-        cos = (np.trace(ours.T @ measured) - 1) / 2
-        diff = float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
-        if diff > max_rotation_deg:
+        diff = None
+        for seed in range(tries):
+            measured = measure(seed)
+            if measured is None:
+                continue
+            cos = (np.trace(ours.T @ measured) - 1) / 2
+            angle = float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
+            diff = angle if diff is None else min(diff, angle)
+            if diff <= max_rotation_deg:
+                break
+        if diff is not None and diff > max_rotation_deg:
             out.append(Step(a, b, position[b] - position[a], diff, 0.0, max_rotation_deg, float("inf"),
                             "differs from the rotation its own matches give by"))
     return out

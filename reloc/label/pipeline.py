@@ -7,7 +7,8 @@ poses become a dataset folder that ``reloc.train`` and ``reloc.evaluate`` open d
     loop closures by retrieval on the scene's own visual words) ─► matching
     [time-ordered: the chain model (frames <= chain_window apart mapped alone) ─► the long-range pairs
      it contradicts deleted]
-    ─► focal length from the view graph ─► global mapping (largest model kept)
+    ─► focal length from the view graph ─► global mapping (largest model kept; smaller ones joined to it
+    where the points they share agree on a similarity)
     [time-ordered: stretched runs and frames that jump away from their neighbours dropped ─► grown back
      from their neighbours (PnP) ─► bundle adjustment; a model that folds (neighbours turn against
      their own matches) ─► mapped again with the checked pairs only, else the chain model kept]
@@ -62,6 +63,7 @@ from reloc.label.keyframes import KeyframeError, count_distinct, keyframes, shar
 from reloc.label.sfm import SfmError, SfmOptions, database
 from reloc.label.sfm.extract import camera_of, extract_features
 from reloc.label.sfm.mapping import (
+    merge_pieces,
     reconstruct,
     refine_lens,
     register_images,
@@ -297,12 +299,14 @@ def match_everything(db: Path, work: Path, names: list[str], test_names: list[st
 
 @dataclass
 class Checks:
-    """What the time order said about the poses: ``label.json`` → ``checks`` (docs/labelling.md)."""
+    """What the checks and repairs found (most of them from the time order): ``label.json`` → ``checks``
+    (docs/labelling.md)."""
 
     time_ordered: bool
     order: str  # "video" or "image folder, name order"
     consecutive_overlap: float | None = None  # image folder: share of consecutive images that match
     long_range_pairs: dict | None = None  # the chain model's verdict on the loop closures
+    pieces_merged: dict[str, list[dict]] = field(default_factory=dict)  # smaller models joined, by pass
     stretched_runs_regrown: dict[str, list[dict]] = field(default_factory=dict)  # by mapping pass
     checked_pairs_model_used: dict | None = None  # the full model folded; the checked pairs' did not
     chain_model_used: dict | None = None  # every model with loop closures folded; the chain was kept
@@ -316,6 +320,7 @@ class Checks:
                     "checked_pairs_model_used": self.checked_pairs_model_used,
                     "chain_model_used": self.chain_model_used, "densified": self.densified or None}
         report |= {k: v for k, v in optional.items() if v is not None}
+        report |= {f"pieces_merged{tag}": joined for tag, joined in self.pieces_merged.items()}
         report |= {f"stretched_runs_regrown{tag}": runs for tag, runs in self.stretched_runs_regrown.items()}
         return report | {"implausible_steps": self.implausible_steps, "consistent": self.consistent}
 
@@ -360,14 +365,20 @@ def map_and_repair(run: Labelling, db: Path, out_dir: Path, tag: str = "",
     with run.stages.stage(f"mapping{tag}", len(run.names), "image") as bar:  # SfmError: label() names the source
         model, models = reconstruct(db, run.images, out_dir, run.cfg.sfm, run.names, progress=bar.update,
                                     calibrate=calibrate)
-    return Mapped(model, models, repair(run, db, model, tag))
+    return Mapped(model, models, repair(run, db, model, models, tag))
 
 
-def repair(run: Labelling, db: Path, model, tag: str = "") -> dict[str, str]:
-    """On time-ordered input drop the stretched runs and the frames that jump away from their neighbours;
-    grow every missing frame back from its registered neighbours; drop those that still jump. Returns
-    {name: reason}; the checks get the stretched runs."""
+def repair(run: Labelling, db: Path, model, models: list, tag: str = "") -> dict[str, str]:
+    """Join the smaller models to the largest where the points they share agree; on time-ordered input
+    drop the stretched runs and the frames that jump away from their neighbours; grow every missing
+    frame back from its registered neighbours; drop those that still jump. Returns {name: reason}; the
+    checks get the pieces joined and the stretched runs."""
     names, cfg = run.names, run.cfg
+    if len(models) > 1:
+        with run.stages.stage(f"merge{tag}", sum(m.num_reg_images() for m in models[1:]), "image") as bar:
+            joined = merge_pieces(db, model, models[1:], cfg.sfm, progress=bar.update)
+        if joined:
+            run.checks.pieces_merged[tag] = joined
     ordered = run.checks.time_ordered
     jumps = ordered and cfg.speed_factor > 0
     if ordered:
@@ -427,19 +438,22 @@ def read_models(folder: Path) -> list:
 def refold(run: Labelling, db: Path, chain: ChainModel, folds: list) -> tuple[Mapped, list]:
     """The full model folded: consecutive frames turn against the rotation their own matches give. Map
     again with only the long-range pairs the chain confirmed (the unverifiable ones dropped): loop
-    closures that hold keep the chain from drifting. If that folds too, keep the chain model; it has no
-    loop closures and may drift, so its use counts as an inconsistency (the folds are returned as steps)."""
+    closures that hold keep the chain from drifting. That model stands if it does not fold and holds
+    --min-registered of the frames, even with fewer frames than the chain (on the rooftop video it held
+    282 of 302 frames; the chain, all 302 before its stretched runs were cut out, 61). If it folds too, keep the
+    chain model; it has no loop closures and may drift, so its use counts as an inconsistency (the folds
+    are returned as steps)."""
     checked_db = database.without_pairs(db, run.work / "checked.db", chain.unverifiable)
     checked = map_and_repair(run, checked_db, run.work / "models_checked", "/checked", calibrate=False)
     again = neighbours.disagreements_with_neighbours(db, checked.model, run.names, run.cfg.sfm.min_num_matches)
     used = {"folds_in_full_model": sequence.steps_report(folds),
             "unverifiable_pairs_dropped": len(chain.unverifiable),
             "checked_pairs_model_folds": sequence.steps_report(again)}
-    if not again and checked.model.num_reg_images() >= chain.models[0].num_reg_images():
+    if not again and checked.model.num_reg_images() >= run.cfg.min_registered * len(run.names):
         run.checks.checked_pairs_model_used = used
         return checked, []
     run.checks.chain_model_used = used
-    rejected = repair(run, chain.database, chain.models[0], "/chain")
+    rejected = repair(run, chain.database, chain.models[0], chain.models, "/chain")
     words = "folds every model with loop closures (the neighbours' chain, which may drift, was kept) by"
     return Mapped(chain.models[0], chain.models, rejected), [replace(f, turn_words=words) for f in folds]
 
@@ -483,7 +497,7 @@ def map_with_checks(run: Labelling, db: Path, tag: str = "") -> tuple[Mapped, li
                 os.replace(guess_db, db)
                 models = read_models(run.work / "models")
                 bar.update(models[0].num_reg_images())
-            mapped = Mapped(models[0], models, repair(run, db, models[0], tag))
+            mapped = Mapped(models[0], models, repair(run, db, models[0], models, tag))
     finally:
         pool.shutdown(cancel_futures=True)
         if guess.is_alive():

@@ -39,7 +39,7 @@ from reloc.label.sequence import (
 )
 from reloc.label.sfm import SfmOptions
 from reloc.label.sfm.database import chain_database, delete_pairs
-from reloc.label.sfm.mapping import refine_lens, register_missing
+from reloc.label.sfm.mapping import merge_pieces, refine_lens, register_missing
 from reloc.label.sfm.pairs import sequential_pairs, unique_pairs
 from reloc.stream.sources import SourceFrame
 
@@ -363,6 +363,58 @@ def test_register_missing_grows_frames_back_from_their_neighbours(walk_models, s
         model.deregister_frame(model.find_image_with_name(name).frame_id)
     assert sorted(register_missing(out / "database.db", model, names, options)) == dropped
     assert_grown_back(model, before, names, dropped)
+
+
+def split_in_two(model, second: list[str]):
+    """Two models of one reconstruction, as global mapping returns a capture it could not hold together:
+    the first without ``second``'s frames, the second with only them, moved by a similarity of its own
+    (each model has its own frame and scale)."""
+    import pycolmap
+
+    piece = pycolmap.Reconstruction(model)
+    for image in list(model.images.values()):
+        if image.has_pose:
+            (model if image.name in second else piece).deregister_frame(image.frame_id)
+    turn = rotvec_to_quat(np.array([0.4, -1.1, 0.7]))
+    piece.transform(pycolmap.Sim3d(2.7, pycolmap.Rotation3d(np.r_[turn[1:], turn[0]]), np.array([3.0, -1.0, 8.0])))
+    return piece
+
+
+def rmse_to_reference(poses: dict, names: list[str], rooftop: Path) -> float:
+    """Camera-centre RMSE of ``names`` against rooftop's reference after a similarity, in % of the extent."""
+    reference = {Path(f.name).name: f.pose for f in open_dataset(rooftop, "all").frames}
+    A = np.array([poses[n].position for n in names])
+    B = np.array([reference[n].position for n in names])
+    err = np.linalg.norm(umeyama_sim3(A, B).apply_points(A) - B, axis=1)
+    return 100 * float(np.sqrt((err**2).mean())) / np.ptp(B, axis=0).max()
+
+
+@pytest.mark.parametrize("seed", REPAIR_SEEDS)
+def test_two_pieces_of_one_capture_are_joined_where_their_points_agree(walk_models, seed, rooftop):
+    """The walk cut into two models (its second half moved, turned and scaled): the points that both
+    halves' matching frames see carry the second into the first, every frame comes back, and the walk
+    is as close to the reference as the uncut model (measured on an AMD EPYC: 0.42, 0.87, 0.41 % of the
+    extent against 0.91, 0.91, 0.87 % before the cut; retriangulated and bundle-adjusted afresh). The
+    same piece with its points shuffled (a wrong piece: they agree on no similarity) is not joined."""
+    out, model, before, names, options = walk_model(walk_models, seed)
+    second = names[12:]
+    piece = split_in_two(model, second)
+    assert model.num_reg_images() + piece.num_reg_images() == len(before)
+    joined = merge_pieces(out / "database.db", model, [piece], options)
+    assert len(joined) == 1 and joined[0]["frames"] == len(second), joined
+    assert joined[0]["agreeing"] >= 0.5 * joined[0]["common_points"]
+    after = camera_poses(model)
+    assert sorted(after) == sorted(before)
+    assert rmse_to_reference(after, names, rooftop) <= max(1.0, 1.1 * rmse_to_reference(before, names, rooftop))
+
+    out, model, before, names, options = walk_model(walk_models, seed)
+    piece = split_in_two(model, second)
+    rng = np.random.default_rng(seed)
+    ids = list(piece.points3D)
+    for i, j in zip(ids, rng.permutation(ids)):
+        piece.points3D[i].xyz = np.array(piece.points3D[j].xyz) + rng.normal(0, 1.0, 3)
+    assert merge_pieces(out / "database.db", model, [piece], options) == []
+    assert not any(model.find_image_with_name(n).has_pose for n in second)
 
 
 def test_the_lens_pass_recovers_a_phone_lens_that_mapping_modelled_with_one_term():

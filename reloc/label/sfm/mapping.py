@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from reloc.colmap import TO_OPENCV, load_pycolmap, reset_random_state
+from reloc.colmap import TO_OPENCV, load_pycolmap, observed_point_ids, reset_random_state
 from reloc.label.sfm import SfmError, SfmOptions
 from reloc.label.sfm.extract import keypoint_counts
 from reloc.label.sfm.match import verified_name_pairs
@@ -172,18 +172,8 @@ def register_missing(database: Path, model, names_in_order: Sequence[str], opts:
     missing = [n for n in order if not model.images[ids[n]].has_pose]
     if not missing:
         return []
-    with pycolmap.Database.open(str(database)) as db:
-        cache_options = pycolmap.DatabaseCacheOptions()
-        cache_options.min_num_matches = opts.min_num_matches
-        cache = pycolmap.DatabaseCache.create(db, cache_options)
-    mapper = pycolmap.IncrementalMapper(cache)
-    mapper.begin_reconstruction(model)
-    reset_random_state(opts.seed)
-    options = pycolmap.IncrementalMapperOptions()
-    options.num_threads, options.random_seed = MAPPING_THREADS, opts.seed
-    options.abs_pose_min_num_inliers = opts.reregister_min_inliers
+    mapper, options = incremental_mapper(database, model, opts)
     known = bool(opts.camera_params)
-    options.abs_pose_refine_focal_length = options.abs_pose_refine_extra_params = not known
 
     def registered(k: int) -> bool:
         return 0 <= k < len(order) and model.images[ids[order[k]]].has_pose
@@ -216,16 +206,121 @@ def register_missing(database: Path, model, names_in_order: Sequence[str], opts:
         triangulation.min_angle = angle
         added += grow(triangulation)
     if added:
-        bundle = pycolmap.BundleAdjustmentOptions()
-        bundle.ceres.solver_options.num_threads = MAPPING_THREADS
-        bundle.refine_principal_point = False
-        bundle.refine_focal_length = bundle.refine_extra_params = not known
-        triangulation = pycolmap.IncrementalTriangulatorOptions()  # COLMAP's defaults for the whole model
-        mapper.complete_and_merge_tracks(triangulation)
-        mapper.retriangulate(triangulation)
-        mapper.iterative_global_refinement(5, 0.0005, options, bundle, triangulation, False)
+        refine_grown(mapper, options, known)
     mapper.end_reconstruction(False)
     return added
+
+
+def incremental_mapper(database: Path, model, opts: SfmOptions):
+    """COLMAP's incremental mapper on ``model`` (matches from ``database``) and its options, seeded."""
+    pycolmap = load_pycolmap()
+    with pycolmap.Database.open(str(database)) as db:
+        cache_options = pycolmap.DatabaseCacheOptions()
+        cache_options.min_num_matches = opts.min_num_matches
+        cache = pycolmap.DatabaseCache.create(db, cache_options)
+    mapper = pycolmap.IncrementalMapper(cache)
+    mapper.begin_reconstruction(model)
+    reset_random_state(opts.seed)
+    options = pycolmap.IncrementalMapperOptions()
+    options.num_threads, options.random_seed = MAPPING_THREADS, opts.seed
+    options.abs_pose_min_num_inliers = opts.reregister_min_inliers
+    known = bool(opts.camera_params)
+    options.abs_pose_refine_focal_length = options.abs_pose_refine_extra_params = not known
+    return mapper, options
+
+
+def refine_grown(mapper, options, known_intrinsics: bool) -> None:
+    """After frames were added to the mapper's model: merge and complete the tracks, retriangulate and
+    bundle-adjust the whole model (COLMAP's defaults for the triangulation)."""
+    pycolmap = load_pycolmap()
+    bundle = pycolmap.BundleAdjustmentOptions()
+    bundle.ceres.solver_options.num_threads = MAPPING_THREADS
+    bundle.refine_principal_point = False
+    bundle.refine_focal_length = bundle.refine_extra_params = not known_intrinsics
+    triangulation = pycolmap.IncrementalTriangulatorOptions()
+    mapper.complete_and_merge_tracks(triangulation)
+    mapper.retriangulate(triangulation)
+    mapper.iterative_global_refinement(5, 0.0005, options, bundle, triangulation, False)
+
+
+# a smaller model joins the largest when at least this many, and this share, of the 3D points both see
+# agree on one similarity, within MERGE_MAX_ERROR of the largest model's scene size (the median distance
+# of its points from their centroid); two halves of a walk agreed on 99 %, a piece with shuffled points
+# (a wrong piece) on 10 % at most (tests/label)
+MERGE_MIN_INLIERS = 30
+MERGE_MIN_SHARE = 0.5
+MERGE_MAX_ERROR = 0.02
+
+
+def common_points(database: Path, model, piece) -> tuple[np.ndarray, np.ndarray]:
+    """3D points of ``piece`` and of ``model`` (two models of ``database``) that the same features see:
+    for every verified pair of a frame registered in ``model`` and a frame registered in ``piece`` only,
+    each inlier match whose two keypoints observe a point in their own model. Returns (piece xyz, model
+    xyz), one row per pair of points."""
+    pycolmap = load_pycolmap()
+    in_model = {i: observed_point_ids(im) for i, im in model.images.items() if im.has_pose}
+    in_piece = {i: observed_point_ids(im) for i, im in piece.images.items() if im.has_pose and i not in in_model}
+    with pycolmap.Database.open(str(database)) as db:
+        pair_ids, geometries = db.read_two_view_geometries()
+    pairs: dict[tuple[int, int], None] = {}  # (piece point, model point), in the order first seen
+    for pair_id, geometry in zip(pair_ids, geometries):
+        a, b = pycolmap.pair_id_to_image_pair(pair_id)
+        matches = np.asarray(geometry.inlier_matches)
+        if a in in_piece and b in in_model:
+            a, b, matches = b, a, matches[:, ::-1]
+        elif not (a in in_model and b in in_piece) or len(matches) == 0:
+            continue
+        ids_model, ids_piece = in_model[a][matches[:, 0]], in_piece[b][matches[:, 1]]
+        both = (ids_model >= 0) & (ids_piece >= 0)
+        pairs |= dict.fromkeys(zip(ids_piece[both].tolist(), ids_model[both].tolist()))
+    return (np.array([piece.points3D[i].xyz for i, _ in pairs]).reshape(-1, 3),
+            np.array([model.points3D[j].xyz for _, j in pairs]).reshape(-1, 3))
+
+
+def merge_pieces(database: Path, model, pieces: Sequence, opts: SfmOptions,
+                 progress: Callable[[int], None] | None = None) -> list[dict]:
+    """Join the smaller models that mapping found in ``database`` (``pieces``, moved in place) to
+    ``model``, in place. Global mapping splits a ring of photos where few pairs join two stretches of it,
+    and PnP cannot bring the frames of one piece into the other one by one (each sees too few of the
+    other's points); together the pairs between the two show many points of both. A similarity fitted to
+    those (LO-RANSAC) carries the piece's cameras into the model; their points are then triangulated again
+    and the whole model bundle-adjusted. Returns, per piece joined, its size and the points that agreed."""
+    pycolmap = load_pycolmap()
+    joined, added_ids = [], []
+    for piece in pieces:
+        if piece is model or piece.num_reg_images() < 2:
+            continue
+        source, target = common_points(database, model, piece)
+        if len(source) < MERGE_MIN_INLIERS:
+            continue
+        size = float(np.median(np.linalg.norm(target - np.median(target, axis=0), axis=1)))
+        ransac = pycolmap.RANSACOptions()
+        ransac.max_error, ransac.random_seed = MERGE_MAX_ERROR * size, opts.seed
+        answer = pycolmap.estimate_sim3d_robust(source, target, ransac)
+        if answer is None or answer["num_inliers"] < max(MERGE_MIN_INLIERS, MERGE_MIN_SHARE * len(source)):
+            continue
+        model_from_piece, inliers = answer["tgt_from_src"], answer["num_inliers"]
+        piece.transform(model_from_piece)
+        added = len(added_ids)
+        for image_id, image in piece.images.items():
+            mine = model.images[image_id]
+            if not image.has_pose or mine.has_pose:
+                continue
+            frame = model.frames[mine.frame_id]
+            frame.set_cam_from_world(mine.camera_id, image.cam_from_world())
+            model.register_frame(mine.frame_id)
+            added_ids.append(image_id)
+        joined.append({"frames": len(added_ids) - added, "common_points": len(source), "agreeing": inliers})
+        if progress:
+            progress(joined[-1]["frames"])
+    if joined:
+        mapper, options = incremental_mapper(database, model, opts)
+        triangulation = pycolmap.IncrementalTriangulatorOptions()
+        for image_id in added_ids:
+            mapper.triangulate_image(triangulation, image_id)
+        refine_grown(mapper, options, bool(opts.camera_params))
+        mapper.end_reconstruction(False)
+    return joined
 
 
 def unregistered_reasons(database: Path, names: Sequence[str], model, other_models: Sequence,
