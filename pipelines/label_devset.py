@@ -32,7 +32,7 @@ from common import ROOT, cpu_model
 
 from reloc.datasets import open_dataset
 from reloc.geometry import Pose, pose_from_world_to_camera, rotation_error_deg, umeyama_sim3
-from reloc.label.keyframes import natural_key
+from reloc.label.keyframes import IMAGE_SUFFIXES, natural_key
 from reloc.label.pipeline import LabelConfig, LabelError, label
 
 TUNING = ("beer_video", "fox", "desk_bottle", "beer", "temple_ring", "temple_sparse_ring")
@@ -204,7 +204,7 @@ def plain_pycolmap(root: Path, name: str, work: Path, threads: int) -> dict:
     options.num_threads = threads
     models = pycolmap.incremental_mapping(str(db), str(images), str(work / "sparse"), options=options)
     seconds = time.perf_counter() - t0
-    frames = sum(1 for p in images.iterdir() if p.is_file())
+    frames = sum(1 for p in images.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
     if not models:
         return {"name": f"{name} (pycolmap)", "refused": "no model", "seconds": seconds}
     largest = max(models.values(), key=lambda r: r.num_reg_images())

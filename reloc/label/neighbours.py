@@ -110,6 +110,18 @@ def consecutive_overlap(database: Path, order: Sequence[str], min_inliers: int) 
     return sum((a, b) in pairs or (b, a) in pairs for a, b in pairwise(order)) / (len(order) - 1)
 
 
+def matched_stretches(database: Path, order: Sequence[str], min_inliers: int) -> dict[str, int]:
+    """name -> the stretch of ``order`` it belongs to: a new stretch starts wherever two consecutive
+    images share no verified pair. The step bounds of a folder of photos hold within a stretch only
+    (``reloc.label.sequence.linked_steps``)."""
+    pairs = set(verified_name_pairs(database, min_inliers))
+    stretch, out = 0, {order[0]: 0} if order else {}
+    for a, b in pairwise(order):
+        stretch += (a, b) not in pairs and (b, a) not in pairs
+        out[b] = stretch
+    return out
+
+
 # a fold is a disagreement with every one of this many estimates of the pair's own rotation (RANSAC seeds
 # 0, 1, ...): a pair that sees a plane decomposes its homography into two valid motions, and on the
 # rooftop video 8 of 30 seeds gave the wrong one for frames 220 -> 221 (22-23° off; every estimate of the

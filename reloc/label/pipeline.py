@@ -4,7 +4,8 @@ Structure from motion (pycolmap) on a video of the place gives every frame a cam
 poses become a dataset folder that ``reloc.train`` and ``reloc.evaluate`` open directly:
 
     VIDEO or image folder ─► sharpest frame per 1/fps window ─► SIFT ─► pairs (video neighbours +
-    loop closures by retrieval on the scene's own visual words) ─► matching
+    loop closures by retrieval on the scene's own visual words; a folder of <= 50 photos: every pair)
+    ─► matching
     [time-ordered: the chain model (frames <= chain_window apart mapped alone) ─► the long-range pairs
      it contradicts deleted]
     ─► focal length from the view graph ─► global mapping (largest model kept; smaller ones joined to it
@@ -43,6 +44,7 @@ from collections import Counter
 from concurrent.futures import ProcessPoolExecutor
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field, replace
+from itertools import pairwise
 from pathlib import Path
 
 import cv2
@@ -63,6 +65,7 @@ from reloc.label.keyframes import KeyframeError, count_distinct, keyframes, shar
 from reloc.label.sfm import SfmError, SfmOptions, database
 from reloc.label.sfm.extract import camera_of, extract_features
 from reloc.label.sfm.mapping import (
+    add_unregistered_images,
     merge_pieces,
     reconstruct,
     refine_lens,
@@ -73,7 +76,7 @@ from reloc.label.sfm.mapping import (
     unregistered_reasons,
 )
 from reloc.label.sfm.match import match_pairs, verified_name_pairs
-from reloc.label.sfm.pairs import sequential_pairs, unique_pairs
+from reloc.label.sfm.pairs import photo_pairs, sequential_pairs, unique_pairs
 from reloc.label.sfm.retrieval import retrieval_pairs
 
 DEFAULT_FPS = 2.0
@@ -274,16 +277,19 @@ def has_pose(model, name: str) -> bool:
 
 
 def match_everything(db: Path, work: Path, names: list[str], test_names: list[str], cfg: LabelConfig,
-                     stages: Stages) -> tuple[dict, set[tuple[str, str]]]:
-    """Video neighbours within each video, then retrieval: loop closures for every loop_period-th frame,
-    and for every test-video frame its most similar frames (which ties the two videos together). Returns
-    the counts and every pair matched."""
+                     stages: Stages, photos: bool = False) -> tuple[dict, set[tuple[str, str]]]:
+    """Video neighbours within each video (``photos``, a small folder of them: every pair, see
+    ``sfm.pairs.photo_pairs``), then retrieval: loop closures for every loop_period-th frame, and for every
+    test-video frame its most similar frames (which ties the two videos together). Returns the counts and
+    every pair matched."""
     o = cfg.sfm
-    pairs = unique_pairs(sequential_pairs(names, o.overlap, o.quadratic_overlap)
-                         + sequential_pairs(test_names, o.overlap, o.quadratic_overlap))
+    main, every_pair = (photo_pairs(names, o.overlap, o.quadratic_overlap) if photos else
+                        (sequential_pairs(names, o.overlap, o.quadratic_overlap), False))
+    pairs = unique_pairs(main + sequential_pairs(test_names, o.overlap, o.quadratic_overlap))
     with stages.stage("matching", len(pairs), "pair") as bar:
         match_pairs(db, pairs, work, o, progress=bar.update)
-    queries = names[:: max(1, o.loop_period)] + test_names if o.loop_candidates > 0 else []
+    queries = (names[:: max(1, o.loop_period)] if not every_pair else []) + test_names \
+        if o.loop_candidates > 0 else []
     loops = []
     if queries:
         # the nearest neighbours in time come back first; ask for enough to reach past them
@@ -292,7 +298,8 @@ def match_everything(db: Path, work: Path, names: list[str], test_names: list[st
         loops = [p for p in unique_pairs(retrieval_pairs(db, queries, num_images, o)) if p not in matched]
         with stages.stage("loops", len(loops), "pair") as bar:
             match_pairs(db, loops, work, o, progress=bar.update)
-    counts = {"sequential_pairs": len(pairs), "retrieval_queries": len(queries), "retrieval_pairs": len(loops),
+    counts = {"sequential_pairs": len(pairs), "every_pair": every_pair, "retrieval_queries": len(queries),
+              "retrieval_pairs": len(loops),
               "verified_pairs": len(verified_name_pairs(db, o.min_num_matches))}
     return counts, set(pairs) | set(loops)
 
@@ -305,6 +312,7 @@ class Checks:
     time_ordered: bool
     order: str  # "video" or "image folder, name order"
     consecutive_overlap: float | None = None  # image folder: share of consecutive images that match
+    unmatched_neighbours: list[list[str]] | None = None  # ...and those that do not: steps not bounded there
     long_range_pairs: dict | None = None  # the chain model's verdict on the loop closures
     pieces_merged: dict[str, list[dict]] = field(default_factory=dict)  # smaller models joined, by pass
     stretched_runs_regrown: dict[str, list[dict]] = field(default_factory=dict)  # by mapping pass
@@ -316,7 +324,8 @@ class Checks:
 
     def as_report(self) -> dict:
         report = {"time_ordered": self.time_ordered, "order": self.order}
-        optional = {"consecutive_overlap": self.consecutive_overlap, "long_range_pairs": self.long_range_pairs,
+        optional = {"consecutive_overlap": self.consecutive_overlap,
+                    "unmatched_neighbours": self.unmatched_neighbours, "long_range_pairs": self.long_range_pairs,
                     "checked_pairs_model_used": self.checked_pairs_model_used,
                     "chain_model_used": self.chain_model_used, "densified": self.densified or None}
         report |= {k: v for k, v in optional.items() if v is not None}
@@ -337,6 +346,8 @@ class Labelling:
     checks: Checks
     # in keyframe periods: a densified video's, or a folder's from the numbers in its names (else rows)
     times: dict[str, float] | None = None
+    # a folder's photos: name -> stretch of matching neighbours; steps are bounded within one (video: None)
+    stretches: dict[str, int] | None = None
 
 
 @dataclass
@@ -382,19 +393,19 @@ def repair(run: Labelling, db: Path, model, models: list, tag: str = "") -> dict
     ordered = run.checks.time_ordered
     jumps = ordered and cfg.speed_factor > 0
     if ordered:
-        stretched = sequence.stretched_runs(model, names, times=run.times)
+        stretched = sequence.stretched_runs(model, names, times=run.times, stretches=run.stretches)
         run.checks.stretched_runs_regrown[tag] = [{"frames": [r[0], r[-1]], "count": len(r),
                                                    "speed_ratio": round(ratio, 2)} for r, ratio in stretched]
         for r, _ in stretched:
             sequence.deregister(model, r)
-    rejected = sequence.reject_jumps(model, names, cfg.speed_factor, run.times) if jumps else {}
+    rejected = sequence.reject_jumps(model, names, cfg.speed_factor, run.times, run.stretches) if jumps else {}
     missing = sum(not has_pose(model, n) for n in names)
     if missing:  # frames left out or rejected: grow them back from their registered neighbours
         with run.stages.stage(f"reregister{tag}", missing, "image") as bar:
             register_missing(db, model, names, cfg.sfm, progress=bar.update)
         if jumps:
             rejected = {n: r for n, r in rejected.items() if not has_pose(model, n)}
-            rejected |= sequence.reject_jumps(model, names, cfg.speed_factor, run.times)
+            rejected |= sequence.reject_jumps(model, names, cfg.speed_factor, run.times, run.stretches)
     return rejected
 
 
@@ -430,9 +441,14 @@ def write_models(models: list, folder: Path) -> None:
         model.write(str(folder / str(k)))
 
 
-def read_models(folder: Path) -> list:
+def read_models(folder: Path, database: Path) -> list:
+    """The models :func:`write_models` wrote, each with every image of ``database`` (unregistered ones too,
+    as global mapping returns them)."""
     pycolmap = load_pycolmap()
-    return [pycolmap.Reconstruction(str(folder / str(k))) for k in range(len(list(folder.glob("[0-9]*"))))]
+    models = [pycolmap.Reconstruction(str(folder / str(k))) for k in range(len(list(folder.glob("[0-9]*"))))]
+    for model in models:
+        add_unregistered_images(model, database)
+    return models
 
 
 def refold(run: Labelling, db: Path, chain: ChainModel, folds: list) -> tuple[Mapped, list]:
@@ -495,7 +511,7 @@ def map_with_checks(run: Labelling, db: Path, tag: str = "") -> tuple[Mapped, li
                 if failure:
                     raise SfmError(failure)
                 os.replace(guess_db, db)
-                models = read_models(run.work / "models")
+                models = read_models(run.work / "models", db)
                 bar.update(models[0].num_reg_images())
             mapped = Mapped(models[0], models, repair(run, db, models[0], models, tag))
     finally:
@@ -505,7 +521,7 @@ def map_with_checks(run: Labelling, db: Path, tag: str = "") -> tuple[Mapped, li
         guess.join()
     unverifiable = verdict.pop("unverifiable_pairs")  # too many names for label.json
     run.checks.long_range_pairs = verdict
-    chain = ChainModel(read_models(run.work / "chain"), chain_db, unverifiable)
+    chain = ChainModel(read_models(run.work / "chain", chain_db), chain_db, unverifiable)
     with run.stages.stage(f"checks{tag}", None, "model"):
         folds = neighbours.disagreements_with_neighbours(db, mapped.model, run.names, o.min_num_matches)
     if folds and chain.models[0].num_reg_images() >= mapped.model.num_reg_images():
@@ -517,7 +533,7 @@ def steps_left(run: Labelling, db: Path, model) -> list:
     """The steps between consecutive frames of a time-ordered input that a hand-held camera cannot make:
     too far or too sharp a turn, or a turn against the neighbours' own matches."""
     factor = run.cfg.speed_factor or sequence.STEP_FACTOR
-    return (sequence.implausible_steps(model, run.names, factor, run.times)
+    return (sequence.implausible_steps(model, run.names, factor, run.times, run.stretches)
             + neighbours.disagreements_with_neighbours(db, model, run.names, run.cfg.sfm.min_num_matches))
 
 
@@ -594,12 +610,16 @@ def build_dataset(source: Path, tmp: Path, cfg: LabelConfig, test_source: Path |
         extract_features(db, images, names, o, progress=bar.update)
         if test_names:  # one camera per video
             extract_features(db, images, test_names, o, progress=bar.update)
-    matching, matched = match_everything(db, work, names, test_names, cfg, stages)
+    matching, matched = match_everything(db, work, names, test_names, cfg, stages, photos=not source.is_file())
     checks = time_order(source, db, names, cfg)
     ordered = checks.time_ordered
     # a folder's photos are timed by the numbers in their names (a gap in the numbering is a gap in time)
-    times = sequence.folder_times(names) if ordered and not source.is_file() else None
-    run = Labelling(images, work, names, cfg, stages, checks, times)
+    photos = ordered and not source.is_file()
+    times = sequence.folder_times(names) if photos else None
+    stretches = neighbours.matched_stretches(db, names, o.min_num_matches) if photos else None
+    if stretches:
+        checks.unmatched_neighbours = [[a, b] for a, b in pairwise(names) if stretches[a] != stretches[b]]
+    run = Labelling(images, work, names, cfg, stages, checks, times, stretches)
     mapped, fold_steps = map_with_checks(run, db)
     densified, keyframes_at_start = [], len(names)
     for round_ in range(1, cfg.densify_rounds + 1 if source.is_file() else 1):

@@ -69,11 +69,14 @@ def steps_per_frame(poses: Sequence[Pose], numbers: Sequence[float]) -> np.ndarr
     return np.array([np.linalg.norm(b.position - a.position) for a, b in pairwise(poses)]) / np.diff(numbers)
 
 
-def median_step(poses: Sequence[Pose], numbers: Sequence[float]) -> tuple[float, float]:
-    """Median distance and rotation (degrees) per frame of the sequence; the distance floored so that a
-    camera that mostly stands still still gets a bound."""
+def median_step(poses: Sequence[Pose], numbers: Sequence[float],
+                linked: Sequence[bool] | None = None) -> tuple[float, float]:
+    """Median distance and rotation (degrees) per frame of the sequence (over the ``linked`` steps only,
+    when given); the distance floored so that a camera that mostly stands still still gets a bound."""
     d = steps_per_frame(poses, numbers)
     r = np.array([rotation_error_deg(a, b) for a, b in pairwise(poses)]) / np.diff(numbers)
+    if linked is not None and any(linked):
+        d, r = d[np.asarray(linked)], r[np.asarray(linked)]
     centres = np.array([p.position for p in poses])
     spread = np.median(np.linalg.norm(centres - np.median(centres, axis=0), axis=1))
     return max(float(np.median(d)), 1e-3 * float(spread)), float(np.median(r))
@@ -90,34 +93,50 @@ def step_bounds(speed: float, turn_rate: float, gap: float, factor: float = STEP
 
 
 def implausible_steps(rec, order: Sequence[str], factor: float = STEP_FACTOR,
-                      times: Mapping[str, float] | None = None) -> list[Step]:
+                      times: Mapping[str, float] | None = None,
+                      stretches: Mapping[str, int] | None = None) -> list[Step]:
     """Every step between consecutive registered frames of ``order`` in the reconstruction ``rec`` that
     a hand-held camera cannot make (:func:`steps_beyond_bounds`)."""
     rows = {n: k for k, n in enumerate(order)}
-    return steps_beyond_bounds(ordered_poses(rec, order, times), factor, rows)
+    return steps_beyond_bounds(ordered_poses(rec, order, times), factor, rows, stretches)
+
+
+def linked_steps(names: Sequence[str], stretches: Mapping[str, int] | None) -> list[bool]:
+    """For each step between consecutive ``names``: whether the time order bounds it. Photos of an image
+    folder are bounded only within a stretch whose neighbours match (``stretches``: name -> stretch,
+    ``reloc.label.neighbours.matched_stretches``): two photos in name order that share no match may be
+    anywhere (the Middlebury temple ring turns 46-164° at each of its five unmatched steps); a video's
+    frames are all bounded (None)."""
+    if stretches is None:
+        return [True] * max(0, len(names) - 1)
+    return [stretches[a] == stretches[b] for a, b in pairwise(names)]
 
 
 def steps_beyond_bounds(ordered: Sequence[tuple[float, str, Pose]], factor: float = STEP_FACTOR,
-                        rows: Mapping[str, int] | None = None) -> list[Step]:
+                        rows: Mapping[str, int] | None = None,
+                        stretches: Mapping[str, int] | None = None) -> list[Step]:
     """``ordered``: (time, name, pose) in time order; ``rows``: each name's position in the input (default:
-    its time). The steps that move or turn more than ``factor`` times the sequence's typical motion (or
-    turn more than MAX_ROTATION_STEP_DEG)."""
+    its time); ``stretches``: see :func:`linked_steps`. The steps that move or turn more than ``factor``
+    times the sequence's typical motion (or turn more than MAX_ROTATION_STEP_DEG)."""
     if len(ordered) < 3:
         return []
-    numbers, _, poses = zip(*ordered)
-    speed, turn = median_step(poses, numbers)
+    numbers, names, poses = zip(*ordered)
+    linked = linked_steps(names, stretches)
+    speed, turn = median_step(poses, numbers, linked)
     steps = []
-    for (ka, na, pa), (kb, nb, pb) in pairwise(ordered):
+    for ((ka, na, pa), (kb, nb, pb)), bounded in zip(pairwise(ordered), linked):
+        if not bounded:
+            continue
         rows_apart = rows[nb] - rows[na] if rows else None
         max_d, max_r = step_bounds(speed, turn, kb - ka, factor, rows_apart)
         d, r = float(np.linalg.norm(pb.position - pa.position)), rotation_error_deg(pa, pb)
         if d > max_d or r > max_r:
             steps.append(Step(na, nb, kb - ka, r, d, max_r, max_d))
-    return steps + turn_reversals(ordered, turn, factor)
+    return steps + turn_reversals(ordered, turn, factor, linked)
 
 
 def turn_reversals(ordered: Sequence[tuple[float, str, Pose]], turn_rate: float,
-                   factor: float = STEP_FACTOR) -> list[Step]:
+                   factor: float = STEP_FACTOR, linked: Sequence[bool] | None = None) -> list[Step]:
     """Steps where the camera's turn changes abruptly from the previous step's: each step of a look-alike
     fold can have a plausible size (a 52° turn one way on an orbit that turns 38° the other way a
     keyframe), but a hand-held camera does not reverse a fast turn within one frame. The change is
@@ -126,9 +145,10 @@ def turn_reversals(ordered: Sequence[tuple[float, str, Pose]], turn_rate: float,
         return np.degrees(quat_to_rotvec(rotmat_to_quat(b.rotation @ a.rotation.T)))
 
     out = []
-    for (ka, _, pa), (kb, nb, pb), (kc, nc, pc) in zip(ordered, ordered[1:], ordered[2:]):
-        if not (0 < kb - ka <= 1 and 0 < kc - kb <= 1):  # only across frames registered in a row
-            continue
+    linked = linked if linked is not None else [True] * max(0, len(ordered) - 1)
+    for k, ((ka, _, pa), (kb, nb, pb), (kc, nc, pc)) in enumerate(zip(ordered, ordered[1:], ordered[2:])):
+        if not (0 < kb - ka <= 1 and 0 < kc - kb <= 1 and linked[k] and linked[k + 1]):
+            continue  # only across frames registered in a row, within a stretch
         change = float(np.linalg.norm(turn_vector(pb, pc) - turn_vector(pa, pb)))
         bound = max(MAX_ROTATION_STEP_DEG, factor * turn_rate)
         if change > bound:
@@ -138,7 +158,7 @@ def turn_reversals(ordered: Sequence[tuple[float, str, Pose]], turn_rate: float,
 
 def consistent_chain(poses: Sequence[Pose], numbers: Sequence[float], speed: float, turn_rate: float,
                      factor: float = STEP_FACTOR, window: int = 60,
-                     rows: Sequence[int] | None = None) -> list[int]:
+                     rows: Sequence[int] | None = None, stretch: Sequence[int] | None = None) -> list[int]:
     """Indices of the longest chain of frames, in order, along which every link is a plausible step
     (:func:`step_bounds`). Dynamic programming over the ``window`` previous frames, so a frame may be
     skipped; the gap credit is capped so that a piece of the video placed far away cannot be joined to
@@ -149,6 +169,9 @@ def consistent_chain(poses: Sequence[Pose], numbers: Sequence[float], speed: flo
     for j in range(n):
         for i in range(max(0, j - window), j):
             if length[i] + 1 <= length[j]:
+                continue
+            if stretch is not None and stretch[i] != stretch[j]:  # unbounded between stretches
+                length[j], previous[j] = length[i] + 1, i
                 continue
             rows_apart = rows[j] - rows[i] if rows is not None else None
             max_d, max_r = step_bounds(speed, turn_rate, numbers[j] - numbers[i], factor, rows_apart)
@@ -163,13 +186,14 @@ def consistent_chain(poses: Sequence[Pose], numbers: Sequence[float], speed: flo
 
 
 def off_the_path(poses: Sequence[Pose], numbers: Sequence[float], keep: set[int], speed: float,
-                 max_offset: float = 2.5) -> list[int]:
+                 max_offset: float = 2.5, stretch: Sequence[int] | None = None) -> list[int]:
     """Kept frames whose centre lies more than ``max_offset`` median steps from the midpoint of their two
     direct neighbours: a single misplaced frame, too close for the step test (a hand-held camera cannot
     leave its path and come back within two frames; a sharp turn at full speed gives about 0.7 steps)."""
     out = []
     for k in range(1, len(poses) - 1):
-        if {k - 1, k, k + 1} <= keep and numbers[k + 1] - numbers[k - 1] <= 2:
+        same = stretch is None or stretch[k - 1] == stretch[k] == stretch[k + 1]
+        if same and {k - 1, k, k + 1} <= keep and numbers[k + 1] - numbers[k - 1] <= 2:
             midpoint = (poses[k - 1].position + poses[k + 1].position) / 2
             if np.linalg.norm(poses[k].position - midpoint) > max_offset * speed:
                 out.append(k)
@@ -177,7 +201,8 @@ def off_the_path(poses: Sequence[Pose], numbers: Sequence[float], keep: set[int]
 
 
 def reject_jumps(rec, order: Sequence[str], factor: float = STEP_FACTOR,
-                 times: Mapping[str, float] | None = None) -> dict[str, str]:
+                 times: Mapping[str, float] | None = None,
+                 stretches: Mapping[str, int] | None = None) -> dict[str, str]:
     """Deregister the frames of one video that jump away from their neighbours in time: keep the longest
     chain of plausible steps, and drop single frames off the path. A frame that sees only far-away
     points (a pan across a skyline) can be registered with the right rotation and a position many steps
@@ -187,10 +212,12 @@ def reject_jumps(rec, order: Sequence[str], factor: float = STEP_FACTOR,
     if len(ordered) < 3:
         return {}
     numbers, names, poses = zip(*ordered)
-    speed, turn = median_step(poses, numbers)
+    speed, turn = median_step(poses, numbers, linked_steps(names, stretches))
     row = {n: k for k, n in enumerate(order)}
-    keep = set(consistent_chain(poses, numbers, speed, turn, factor, rows=[row[n] for n in names]))
-    keep -= set(off_the_path(poses, numbers, keep, speed))
+    stretch = [stretches[n] for n in names] if stretches is not None else None
+    keep = set(consistent_chain(poses, numbers, speed, turn, factor, rows=[row[n] for n in names],
+                                stretch=stretch))
+    keep -= set(off_the_path(poses, numbers, keep, speed, stretch=stretch))
     rejected = {name: ("pose rejected: it jumps or turns away from the neighbouring frames (registered "
                        "from far-away points or from a look-alike place)")
                 for k, name in enumerate(names) if k not in keep}
@@ -203,26 +230,31 @@ STRETCH_MIN_STEPS = 10  # ... for this many steps is a stretch; the rooftop walk
 
 
 def stretched_runs(rec, order: Sequence[str], speed: float = STRETCH_SPEED,
-                   min_steps: int = STRETCH_MIN_STEPS, times: Mapping[str, float] | None = None
-                   ) -> list[tuple[list[str], float]]:
+                   min_steps: int = STRETCH_MIN_STEPS, times: Mapping[str, float] | None = None,
+                   stretches: Mapping[str, int] | None = None) -> list[tuple[list[str], float]]:
     """Runs of consecutive registered frames of one video whose steps (running median over 5) are all at
     least ``speed`` times the sequence's median step, for ``min_steps`` steps or more: (names, the run's
     median speed ratio). Translation averaging fixes the scale of collinear forward motion only through the
     points it shares with the rest; rooftop's first stairs came out 1.7-4.5x too long for 3 seeds of 3
     (12-82 % of the extent off) with a reprojection error as low as the right model's
     (docs/experiments.md)."""
-    return runs_faster_than_the_walk(ordered_poses(rec, order, times), speed, min_steps)
+    return runs_faster_than_the_walk(ordered_poses(rec, order, times), speed, min_steps, stretches)
 
 
 def runs_faster_than_the_walk(ordered: Sequence[tuple[float, str, Pose]], speed: float = STRETCH_SPEED,
-                              min_steps: int = STRETCH_MIN_STEPS) -> list[tuple[list[str], float]]:
-    """:func:`stretched_runs` of (frame number, name, pose) in time order."""
+                              min_steps: int = STRETCH_MIN_STEPS,
+                              stretches: Mapping[str, int] | None = None) -> list[tuple[list[str], float]]:
+    """:func:`stretched_runs` of (frame number, name, pose) in time order; a step between two stretches
+    (:func:`linked_steps`) ends a run."""
     if len(ordered) < min_steps + 2:
         return []
     numbers, names, poses = zip(*ordered)
+    linked = np.array(linked_steps(names, stretches))
     steps = steps_per_frame(poses, numbers)
-    ratio = steps / max(float(np.median(steps)), 1e-12)
+    ratio = steps / max(float(np.median(steps[linked] if linked.any() else steps)), 1e-12)
+    ratio[~linked] = 0.0
     smooth = np.median(np.lib.stride_tricks.sliding_window_view(np.pad(ratio, 2, mode="edge"), 5), axis=1)
+    smooth[~linked] = 0.0
     runs, start = [], None
     for k, fast in enumerate(list(smooth >= speed) + [False]):
         if fast and start is None:

@@ -32,6 +32,7 @@ from reloc.label.sequence import (
     consistent_chain,
     deregister,
     folder_times,
+    linked_steps,
     off_the_path,
     runs_faster_than_the_walk,
     steps_beyond_bounds,
@@ -164,6 +165,26 @@ def test_a_gap_in_a_folders_numbering_is_time_not_a_jump():
     assert folder_times(["1_0.jpg", "1_1.jpg", "2_0.jpg"]) is None  # numbers that do not rise: positions
 
 
+def test_photos_whose_neighbours_in_name_order_do_not_match_are_not_bounded_there():
+    """A ring of 40 photos at 9° a photo, named so that the order jumps twice to the far side of the ring
+    (as the Middlebury temple ring does where the gantry changed its path; those neighbours share no match):
+    judged as a walk, the jumps are steps and the longest chain drops the photos between them; with the
+    stretches of matching neighbours, every step is within bounds and every photo is kept."""
+    ring = [*range(15), *range(35, 40), *range(15, 35)]  # name order: 0-14, 35-39, 15-34
+    angles = np.radians([9.0 * k for k in ring])
+    poses = walk(np.c_[np.cos(angles), np.sin(angles), np.zeros(40)], [9.0 * k + 180 for k in ring])
+    names = [f"{k:04d}.jpg" for k in range(40)]
+    ordered = list(zip(range(40), names, poses))
+    stretches = {n: (k >= 15) + (k >= 20) for k, n in enumerate(names)}  # breaks before 15 and 20
+    assert len(steps_beyond_bounds(ordered)) >= 2
+    assert steps_beyond_bounds(ordered, stretches=stretches) == []
+    speed, turn = 2 * np.sin(np.radians(4.5)), 9.0
+    assert len(consistent_chain(poses, list(range(40)), speed, turn)) < 40
+    assert len(consistent_chain(poses, list(range(40)), speed, turn,
+                                stretch=[stretches[n] for n in names])) == 40
+    assert linked_steps(names[:4], None) == [True] * 3
+
+
 def test_a_steady_turn_is_plausible():
     numbers = list(range(40))
     angles = np.radians([9.0 * k for k in numbers])  # an orbit at 9 degrees a frame, looking inwards
@@ -248,7 +269,8 @@ def test_label_registers_the_walk_and_matches_the_reference(small_walk, rooftop)
     assert report["registered"] >= 0.8 * len(SUBSET)
     assert report["test_registered"] >= 6
     assert report["mean_reprojection_error_px"] < 1.5 and report["points3D"] > 1000
-    assert set(report["seconds"]) >= {"frames", "features", "matching", "mapping", "register"}
+    assert set(report["seconds"]) >= {"frames", "features", "matching", "register"}
+    assert any(stage.startswith("mapping") for stage in report["seconds"])  # .../screened: pairs were removed
     # Our camera centres, aligned by a similarity to the reference ones, lie on them.
     ref = {Path(f.name).name: f.pose for f in open_dataset(rooftop, "all").frames}
     ours = {Path(f.name).name: f.pose for f in open_dataset(out, "all").frames}
@@ -485,7 +507,8 @@ def test_a_stretched_run_grows_back_to_scale(walk_models, seed):
     """The first 12 frames placed 2.5x farther apart (as global mapping did to rooftop's first stairs),
     deregistered and grown back from the rest, from one side only: back at their places."""
     out, model, before, names, options = walk_model(walk_models, seed)
-    assert json.loads((out / "label.json").read_text())["checks"]["stretched_runs_regrown"] == []
+    checks = json.loads((out / "label.json").read_text())["checks"]
+    assert all(runs == [] for key, runs in checks.items() if key.startswith("stretched_runs_regrown"))
     assert stretched_runs(model, names) == []
     anchor = before[names[11]].position
     for name in names[:11]:

@@ -95,6 +95,22 @@ def reconstruct(database: Path, image_dir: Path, out_dir: Path, opts: SfmOptions
     return ranked[0], ranked
 
 
+def add_unregistered_images(model, database: Path) -> None:
+    """Give ``model`` every image of ``database`` it lacks, unregistered, with its keypoints: a model
+    written to disk holds its registered images only, and growing or joining frames needs the others
+    (global mapping's own models hold them all)."""
+    pycolmap = load_pycolmap()
+    with pycolmap.Database.open(str(database)) as db:
+        for image in db.read_all_images():
+            if model.exists_image(image.image_id):
+                continue
+            if not model.exists_camera(image.camera_id):
+                model.add_camera_with_trivial_rig(db.read_camera(image.camera_id))
+            keypoints = np.asarray(db.read_keypoints(image.image_id)[:, :2], dtype=np.float64)
+            model.add_image_with_trivial_frame(pycolmap.Image(name=image.name, keypoints=keypoints,
+                                                              camera_id=image.camera_id, image_id=image.image_id))
+
+
 def refine_lens(model, opts: SfmOptions) -> None:
     """Give each camera of ``model`` the OPENCV lens (two focal lengths, k1, k2, p1, p2; the principal
     point stays at the centre) and bundle-adjust the model with it, in place. Global mapping is steadier

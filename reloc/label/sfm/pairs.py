@@ -21,3 +21,19 @@ def unique_pairs(pairs: Iterable[tuple[str, str]]) -> list[tuple[str, str]]:
             seen.add(key)
             out.append(key)
     return out
+
+
+# a folder of at most this many photos is matched pair by pair: a ring's far stretches then meet directly
+# (the Middlebury temple ring, 47 photos: one model at 0.15 % of the extent instead of two pieces joined at
+# 0.48 %). 1,225 pairs at most, 2.5x the sequential pairs of 50 photos; fox's 67 photos at 1280 px would
+# take 2,211 pairs, ~12 min of matching on two cores against 4 min now. A video's frames never are
+EXHAUSTIVE_MAX_PHOTOS = 50
+
+
+def photo_pairs(names: Sequence[str], overlap: int, quadratic: bool = True) -> tuple[list[tuple[str, str]], bool]:
+    """The pairs to match in a folder of photos, and whether they are every pair (then no loop closures
+    are needed): every pair up to EXHAUSTIVE_MAX_PHOTOS photos, else the sequential pairs."""
+    n = len(names)
+    if n <= EXHAUSTIVE_MAX_PHOTOS:
+        return [(names[i], names[j]) for i in range(n) for j in range(i + 1, n)], True
+    return sequential_pairs(names, overlap, quadratic), False
