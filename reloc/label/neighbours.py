@@ -4,6 +4,8 @@
         long-range pairs whose relative pose contradicts the chain are deleted from the database
     mapped model ──disagreements_with_neighbours──► consecutive frames whose relative rotation
         contradicts the one their own matches give: a fold (then mapped again, see ``reloc.label``)
+    mapped model ──confirmed_steps──► steps beyond a walking camera's bounds that the two frames' own
+        matches confirm (photos: kept)
     database ──consecutive_overlap──► whether an image folder is in time order at all
 
 Repetitive texture and symmetric objects make two far-apart frames look alike; a wrong long-range match
@@ -106,8 +108,8 @@ def verify_long_range_pairs(database: Path, chains: Sequence, order: Sequence[st
 def consecutive_overlap(database: Path, order: Sequence[str], min_inliers: int) -> float:
     """The fraction of consecutive images of ``order`` that match each other: near 1 for the frames of a
     walk or a ring of photos taken in order, low for an unordered collection. ``order``: 3 or more."""
-    pairs = set(verified_name_pairs(database, min_inliers))
-    return sum((a, b) in pairs or (b, a) in pairs for a, b in pairwise(order)) / (len(order) - 1)
+    breaks = matched_stretches(database, order, min_inliers)[order[-1]]  # one more stretch at each
+    return 1 - breaks / (len(order) - 1)
 
 
 def matched_stretches(database: Path, order: Sequence[str], min_inliers: int) -> dict[str, int]:
@@ -129,11 +131,13 @@ def matched_stretches(database: Path, order: Sequence[str], min_inliers: int) ->
 ROTATION_TRIES = 5
 
 
-def neighbour_pairs(database: Path, rec, order: Sequence[str], min_inliers: int):
-    """For every two consecutive registered frames of ``order`` with ``min_inliers`` verified matches:
-    ``(a, b, measure)``, where ``measure(seed)`` estimates the rotation from camera a to camera b
-    (cam_b_from_cam_a) from the pair's own matches alone (essential matrix, or the homography where the
-    pair is planar or a pure rotation) with the model's calibrated cameras; None when no pose is found."""
+def neighbour_pairs(database: Path, rec, order: Sequence[str], min_inliers: int,
+                    only: set[tuple[str, str]] | None = None):
+    """For every two consecutive registered frames of ``order`` (of ``only``, if given) with
+    ``min_inliers`` verified matches: ``(a, b, measure)``, where ``measure(seed)`` estimates the motion
+    from camera a to camera b (cam_b_from_cam_a: rotation matrix, unit translation) from the pair's own
+    matches alone (essential matrix, or the homography where the pair is planar or a pure rotation) with
+    the model's calibrated cameras; None when no pose is found."""
     pycolmap = load_pycolmap()
     ordered = [(n, rec.find_image_with_name(n)) for n in order]
     ordered = [(n, im) for n, im in ordered if im is not None and im.has_pose]
@@ -141,6 +145,8 @@ def neighbour_pairs(database: Path, rec, order: Sequence[str], min_inliers: int)
     with pycolmap.Database.open(str(database)) as db:
         ids = {im.name: im.image_id for im in db.read_all_images()}
         for (a, image_a), (b, image_b) in pairwise(ordered):
+            if only is not None and (a, b) not in only:
+                continue
             if not db.exists_two_view_geometry(ids[a], ids[b]):
                 continue
             matches = db.read_two_view_geometry(ids[a], ids[b]).inlier_matches
@@ -151,11 +157,11 @@ def neighbour_pairs(database: Path, rec, order: Sequence[str], min_inliers: int)
                           for n in (a, b))
             last = {b: xy_b}
             cameras = rec.cameras[image_a.camera_id], rec.cameras[image_b.camera_id]
-            yield a, b, _rotation_measure(cameras, xy_a, xy_b, np.ascontiguousarray(matches, dtype=np.uint32))
+            yield a, b, _motion_measure(cameras, xy_a, xy_b, np.ascontiguousarray(matches, dtype=np.uint32))
 
 
-def _rotation_measure(cameras, xy_a: np.ndarray, xy_b: np.ndarray, matches: np.ndarray):
-    def measure(seed: int) -> np.ndarray | None:
+def _motion_measure(cameras, xy_a: np.ndarray, xy_b: np.ndarray, matches: np.ndarray):
+    def measure(seed: int) -> tuple[np.ndarray, np.ndarray] | None:
         pycolmap = load_pycolmap()
         options = pycolmap.TwoViewGeometryOptions()
         options.ransac.random_seed = seed
@@ -163,10 +169,29 @@ def _rotation_measure(cameras, xy_a: np.ndarray, xy_b: np.ndarray, matches: np.n
                                                                   options)
         if (pycolmap.estimate_two_view_geometry_pose(cameras[0], xy_a, cameras[1], xy_b, geometry)
                 and geometry.cam2_from_cam1 is not None):
-            return geometry.cam2_from_cam1.rotation.matrix()
+            motion = geometry.cam2_from_cam1
+            return motion.rotation.matrix(), np.asarray(motion.translation, dtype=np.float64)
         return None
 
     return measure
+
+
+def _angle_deg(r: np.ndarray, s: np.ndarray) -> float:
+    """The angle of the rotation between two rotation matrices."""
+    return float(np.degrees(np.arccos(np.clip((np.trace(r.T @ s) - 1) / 2, -1.0, 1.0))))
+
+
+def _direction_deg(u: np.ndarray, v: np.ndarray) -> float:
+    """The angle between two directions; 180° when either has no length."""
+    nu, nv = np.linalg.norm(u), np.linalg.norm(v)
+    if nu == 0 or nv == 0:
+        return 180.0
+    return float(np.degrees(np.arccos(np.clip(np.dot(u, v) / (nu * nv), -1.0, 1.0))))
+
+
+def model_motion(a: Pose, b: Pose) -> tuple[np.ndarray, np.ndarray]:
+    """cam_b_from_cam_a of two camera poses (camera-to-world): rotation, translation."""
+    return b.rotation.T @ a.rotation, b.rotation.T @ (a.position - b.position)
 
 
 def disagreements_with_neighbours(database: Path, rec, order: Sequence[str], min_inliers: int,
@@ -181,20 +206,51 @@ def disagreements_with_neighbours(database: Path, rec, order: Sequence[str], min
     position = {n: k for k, n in enumerate(order)}
     out = []
     for a, b, measure in neighbour_pairs(database, rec, order, min_inliers):
-        ours = poses[b].rotation.T @ poses[a].rotation  # cam_b_from_cam_a of the model
+        ours, _ = model_motion(poses[a], poses[b])
         diff = None
         for seed in range(tries):
             measured = measure(seed)
             if measured is None:
                 continue
-            cos = (np.trace(ours.T @ measured) - 1) / 2
-            angle = float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
+            angle = _angle_deg(ours, measured[0])
             diff = angle if diff is None else min(diff, angle)
             if diff <= max_rotation_deg:
                 break
         if diff is not None and diff > max_rotation_deg:
             out.append(Step(a, b, position[b] - position[a], diff, 0.0, max_rotation_deg, float("inf"),
                             "differs from the rotation its own matches give by"))
+    return out
+
+
+# a step is confirmed by its own matches when the model's motion between the two frames is the one the
+# pair's matches give: rotation within this (true consecutive pairs of the temple ring <= 1.3°, fox
+# <= 0.4°; a look-alike's fold >= 20°) ...
+CONFIRM_ROTATION_DEG = 5.0
+# ... and direction of travel within this (temple ring, fox <= 12°; a frame placed far off its path by
+# far-away points moves in another direction). A pair that sees a plane or turns in place has no reliable
+# direction (rooftop: p90 104°): its steps are then not confirmed, and the step bounds hold.
+CONFIRM_DIRECTION_DEG = 20.0
+
+
+def confirmed_steps(database: Path, rec, order: Sequence[str], steps: Sequence[Step], min_inliers: int,
+                    tries: int = ROTATION_TRIES) -> set[tuple[str, str]]:
+    """The ``steps`` (between consecutive registered frames of ``order``) whose motion in ``rec`` agrees
+    with one of ``tries`` estimates from the two frames' own matches: the photos of a ring may turn 46-61°
+    between two names in a row (the Middlebury temple ring), far beyond a walking camera's steps, and
+    such a step is real when the two photos' matches say so."""
+    wanted = {(s.first, s.second) for s in steps}
+    if not wanted:
+        return set()
+    poses = {n: p for _, n, p in ordered_poses(rec, order)}
+    out = set()
+    for a, b, measure in neighbour_pairs(database, rec, order, min_inliers, only=wanted):
+        rotation, translation = model_motion(poses[a], poses[b])
+        for seed in range(tries):
+            measured = measure(seed)
+            if (measured is not None and _angle_deg(rotation, measured[0]) <= CONFIRM_ROTATION_DEG
+                    and _direction_deg(translation, measured[1]) <= CONFIRM_DIRECTION_DEG):
+                out.add((a, b))
+                break
     return out
 
 

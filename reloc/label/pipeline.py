@@ -346,8 +346,10 @@ class Labelling:
     checks: Checks
     # in keyframe periods: a densified video's, or a folder's from the numbers in its names (else rows)
     times: dict[str, float] | None = None
-    # a folder's photos: name -> stretch of matching neighbours; steps are bounded within one (video: None)
+    # a folder's photos: name -> stretch of matching neighbours; steps are bounded within one (video, or
+    # photos in no order: None)
     stretches: dict[str, int] | None = None
+    photos: bool = False  # an image folder, not a video
 
 
 @dataclass
@@ -385,6 +387,8 @@ def repair(run: Labelling, db: Path, model, models: list, tag: str = "") -> dict
     frame back from its registered neighbours; drop those that still jump. Returns {name: reason}; the
     checks get the pieces joined and the stretched runs."""
     names, cfg = run.names, run.cfg
+    if run.stretches is not None:
+        run.stretches = photo_stretches(run, db)
     if len(models) > 1:
         with run.stages.stage(f"merge{tag}", sum(m.num_reg_images() for m in models[1:]), "image") as bar:
             joined = merge_pieces(db, model, models[1:], cfg.sfm, progress=bar.update)
@@ -398,15 +402,41 @@ def repair(run: Labelling, db: Path, model, models: list, tag: str = "") -> dict
                                                    "speed_ratio": round(ratio, 2)} for r, ratio in stretched]
         for r, _ in stretched:
             sequence.deregister(model, r)
-    rejected = sequence.reject_jumps(model, names, cfg.speed_factor, run.times, run.stretches) if jumps else {}
+    rejected = reject_jumps(run, db, model) if jumps else {}
     missing = sum(not has_pose(model, n) for n in names)
     if missing:  # frames left out or rejected: grow them back from their registered neighbours
         with run.stages.stage(f"reregister{tag}", missing, "image") as bar:
-            register_missing(db, model, names, cfg.sfm, progress=bar.update)
+            register_missing(db, model, names, cfg.sfm, progress=bar.update, photos=run.photos)
         if jumps:
             rejected = {n: r for n, r in rejected.items() if not has_pose(model, n)}
-            rejected |= sequence.reject_jumps(model, names, cfg.speed_factor, run.times, run.stretches)
+            rejected |= reject_jumps(run, db, model)
     return rejected
+
+
+def photo_stretches(run: Labelling, db: Path) -> dict[str, int]:
+    """A folder's stretches of matching neighbours (``neighbours.matched_stretches``), as mapping left
+    ``db``: the view-graph calibration drops the pairs whose matches fit no calibrated geometry (the
+    temple ring's photos 5 -> 6: 29 matches across a 46° turn). The checks name the unmatched neighbours."""
+    stretches = neighbours.matched_stretches(db, run.names, run.cfg.sfm.min_num_matches)
+    run.checks.unmatched_neighbours = [[a, b] for a, b in pairwise(run.names) if stretches[a] != stretches[b]]
+    return stretches
+
+
+def reject_jumps(run: Labelling, db: Path, model) -> dict[str, str]:
+    """``sequence.reject_jumps`` on the input's frames; photos keep the steps their own matches confirm."""
+    return sequence.reject_jumps(model, run.names, run.cfg.speed_factor, run.times, run.stretches,
+                                 confirmed_steps(run, db, model))
+
+
+def confirmed_steps(run: Labelling, db: Path, model) -> set[tuple[str, str]]:
+    """A folder's photos: the steps beyond a walking camera's bounds that the two photos' own matches
+    confirm (a ring of photos may turn 46-61° between two names in a row). A video's frames come from a
+    moving hand-held camera: its bounds hold."""
+    if run.stretches is None:
+        return set()
+    factor = run.cfg.speed_factor or sequence.STEP_FACTOR
+    steps = sequence.implausible_steps(model, run.names, factor, run.times, run.stretches)
+    return neighbours.confirmed_steps(db, model, run.names, steps, run.cfg.sfm.min_num_matches)
 
 
 def chain_verdict(snapshot: Path, chain_db: Path, images: Path, out_dir: Path, opts: SfmOptions,
@@ -533,7 +563,8 @@ def steps_left(run: Labelling, db: Path, model) -> list:
     """The steps between consecutive frames of a time-ordered input that a hand-held camera cannot make:
     too far or too sharp a turn, or a turn against the neighbours' own matches."""
     factor = run.cfg.speed_factor or sequence.STEP_FACTOR
-    return (sequence.implausible_steps(model, run.names, factor, run.times, run.stretches)
+    confirmed = confirmed_steps(run, db, model)
+    return (sequence.implausible_steps(model, run.names, factor, run.times, run.stretches, confirmed)
             + neighbours.disagreements_with_neighbours(db, model, run.names, run.cfg.sfm.min_num_matches))
 
 
@@ -614,12 +645,11 @@ def build_dataset(source: Path, tmp: Path, cfg: LabelConfig, test_source: Path |
     checks = time_order(source, db, names, cfg)
     ordered = checks.time_ordered
     # a folder's photos are timed by the numbers in their names (a gap in the numbering is a gap in time)
-    photos = ordered and not source.is_file()
-    times = sequence.folder_times(names) if photos else None
-    stretches = neighbours.matched_stretches(db, names, o.min_num_matches) if photos else None
-    if stretches:
-        checks.unmatched_neighbours = [[a, b] for a, b in pairwise(names) if stretches[a] != stretches[b]]
-    run = Labelling(images, work, names, cfg, stages, checks, times, stretches)
+    ordered_photos = ordered and not source.is_file()
+    times = sequence.folder_times(names) if ordered_photos else None
+    run = Labelling(images, work, names, cfg, stages, checks, times, photos=not source.is_file())
+    if ordered_photos:  # again after each mapping (repair)
+        run.stretches = photo_stretches(run, db)
     mapped, fold_steps = map_with_checks(run, db)
     densified, keyframes_at_start = [], len(names)
     for round_ in range(1, cfg.densify_rounds + 1 if source.is_file() else 1):

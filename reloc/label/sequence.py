@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import re
 from collections.abc import Mapping, Sequence
+from collections.abc import Set as AbstractSet
 from dataclasses import asdict, dataclass
 from itertools import pairwise
 from pathlib import Path
@@ -94,11 +95,12 @@ def step_bounds(speed: float, turn_rate: float, gap: float, factor: float = STEP
 
 def implausible_steps(rec, order: Sequence[str], factor: float = STEP_FACTOR,
                       times: Mapping[str, float] | None = None,
-                      stretches: Mapping[str, int] | None = None) -> list[Step]:
+                      stretches: Mapping[str, int] | None = None,
+                      confirmed: AbstractSet[tuple[str, str]] = frozenset()) -> list[Step]:
     """Every step between consecutive registered frames of ``order`` in the reconstruction ``rec`` that
     a hand-held camera cannot make (:func:`steps_beyond_bounds`)."""
     rows = {n: k for k, n in enumerate(order)}
-    return steps_beyond_bounds(ordered_poses(rec, order, times), factor, rows, stretches)
+    return steps_beyond_bounds(ordered_poses(rec, order, times), factor, rows, stretches, confirmed)
 
 
 def linked_steps(names: Sequence[str], stretches: Mapping[str, int] | None) -> list[bool]:
@@ -114,10 +116,13 @@ def linked_steps(names: Sequence[str], stretches: Mapping[str, int] | None) -> l
 
 def steps_beyond_bounds(ordered: Sequence[tuple[float, str, Pose]], factor: float = STEP_FACTOR,
                         rows: Mapping[str, int] | None = None,
-                        stretches: Mapping[str, int] | None = None) -> list[Step]:
+                        stretches: Mapping[str, int] | None = None,
+                        confirmed: AbstractSet[tuple[str, str]] = frozenset()) -> list[Step]:
     """``ordered``: (time, name, pose) in time order; ``rows``: each name's position in the input (default:
-    its time); ``stretches``: see :func:`linked_steps`. The steps that move or turn more than ``factor``
-    times the sequence's typical motion (or turn more than MAX_ROTATION_STEP_DEG)."""
+    its time); ``stretches``: see :func:`linked_steps`; ``confirmed``: steps (name pairs) the frames' own
+    matches confirm (``reloc.label.neighbours.confirmed_steps``), never implausible. The steps that move
+    or turn more than ``factor`` times the sequence's typical motion (or turn more than
+    MAX_ROTATION_STEP_DEG)."""
     if len(ordered) < 3:
         return []
     numbers, names, poses = zip(*ordered)
@@ -125,14 +130,15 @@ def steps_beyond_bounds(ordered: Sequence[tuple[float, str, Pose]], factor: floa
     speed, turn = median_step(poses, numbers, linked)
     steps = []
     for ((ka, na, pa), (kb, nb, pb)), bounded in zip(pairwise(ordered), linked):
-        if not bounded:
+        if not bounded or (na, nb) in confirmed:
             continue
         rows_apart = rows[nb] - rows[na] if rows else None
         max_d, max_r = step_bounds(speed, turn, kb - ka, factor, rows_apart)
         d, r = float(np.linalg.norm(pb.position - pa.position)), rotation_error_deg(pa, pb)
         if d > max_d or r > max_r:
             steps.append(Step(na, nb, kb - ka, r, d, max_r, max_d))
-    return steps + turn_reversals(ordered, turn, factor, linked)
+    reversals = turn_reversals(ordered, turn, factor, linked)
+    return steps + [s for s in reversals if (s.first, s.second) not in confirmed]
 
 
 def turn_reversals(ordered: Sequence[tuple[float, str, Pose]], turn_rate: float,
@@ -158,20 +164,22 @@ def turn_reversals(ordered: Sequence[tuple[float, str, Pose]], turn_rate: float,
 
 def consistent_chain(poses: Sequence[Pose], numbers: Sequence[float], speed: float, turn_rate: float,
                      factor: float = STEP_FACTOR, window: int = 60,
-                     rows: Sequence[int] | None = None, stretch: Sequence[int] | None = None) -> list[int]:
+                     rows: Sequence[int] | None = None, stretch: Sequence[int] | None = None,
+                     confirmed: AbstractSet[int] = frozenset()) -> list[int]:
     """Indices of the longest chain of frames, in order, along which every link is a plausible step
     (:func:`step_bounds`). Dynamic programming over the ``window`` previous frames, so a frame may be
     skipped; the gap credit is capped so that a piece of the video placed far away cannot be joined to
     the rest by skipping the few frames in between (rooftop: the first stairs, 12 units off, joined over
-    3 frames)."""
+    3 frames). ``confirmed``: frames whose step from the frame before them is confirmed by their matches
+    (always a link)."""
     n = len(poses)
     length, previous = np.ones(n, int), np.full(n, -1)
     for j in range(n):
         for i in range(max(0, j - window), j):
             if length[i] + 1 <= length[j]:
                 continue
-            if stretch is not None and stretch[i] != stretch[j]:  # unbounded between stretches
-                length[j], previous[j] = length[i] + 1, i
+            if (stretch is not None and stretch[i] != stretch[j]) or (i == j - 1 and j in confirmed):
+                length[j], previous[j] = length[i] + 1, i  # unbounded between stretches; confirmed
                 continue
             rows_apart = rows[j] - rows[i] if rows is not None else None
             max_d, max_r = step_bounds(speed, turn_rate, numbers[j] - numbers[i], factor, rows_apart)
@@ -186,14 +194,17 @@ def consistent_chain(poses: Sequence[Pose], numbers: Sequence[float], speed: flo
 
 
 def off_the_path(poses: Sequence[Pose], numbers: Sequence[float], keep: set[int], speed: float,
-                 max_offset: float = 2.5, stretch: Sequence[int] | None = None) -> list[int]:
+                 max_offset: float = 2.5, stretch: Sequence[int] | None = None,
+                 confirmed: AbstractSet[int] = frozenset()) -> list[int]:
     """Kept frames whose centre lies more than ``max_offset`` median steps from the midpoint of their two
     direct neighbours: a single misplaced frame, too close for the step test (a hand-held camera cannot
-    leave its path and come back within two frames; a sharp turn at full speed gives about 0.7 steps)."""
+    leave its path and come back within two frames; a sharp turn at full speed gives about 0.7 steps).
+    A frame whose steps from and to its neighbours are both ``confirmed`` (see :func:`consistent_chain`)
+    stays."""
     out = []
     for k in range(1, len(poses) - 1):
         same = stretch is None or stretch[k - 1] == stretch[k] == stretch[k + 1]
-        if same and {k - 1, k, k + 1} <= keep and numbers[k + 1] - numbers[k - 1] <= 2:
+        if same and not {k, k + 1} <= confirmed and {k - 1, k, k + 1} <= keep and numbers[k + 1] - numbers[k - 1] <= 2:
             midpoint = (poses[k - 1].position + poses[k + 1].position) / 2
             if np.linalg.norm(poses[k].position - midpoint) > max_offset * speed:
                 out.append(k)
@@ -202,12 +213,14 @@ def off_the_path(poses: Sequence[Pose], numbers: Sequence[float], keep: set[int]
 
 def reject_jumps(rec, order: Sequence[str], factor: float = STEP_FACTOR,
                  times: Mapping[str, float] | None = None,
-                 stretches: Mapping[str, int] | None = None) -> dict[str, str]:
+                 stretches: Mapping[str, int] | None = None,
+                 confirmed: AbstractSet[tuple[str, str]] = frozenset()) -> dict[str, str]:
     """Deregister the frames of one video that jump away from their neighbours in time: keep the longest
     chain of plausible steps, and drop single frames off the path. A frame that sees only far-away
     points (a pan across a skyline) can be registered with the right rotation and a position many steps
     off, and a frame matched to a look-alike place (a symmetric object seen from the other side) with a
-    flipped orientation. Returns {name: reason} for the frames removed."""
+    flipped orientation. ``confirmed``: steps (name pairs) the frames' own matches confirm. Returns
+    {name: reason} for the frames removed."""
     ordered = ordered_poses(rec, order, times)
     if len(ordered) < 3:
         return {}
@@ -215,9 +228,10 @@ def reject_jumps(rec, order: Sequence[str], factor: float = STEP_FACTOR,
     speed, turn = median_step(poses, numbers, linked_steps(names, stretches))
     row = {n: k for k, n in enumerate(order)}
     stretch = [stretches[n] for n in names] if stretches is not None else None
+    linked_by_matches = {k for k in range(1, len(names)) if (names[k - 1], names[k]) in confirmed}
     keep = set(consistent_chain(poses, numbers, speed, turn, factor, rows=[row[n] for n in names],
-                                stretch=stretch))
-    keep -= set(off_the_path(poses, numbers, keep, speed, stretch=stretch))
+                                stretch=stretch, confirmed=linked_by_matches))
+    keep -= set(off_the_path(poses, numbers, keep, speed, stretch=stretch, confirmed=linked_by_matches))
     rejected = {name: ("pose rejected: it jumps or turns away from the neighbouring frames (registered "
                        "from far-away points or from a look-alike place)")
                 for k, name in enumerate(names) if k not in keep}

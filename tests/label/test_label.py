@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import shutil
 from dataclasses import replace
+from itertools import pairwise
 from pathlib import Path
 
 import cv2
@@ -25,7 +26,12 @@ from reloc.geometry import (
 from reloc.label.__main__ import main
 from reloc.label.densify import Stretch, frame_ranges_between, time_between, troubled_stretches
 from reloc.label.keyframes import count_distinct, sharpest_per_window, sharpness, thumbnail, video_keyframes
-from reloc.label.neighbours import contradicted_pairs, disagreements_with_neighbours, verify_long_range_pairs
+from reloc.label.neighbours import (
+    confirmed_steps,
+    contradicted_pairs,
+    disagreements_with_neighbours,
+    verify_long_range_pairs,
+)
 from reloc.label.pipeline import LabelConfig, LabelError, block_split, estimated_up, label
 from reloc.label.sequence import (
     Step,
@@ -183,6 +189,25 @@ def test_photos_whose_neighbours_in_name_order_do_not_match_are_not_bounded_ther
     assert len(consistent_chain(poses, list(range(40)), speed, turn,
                                 stretch=[stretches[n] for n in names])) == 40
     assert linked_steps(names[:4], None) == [True] * 3
+
+
+def test_a_jump_between_photos_that_their_matches_confirm_is_kept():
+    """A ring of photos at 9° a photo whose name order skips five photos (9° -> 54°, a step 5.8 times the
+    median: the temple ring's photos 5 -> 6 turn 46°), the two photos still matching: judged as a walk the
+    skip is a jump and the longest chain drops a photo beside it (as 0006 was dropped); confirmed by the
+    two photos' own matches, it is a step like any other."""
+    ring = [*range(10), *range(15, 40)]
+    angles = np.radians([9.0 * k for k in ring])
+    poses = walk(np.c_[np.cos(angles), np.sin(angles), np.zeros(len(ring))], [9.0 * k + 180 for k in ring])
+    names = [f"{k:04d}.jpg" for k in ring]
+    ordered = list(zip(range(len(ring)), names, poses))
+    assert [(s.first, s.second) for s in steps_beyond_bounds(ordered)] == [("0009.jpg", "0015.jpg")]
+    assert steps_beyond_bounds(ordered, confirmed={("0009.jpg", "0015.jpg")}) == []
+    speed, turn = 2 * np.sin(np.radians(4.5)), 9.0
+    numbers = list(range(len(ring)))
+    assert len(consistent_chain(poses, numbers, speed, turn)) == len(ring) - 1
+    assert len(consistent_chain(poses, numbers, speed, turn, confirmed={10})) == len(ring)
+    assert off_the_path(poses, numbers, set(numbers), speed, confirmed={10}) == []
 
 
 def test_a_steady_turn_is_plausible():
@@ -579,6 +604,43 @@ def test_a_frame_turned_against_its_neighbours_own_matches_is_named(small_walk):
     assert {(s.first, s.second) for s in steps} == {(order[k - 1], b), (b, order[k + 1])}
     assert all(s.rotation_deg == pytest.approx(30, abs=3) for s in steps)
     assert "its own matches" in steps[0].describe()
+
+
+def moved(rec, name: str, offset: np.ndarray) -> None:
+    """Move image ``name`` of a reconstruction by ``offset`` (world frame), its orientation kept."""
+    import pycolmap
+
+    image = next(im for im in rec.images.values() if im.name == name)
+    frame = rec.frames[image.frame_id]
+    m = frame.rig_from_world.matrix()
+    frame.rig_from_world = pycolmap.Rigid3d(pycolmap.Rotation3d(m[:, :3]), m[:, 3] - m[:, :3] @ offset)
+
+
+def test_a_step_is_confirmed_only_where_the_model_moves_as_the_frames_own_matches_say(small_walk):
+    """Many of the walk's steps move and turn as the two frames' matches say (10 of 23; the others see a
+    plane or turn in place and have no reliable direction); a frame moved sideways by three steps, or turned 30°
+    in place, is confirmed by neither of its neighbours, and the other steps stay as they were."""
+    import pycolmap
+
+    out, _ = small_walk
+    db = out / "database.db"
+    model = pycolmap.Reconstruction(str(out / "sparse" / "0"))
+    order = sorted(n for n in camera_poses(model) if not n.startswith("test/"))
+    every = [Step(a, b, 1, 0.0, 0.0, 0.0, 0.0) for a, b in pairwise(order)]
+    before = confirmed_steps(db, model, order, every, min_inliers=15)
+    assert len(before) >= len(every) // 4
+    k = next(k for k in range(1, len(order) - 1)
+             if {(order[k - 1], order[k]), (order[k], order[k + 1])} <= before)
+    around = {(order[k - 1], order[k]), (order[k], order[k + 1])}
+    poses = camera_poses(model)
+    step = np.median([np.linalg.norm(poses[b].position - poses[a].position) for a, b in pairwise(order)])
+    forward = poses[order[k + 1]].position - poses[order[k - 1]].position
+    sideways = np.cross(forward, poses[order[k]].rotation[:, 1])  # perpendicular to the path and to "down"
+    moved(model, order[k], 3 * step * sideways / np.linalg.norm(sideways))
+    assert confirmed_steps(db, model, order, every, min_inliers=15) == before - around
+    moved(model, order[k], -3 * step * sideways / np.linalg.norm(sideways))
+    turned_in_place(model, order[k], 30.0)
+    assert confirmed_steps(db, model, order, every, min_inliers=15) == before - around
 
 
 def test_the_chain_database_keeps_only_neighbours(small_walk, tmp_path):

@@ -9,6 +9,7 @@ import numpy as np
 
 from reloc.colmap import TO_OPENCV, load_pycolmap, observed_point_ids, reset_random_state
 from reloc.label.sfm import SfmError, SfmOptions
+from reloc.label.sfm.database import with_every_verified_pair
 from reloc.label.sfm.extract import keypoint_counts
 from reloc.label.sfm.match import verified_name_pairs
 
@@ -172,15 +173,20 @@ TRIANGULATION_ANGLES_DEG = (1.5, 0.5)
 
 def register_missing(database: Path, model, names_in_order: Sequence[str], opts: SfmOptions,
                      progress: Callable[[int], None] | None = None, reach: int = 2,
-                     max_sweeps: int = 3, angles_deg: Sequence[float] = TRIANGULATION_ANGLES_DEG) -> list[str]:
+                     max_sweeps: int = 3, angles_deg: Sequence[float] = TRIANGULATION_ANGLES_DEG,
+                     photos: bool = False) -> list[str]:
     """Register the frames of one video that ``model`` lacks, growing from their registered neighbours
     (at most ``reach`` frames away) backwards and forwards by PnP on the model's points, triangulating
     each new frame's points for the next; then retriangulate and bundle-adjust everything. This recovers
     frames that global mapping left out or that :func:`reject_jumps` removed (rooftop: the first 18
     stairs frames see too few 3D points until their neighbours' points are triangulated). Frames still
     missing get another try for each further angle of ``angles_deg``, with points triangulated under
-    angles down to it (the rooftop video's first 18 frames grew back only at 0.5°). Modifies ``model`` in
-    place; returns the names added."""
+    angles down to it (the rooftop video's first 18 frames grew back only at 0.5°). ``photos`` (a folder,
+    whose neighbours in name order may be far apart): the matches of every verified pair count
+    (``database.with_every_verified_pair``), and every photo still missing gets a last try wherever its
+    registered neighbours are (the temple ring's photos 40 and 41 lie 61° and 161° from theirs and see the
+    points of photos taken on another turn of the ring). Modifies ``model`` in place; returns the names
+    added."""
     pycolmap = load_pycolmap()
     ids = {im.name: im.image_id for im in model.images.values()}
     order = [n for n in names_in_order if n in ids]
@@ -188,13 +194,17 @@ def register_missing(database: Path, model, names_in_order: Sequence[str], opts:
     missing = [n for n in order if not model.images[ids[n]].has_pose]
     if not missing:
         return []
+    if photos:
+        database = with_every_verified_pair(database, database.with_name("registration.db"), opts.min_num_matches)
     mapper, options = incremental_mapper(database, model, opts)
+    if photos:
+        database.unlink()  # the mapper holds its correspondences
     known = bool(opts.camera_params)
 
     def registered(k: int) -> bool:
         return 0 <= k < len(order) and model.images[ids[order[k]]].has_pose
 
-    def grow(triangulation) -> list[str]:
+    def grow(triangulation, reach: int | None) -> list[str]:
         for image in list(model.images.values()):  # more points for the missing frames to see
             if image.has_pose:
                 mapper.triangulate_image(triangulation, image.image_id)
@@ -203,7 +213,8 @@ def register_missing(database: Path, model, names_in_order: Sequence[str], opts:
             before = len(added)
             for name in list(reversed(missing)) + missing:  # backwards from later frames, then forwards
                 k = position[name]
-                if registered(k) or not any(registered(k + d) for d in range(-reach, reach + 1) if d):
+                if registered(k) or (reach is not None and
+                                     not any(registered(k + d) for d in range(-reach, reach + 1) if d)):
                     continue
                 if mapper.register_next_image(options, ids[name]):
                     mapper.triangulate_image(triangulation, ids[name])
@@ -220,7 +231,9 @@ def register_missing(database: Path, model, names_in_order: Sequence[str], opts:
             break
         triangulation = pycolmap.IncrementalTriangulatorOptions()
         triangulation.min_angle = angle
-        added += grow(triangulation)
+        added += grow(triangulation, reach)
+    if photos and len(added) < len(missing):
+        added += grow(triangulation, None)
     if added:
         refine_grown(mapper, options, known)
     mapper.end_reconstruction(False)
