@@ -45,7 +45,7 @@ from reloc.label.sequence import (
     stretched_runs,
 )
 from reloc.label.sfm import SfmOptions
-from reloc.label.sfm.database import chain_database, delete_pairs
+from reloc.label.sfm.database import chain_database, delete_pairs, with_every_verified_pair
 from reloc.label.sfm.mapping import merge_pieces, refine_lens, register_missing
 from reloc.label.sfm.pairs import sequential_pairs, unique_pairs
 from reloc.stream.sources import SourceFrame
@@ -641,6 +641,36 @@ def test_a_step_is_confirmed_only_where_the_model_moves_as_the_frames_own_matche
     moved(model, order[k], -3 * step * sideways / np.linalg.norm(sideways))
     turned_in_place(model, order[k], 30.0)
     assert confirmed_steps(db, model, order, every, min_inliers=15) == before - around
+
+
+def test_registration_counts_the_pairs_the_calibration_marked_degenerate(small_walk, tmp_path):
+    """A pair marked degenerate (no calibrated relative pose) keeps its verified matches, but COLMAP's
+    correspondence graph skips it; the copy for registering photos counts it again."""
+    import pycolmap
+
+    out, _ = small_walk
+    db = tmp_path / "marked.db"
+    shutil.copy(out / "database.db", db)
+
+    def correspondences(path: Path, image_id: int) -> int:
+        with pycolmap.Database.open(str(path)) as d:
+            options = pycolmap.DatabaseCacheOptions()
+            options.min_num_matches = 15
+            graph = pycolmap.DatabaseCache.create(d, options).correspondence_graph
+        return graph.num_correspondences_for_image(image_id)
+
+    with pycolmap.Database.open(str(db)) as d:
+        pair_ids, geometries = d.read_two_view_geometries()
+        k = int(np.argmax([len(g.inlier_matches) for g in geometries]))
+        a, b = pycolmap.pair_id_to_image_pair(pair_ids[k])
+    whole = correspondences(db, a)
+    with pycolmap.Database.open(str(db)) as d:
+        geometry = d.read_two_view_geometry(a, b)
+        geometry.config = pycolmap.TwoViewGeometryConfiguration.DEGENERATE
+        d.update_two_view_geometry(a, b, geometry)
+    assert correspondences(db, a) <= whole - len(geometry.inlier_matches)
+    restored = with_every_verified_pair(db, tmp_path / "registration.db", 15)
+    assert correspondences(restored, a) == whole
 
 
 def test_the_chain_database_keeps_only_neighbours(small_walk, tmp_path):
