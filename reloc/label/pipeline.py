@@ -671,7 +671,8 @@ def build_dataset(source: Path, tmp: Path, cfg: LabelConfig, test_source: Path |
     if n_reg < cfg.min_registered * len(names):
         raise LabelError(f"{source}: structure from motion registered only {n_reg} of {len(names)} frames "
                          f"in its largest model (below --min-registered {cfg.min_registered:g}); the frames "
-                         "do not overlap enough to reconstruct one scene")
+                         "do not overlap enough to reconstruct one scene, or the focal length estimated from "
+                         "them is wrong: give the intrinsics (--camera-params) if you know them")
     if not o.camera_params:  # the final model's lens: k1, k2, p1, p2 where mapping had one term
         with stages.stage("lens", None, "step") as bar:
             refine_lens(model, o)
