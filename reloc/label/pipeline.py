@@ -288,8 +288,8 @@ def match_everything(db: Path, work: Path, names: list[str], test_names: list[st
     pairs = unique_pairs(main + sequential_pairs(test_names, o.overlap, o.quadratic_overlap))
     with stages.stage("matching", len(pairs), "pair") as bar:
         match_pairs(db, pairs, work, o, progress=bar.update)
-    queries = (names[:: max(1, o.loop_period)] if not every_pair else []) + test_names \
-        if o.loop_candidates > 0 else []
+    loop_queries = [] if every_pair else names[:: max(1, o.loop_period)]  # every pair holds the loops
+    queries = loop_queries + test_names if o.loop_candidates > 0 else []
     loops = []
     if queries:
         # the nearest neighbours in time come back first; ask for enough to reach past them
@@ -641,14 +641,14 @@ def build_dataset(source: Path, tmp: Path, cfg: LabelConfig, test_source: Path |
         extract_features(db, images, names, o, progress=bar.update)
         if test_names:  # one camera per video
             extract_features(db, images, test_names, o, progress=bar.update)
-    matching, matched = match_everything(db, work, names, test_names, cfg, stages, photos=not source.is_file())
+    photos = not source.is_file()
+    matching, matched = match_everything(db, work, names, test_names, cfg, stages, photos)
     checks = time_order(source, db, names, cfg)
     ordered = checks.time_ordered
     # a folder's photos are timed by the numbers in their names (a gap in the numbering is a gap in time)
-    ordered_photos = ordered and not source.is_file()
-    times = sequence.folder_times(names) if ordered_photos else None
-    run = Labelling(images, work, names, cfg, stages, checks, times, photos=not source.is_file())
-    if ordered_photos:  # again after each mapping (repair)
+    times = sequence.folder_times(names) if ordered and photos else None
+    run = Labelling(images, work, names, cfg, stages, checks, times, photos=photos)
+    if ordered and photos:  # again after each mapping (repair)
         run.stretches = photo_stretches(run, db)
     mapped, fold_steps = map_with_checks(run, db)
     densified, keyframes_at_start = [], len(names)

@@ -199,7 +199,6 @@ def register_missing(database: Path, model, names_in_order: Sequence[str], opts:
     mapper, options = incremental_mapper(database, model, opts)
     if photos:
         database.unlink()  # the mapper holds its correspondences
-    known = bool(opts.camera_params)
 
     def registered(k: int) -> bool:
         return 0 <= k < len(order) and model.images[ids[order[k]]].has_pose
@@ -225,17 +224,20 @@ def register_missing(database: Path, model, names_in_order: Sequence[str], opts:
                 break
         return added
 
+    def triangulation_down_to(angle: float):
+        triangulation = pycolmap.IncrementalTriangulatorOptions()
+        triangulation.min_angle = angle
+        return triangulation
+
     added: list[str] = []
     for angle in angles_deg:
         if len(added) == len(missing):
             break
-        triangulation = pycolmap.IncrementalTriangulatorOptions()
-        triangulation.min_angle = angle
-        added += grow(triangulation, reach)
+        added += grow(triangulation_down_to(angle), reach)
     if photos and len(added) < len(missing):
-        added += grow(triangulation, None)
+        added += grow(triangulation_down_to(min(angles_deg)), None)
     if added:
-        refine_grown(mapper, options, known)
+        refine_grown(mapper, options, opts)
     mapper.end_reconstruction(False)
     return added
 
@@ -258,14 +260,14 @@ def incremental_mapper(database: Path, model, opts: SfmOptions):
     return mapper, options
 
 
-def refine_grown(mapper, options, known_intrinsics: bool) -> None:
+def refine_grown(mapper, options, opts: SfmOptions) -> None:
     """After frames were added to the mapper's model: merge and complete the tracks, retriangulate and
-    bundle-adjust the whole model (COLMAP's defaults for the triangulation)."""
+    bundle-adjust the whole model (COLMAP's defaults for the triangulation; given intrinsics stay)."""
     pycolmap = load_pycolmap()
     bundle = pycolmap.BundleAdjustmentOptions()
     bundle.ceres.solver_options.num_threads = MAPPING_THREADS
     bundle.refine_principal_point = False
-    bundle.refine_focal_length = bundle.refine_extra_params = not known_intrinsics
+    bundle.refine_focal_length = bundle.refine_extra_params = not opts.camera_params
     triangulation = pycolmap.IncrementalTriangulatorOptions()
     mapper.complete_and_merge_tracks(triangulation)
     mapper.retriangulate(triangulation)
@@ -347,7 +349,7 @@ def merge_pieces(database: Path, model, pieces: Sequence, opts: SfmOptions,
         triangulation = pycolmap.IncrementalTriangulatorOptions()
         for image_id in added_ids:
             mapper.triangulate_image(triangulation, image_id)
-        refine_grown(mapper, options, bool(opts.camera_params))
+        refine_grown(mapper, options, opts)
         mapper.end_reconstruction(False)
     return joined
 
