@@ -119,6 +119,9 @@ class Sampler(Source):
                                      "fps": per_interval / (now - start)})
                 start = now
 
+    def decode_within(self, needs) -> None:
+        self.source.decode_within(needs)
+
     def close(self) -> None:
         self.source.close()
 

@@ -19,7 +19,7 @@ from reloc.stream.memory import keep_frame_buffers_out_of_the_heap
 from reloc.stream.pose_filter import FeatureConfidence, FilterConfig, PoseFilter, typical_motion
 from reloc.stream.recording import RECORD_SIZE, Recorder, RecordingWriteError, Scene
 from reloc.stream.refine import RefineConfig, Refiner
-from reloc.stream.sources import Source
+from reloc.stream.sources import FrameNeeds, Source
 from reloc.stream.summary import build_summary, format_summary, write_summary
 from reloc.stream.timing import streaming_threads
 from reloc.stream.tum import write_tum
@@ -66,6 +66,16 @@ def make_confidence(ckpt: Checkpoint) -> FeatureConfidence | None:
     return FeatureConfidence(ckpt.train_features)
 
 
+def frame_needs(predictor: Predictor, refiner: Refiner | None, recorder: Recorder | None) -> FrameNeeds | None:
+    """The smallest frame each stage is served by (a larger video frame is shrunk while it is decoded);
+    None where the recording keeps the frames as decoded (``record_size`` 0)."""
+    if recorder is not None and recorder.record_size <= 0:
+        return None
+    return FrameNeeds(width=0 if refiner is None else refiner.localizer.working_width,
+                      long_side=0 if recorder is None else recorder.record_size,
+                      short_side=predictor.preprocessor.config.short_side)
+
+
 def run(ckpt: Checkpoint, source: Source, opts: RunOptions, model_name: str = "") -> tuple[dict, int]:
     """Stream ``source`` through the checkpoint; returns the summary and the exit code.
     The recording is closed (complete and verifiable) whatever happens during the stream."""
@@ -85,6 +95,7 @@ def run(ckpt: Checkpoint, source: Source, opts: RunOptions, model_name: str = ""
         recorder = Recorder(opts.out, scene, source.has_truth, viewer=opts.viewer, url=opts.viewer_url,
                             jpeg_quality=opts.jpeg_quality, name=source.description, fps=source.fps / opts.every,
                             record_size=opts.record_size, refine=refiner is not None)
+    source.decode_within(frame_needs(predictor, refiner, recorder))
     confidence = make_confidence(ckpt) if pose_filter is not None else None
     loop = StreamLoop(predictor, pose_filter, recorder, confidence=confidence,
                       refiner=refiner, posenet_filter=posenet_filter, live=opts.live)

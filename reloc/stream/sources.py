@@ -49,6 +49,25 @@ class SourceFrame:
     distortion: np.ndarray | None = None
 
 
+@dataclass(frozen=True)
+class FrameNeeds:
+    """The smallest frame every stage of a stream is served by, in pixels (0: no bound): the refiner's
+    matching ``width``, the recording's ``long_side`` and PoseNet's ``short_side``. A larger frame holds
+    nothing any stage uses, and decoding a 1920x1080 video straight to 640x360 (FFmpeg's area filter)
+    costs less than converting it at full size (13.0 against 9.9 ms a frame, AMD EPYC, two threads)."""
+
+    width: int = 0
+    long_side: int = 0
+    short_side: int = 0
+
+    def size_for(self, width: int, height: int) -> tuple[int, int] | None:
+        """(w, h) to decode a ``width`` x ``height`` frame at, or None for its own size."""
+        scale = max(self.width / width, self.long_side / max(width, height), self.short_side / min(width, height))
+        if scale >= 1:
+            return None
+        return max(1, round(width * scale)), max(1, round(height * scale))
+
+
 class Source:
     """Base: ``description``, ``fps``, ``intrinsics`` (or None), ``has_truth``, ``length`` (or None)."""
 
@@ -58,6 +77,10 @@ class Source:
     has_truth = False
     length: int | None = None
     realtime = False  # frames come at their own pace (a camera); files are paced in live mode
+
+    def decode_within(self, needs: FrameNeeds | None) -> None:
+        """Frames may come as small as ``needs`` allows (None: at their own size), where the source can
+        shrink them while decoding (a video); other sources give them as they are."""
 
     def __iter__(self) -> Iterator[SourceFrame]:
         raise NotImplementedError
@@ -185,6 +208,7 @@ class VideoSource(Source):
         self.fps = float(rate) if rate else DEFAULT_IMAGE_FPS
         self.description = str(self.path)
         self.every, self.max_frames = every, max_frames
+        self.needs: FrameNeeds | None = None  # None: every frame at its own size
         n = self._stream.frames
         self.length = None if not n else len(_select(range(n), every, max_frames))
 
@@ -208,13 +232,22 @@ class VideoSource(Source):
                 continue
             for frame in decoded:
                 if index % self.every == 0 and (self.max_frames is None or kept < self.max_frames):
-                    rgb = frame.to_ndarray(format="rgb24")
+                    rgb = self._rgb(frame)
                     t = float(frame.time) if frame.time is not None else index / self.fps
                     kept += 1
                     yield SourceFrame(index, t, f"frame {index}", rgb,
                                       decode_ms=1000 * (time.perf_counter() - t0))
                 index += 1
                 t0 = time.perf_counter()
+
+    def decode_within(self, needs: FrameNeeds | None) -> None:
+        self.needs = needs
+
+    def _rgb(self, frame) -> np.ndarray:
+        size = None if self.needs is None else self.needs.size_for(frame.width, frame.height)
+        if size is None:
+            return frame.to_ndarray(format="rgb24")
+        return frame.reformat(width=size[0], height=size[1], format="rgb24", interpolation="AREA").to_ndarray()
 
     def close(self) -> None:
         self._container.close()

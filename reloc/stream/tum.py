@@ -64,5 +64,8 @@ class WithGroundTruth(Source):
             frame.truth = self.truth_at(frame.time_s)
             yield frame
 
+    def decode_within(self, needs) -> None:
+        self.source.decode_within(needs)
+
     def close(self) -> None:
         self.source.close()

@@ -11,7 +11,14 @@ from reloc.geometry import Pose, pose_from_tum, pose_to_tum, rotvec_to_quat
 from reloc.posenet.predict import Prediction
 from reloc.stream.loop import StreamLoop
 from reloc.stream.prefetch import Prefetcher
-from reloc.stream.sources import DEFAULT_IMAGE_FPS, SourceError, VideoSource, open_source, sequence_indices
+from reloc.stream.sources import (
+    DEFAULT_IMAGE_FPS,
+    FrameNeeds,
+    SourceError,
+    VideoSource,
+    open_source,
+    sequence_indices,
+)
 from reloc.stream.summary import accuracy, segments, step_deviation
 from reloc.stream.timing import StageTimer
 from reloc.stream.tum import WithGroundTruth, read_tum, write_tum
@@ -67,6 +74,23 @@ def test_video_source_frames_and_timestamps(tmp_path, make_video):
     assert np.abs(frames[3].rgb.astype(int) - frame_image(3)).mean() < 8  # lossy, but the right frame
     src.close()
     assert [f.index for f in open_source(str(tmp_path / "v.mp4"), every=5)] == [0, 5, 10]
+
+
+def test_video_frames_come_as_small_as_every_stage_needs(tmp_path, make_video):
+    """A frame larger than every stage needs is shrunk while it is decoded, keeping its aspect: here the
+    recording's long side (40) binds; PoseNet's short side or the refiner's width bind where larger."""
+    path = make_video(tmp_path / "v.mp4", 3, size=(128, 96))
+    assert FrameNeeds(width=32, long_side=40, short_side=20).size_for(128, 96) == (40, 30)
+    assert FrameNeeds(width=32, long_side=40, short_side=36).size_for(128, 96) == (48, 36)
+    assert FrameNeeds(width=64, long_side=40, short_side=20).size_for(128, 96) == (64, 48)
+    assert FrameNeeds(width=200).size_for(128, 96) is None  # never enlarged
+    src = VideoSource(path)
+    src.decode_within(FrameNeeds(width=32, long_side=40, short_side=20))
+    small = [f.rgb for f in src]
+    full = [f.rgb for f in VideoSource(path)]
+    assert small[0].shape == (30, 40, 3) and full[0].shape == (96, 128, 3)
+    shrunk = cv2.resize(full[1], (40, 30), interpolation=cv2.INTER_AREA).astype(int)
+    assert np.abs(small[1].astype(int) - shrunk).mean() < 3  # the same picture, area-filtered
 
 
 def test_corrupt_video_packet_is_skipped_and_the_stream_goes_on(tmp_path, make_video):
