@@ -225,6 +225,26 @@ def test_a_single_frame_off_the_path_is_found_but_a_sharp_turn_is_not():
     assert off_the_path(walk(centres), numbers, set(range(30)), speed=0.3) == [22]
 
 
+def test_an_overlay_that_stays_still_is_told_from_a_pan_across_a_far_skyline():
+    """A logo in a corner matches itself at the same pixels: a watermark. A pan moves every match by one
+    translation (what COLMAP's own watermark test also flags), and a camera at rest keeps its matches
+    still all over the frame: neither is one."""
+    from reloc.label.sfm.match import OVERLAY_RATIO, overlay_fraction
+
+    rng = np.random.default_rng(0)
+    size = (480, 270)
+    logo = rng.uniform([400, 220], [470, 265], (40, 2))
+    scene = rng.uniform([60, 60], [420, 210], (10, 2))
+    a = np.vstack([logo, scene])
+    b = np.vstack([logo + rng.normal(0, 0.2, logo.shape), scene + [25.0, 3.0]])
+    assert overlay_fraction(a, b, size, size) >= OVERLAY_RATIO
+    border = np.vstack([rng.uniform([0, 0], [480, 30], (40, 2)), rng.uniform([0, 240], [480, 270], (40, 2))])
+    assert overlay_fraction(border, border + [30.0, 0.0], size, size) == 0  # a pan along the skyline
+    still = rng.uniform([0, 0], size, (200, 2))
+    assert overlay_fraction(still, still, size, size) < OVERLAY_RATIO  # a camera at rest
+    assert overlay_fraction(np.zeros((0, 2)), np.zeros((0, 2)), size, size) == 0
+
+
 def test_sharpest_frame_of_each_window_is_kept(rooftop):
     sharp = cv2.cvtColor(cv2.imread(str(rooftop / "images" / "frame_00050.png")), cv2.COLOR_BGR2RGB)
     blurred = cv2.GaussianBlur(sharp, (9, 9), 3)

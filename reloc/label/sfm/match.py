@@ -6,6 +6,8 @@ import os
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
+import numpy as np
+
 from reloc.colmap import load_pycolmap
 from reloc.label.sfm import SfmOptions, chunks
 from reloc.label.sfm.workers import run_chunks, worker_count
@@ -18,6 +20,7 @@ def _matching_options(opts: SfmOptions):
     verification = pycolmap.TwoViewGeometryOptions()
     verification.min_num_inliers = opts.min_num_matches
     verification.ransac.random_seed = opts.seed
+    verification.detect_watermark = False  # mark_overlays instead
     return matching, verification
 
 
@@ -40,6 +43,53 @@ def _match(database: Path, pairs: Sequence[tuple[str, str]], work_dir: Path, opt
     pycolmap.match_image_pairs(str(database), matching_options=matching, pairing_options=pairing,
                                verification_options=verification, device=pycolmap.Device.cpu)
     pairs_file.unlink(missing_ok=True)
+    mark_overlays(database, pairs)
+
+
+# COLMAP's watermark test (most of a pair's inliers near the border, all moved by one translation) also
+# flags a camera panning across a far skyline: 50 of the rooftop walk's 2,836 pairs, among them the only
+# links of its first stairs to the rest (frames 16-18 with 19), which global mapping then placed at 0.73x
+# the walk's scale (1.31 % RMSE; 0.71 % without the test). An overlay burned into a video (a logo, a
+# timestamp) does not move at all: that is what is flagged here, with COLMAP's border and ratio. No pair
+# of the rooftop walk, the rooftop video or the development captures has more than 40 % of such inliers.
+OVERLAY_BORDER = 0.1  # of the image diagonal
+OVERLAY_RATIO = 0.7  # of the pair's inliers
+OVERLAY_STILL_PX = 1.0
+
+
+def overlay_fraction(xy_a: np.ndarray, xy_b: np.ndarray, size_a: tuple[int, int], size_b: tuple[int, int]) -> float:
+    """The fraction of a pair's matched pixels (``xy_a[k]`` with ``xy_b[k]``) that stay still within the
+    border of both images (``size``: w, h)."""
+    def near_border(xy, size):
+        w, h = size
+        b = OVERLAY_BORDER * np.hypot(w, h)
+        return (xy[:, 0] < b) | (xy[:, 1] < b) | (xy[:, 0] > w - b) | (xy[:, 1] > h - b)
+
+    still = np.linalg.norm(xy_a - xy_b, axis=1) < OVERLAY_STILL_PX
+    return float(np.mean(still & near_border(xy_a, size_a) & near_border(xy_b, size_b))) if len(xy_a) else 0.0
+
+
+def mark_overlays(database: Path, pairs: Sequence[tuple[str, str]]) -> None:
+    """Mark each verified pair of ``pairs`` whose inliers are mostly an overlay (``overlay_fraction``) as
+    a watermark, which mapping ignores."""
+    pycolmap = load_pycolmap()
+    watermark = pycolmap.TwoViewGeometryConfiguration.WATERMARK
+    with pycolmap.Database.open(str(database)) as db:
+        images = {im.name: im for im in db.read_all_images()}
+        for a, b in pairs:
+            ia, ib = images[a], images[b]
+            if not db.exists_two_view_geometry(ia.image_id, ib.image_id):
+                continue
+            geometry = db.read_two_view_geometry(ia.image_id, ib.image_id)
+            m = np.asarray(geometry.inlier_matches)
+            if len(m) == 0:
+                continue
+            ca, cb = db.read_camera(ia.camera_id), db.read_camera(ib.camera_id)
+            xy_a = db.read_keypoints(ia.image_id)[m[:, 0], :2]
+            xy_b = db.read_keypoints(ib.image_id)[m[:, 1], :2]
+            if overlay_fraction(xy_a, xy_b, (ca.width, ca.height), (cb.width, cb.height)) >= OVERLAY_RATIO:
+                geometry.config = watermark
+                db.update_two_view_geometry(ia.image_id, ib.image_id, geometry)
 
 
 def _copy_matches(source, target, pairs: Sequence[tuple[str, str]]) -> None:
