@@ -4,10 +4,9 @@ Preprocessing and inference are the evaluation's own: each frame is one ``Predic
 whose ``Prediction`` carries the pose, the feature and the preprocess and model times (tests/test_run.py
 checks that the poses equal reloc.evaluate's), whatever backend runs the model.
 
-Offline, two threads: the reader decodes, preprocesses, runs the model and encodes the recording's image
-one frame ahead of the main thread, which refines, filters and records (ONNX Runtime, torch, PyAV and
-OpenCV release the GIL, so on two cores the model overlaps the refinement). Each frame's result does not
-depend on that overlap.
+Offline, two threads: the reader decodes, preprocesses and runs the model one frame ahead of the main
+thread, which refines, filters and records (ONNX Runtime, torch, PyAV and OpenCV release the GIL, so on
+two cores the model overlaps the refinement). Each frame's result does not depend on that overlap.
 
 Live (``live=True``): the reader delivers the frames at their own times (a file is paced) and keeps only
 the newest; the main thread runs the model on it (a model thread of its own was slower on two cores:
@@ -32,7 +31,7 @@ from reloc.posenet.predict import Prediction, Predictor
 from reloc.stream.pose_filter import FeatureConfidence, FilterConfig, PoseFilter, ReplayingFilter
 from reloc.stream.pose_filter import posenet_noise as noise_of
 from reloc.stream.prefetch import NewestOnly, Prefetcher
-from reloc.stream.recording import RecordedImage, Recorder, RecordingWriteError
+from reloc.stream.recording import Recorder, RecordingWriteError
 from reloc.stream.refine import Refiner
 from reloc.stream.sources import Source, SourceFrame, paced
 from reloc.stream.timing import StageTimer
@@ -151,7 +150,7 @@ class StreamLoop:
             with DeferredInterrupt() as interrupt:
                 while not interrupt.requested:
                     t0 = time.perf_counter()
-                    frame, prediction, image = next(iterator, (None,) * 3) if not self.live else self._newest(iterator)
+                    frame, prediction = next(iterator, (None, None)) if not self.live else self._newest(iterator)
                     if frame is None:
                         break
                     bar.update(1)
@@ -163,7 +162,7 @@ class StreamLoop:
                         continue
                     new_segment = previous_time is None or not (0 < frame.time_s - previous_time <= gap_s)
                     previous_time = frame.time_s
-                    self._process(frame, prediction, image, new_segment, source, result, t0)
+                    self._process(frame, prediction, new_segment, source, result, t0)
             result.interrupted = interrupt.requested
         except KeyboardInterrupt:  # a second Ctrl-C, or one outside the main thread
             result.interrupted = True
@@ -180,11 +179,10 @@ class StreamLoop:
             source.close()
         return result
 
-    def _newest(self, frames) -> tuple[SourceFrame | None, Prediction | None, None]:
-        """Live: the newest frame and its prediction, made here (a dropped frame costs no inference); its
-        recorded image is made when it is recorded."""
+    def _newest(self, frames) -> tuple[SourceFrame | None, Prediction | None]:
+        """Live: the newest frame and its prediction, made here (a dropped frame costs no inference)."""
         frame = next(frames, None)
-        return frame, None if frame is None else self._predict(frame), None
+        return frame, None if frame is None else self._predict(frame)
 
     def _count_dropped(self, dropped: list[tuple[int, float]], result: StreamResult) -> None:
         """Live: the frames the reader dropped since the last call, in the result and the recording."""
@@ -195,12 +193,9 @@ class StreamLoop:
                                    index, time_s)
 
     def _predicted(self, frames: Source):
-        """(frame, PoseNet's prediction, the recording's image), or (frame, None, None) for a frame that
-        could not be read: the reader thread's share of the work, everything that needs no earlier pose."""
+        """(frame, PoseNet's prediction), or (frame, None) for a frame that could not be read."""
         for frame in frames:
-            prediction = self._predict(frame)
-            image = None if prediction is None or self.recorder is None else self.recorder.encode(frame.rgb)
-            yield frame, prediction, image
+            yield frame, self._predict(frame)
 
     def _predict(self, frame: SourceFrame) -> Prediction | None:
         return None if frame.rgb is None else self.predictor.predict_center([frame.rgb])[0]
@@ -210,14 +205,12 @@ class StreamLoop:
         if self.recorder is not None:
             self.recorder.warn(message, frame.index, frame.time_s)
 
-    def _process(self, frame: SourceFrame, prediction: Prediction, image: RecordedImage | None, new_segment: bool,
-                 source: Source, result: StreamResult, t0: float) -> None:
+    def _process(self, frame: SourceFrame, prediction: Prediction, new_segment: bool, source: Source,
+                 result: StreamResult, t0: float) -> None:
         timer = result.timer
         timer.add("decode", frame.decode_ms)
         timer.add("preprocess", prediction.timings["preprocess"])
         timer.add("model", prediction.timings["model"])
-        if image is not None:
-            timer.add("encode", image.encode_ms)
         raw = prediction.pose
         intrinsics = frame.intrinsics or source.intrinsics
         refined = None
@@ -246,8 +239,8 @@ class StreamLoop:
                 if new_segment:
                     self.recorder.break_trajectories()
                 errors = frame_errors(frame.truth, raw=raw, refined=refined_pose, filtered=filtered)
-                self.recorder.log_frame(frame.index, frame.time_s, frame.rgb if image is None else image, raw,
-                                        filtered, frame.truth, errors, intrinsics)
+                self.recorder.log_frame(frame.index, frame.time_s, frame.rgb, raw, filtered, frame.truth, errors,
+                                        intrinsics)
                 if refined is not None:
                     self.recorder.log_refinement(frame.index, frame.time_s, refined, frame.rgb.shape)
         timer.add("total", 1000 * (time.perf_counter() - (t0 if frame.arrival is None else frame.arrival)))

@@ -26,7 +26,6 @@ Timelines: ``frame`` (the frame's number in its source) and ``video_time`` (the 
 
 from __future__ import annotations
 
-import time
 import uuid
 from dataclasses import dataclass
 from pathlib import Path
@@ -142,16 +141,6 @@ def jpeg(rgb: np.ndarray, quality: int) -> bytes:
     if not ok:
         raise ValueError("JPEG encoding failed")
     return buf.tobytes()
-
-
-@dataclass(frozen=True)
-class RecordedImage:
-    """A frame as the recording logs it: JPEG bytes of the frame at the recorded size."""
-
-    jpeg: bytes
-    width: int
-    height: int
-    encode_ms: float
 
 
 def fit_long_side(rgb: np.ndarray, size: int) -> np.ndarray:
@@ -271,24 +260,14 @@ class Recorder:
         self.rec.set_time(TIMELINE_FRAME, sequence=frame_index)
         self.rec.set_time(TIMELINE_TIME, duration=time_s)
 
-    def encode(self, rgb: np.ndarray) -> RecordedImage:
-        """The frame shrunk to the recorded size and JPEG-encoded: no state of the recording is touched, so
-        the stream's reader thread does it beside the main thread's refinement (offline)."""
-        t0 = time.perf_counter()
-        image = fit_long_side(rgb, self.record_size)
-        encoded = jpeg(image, self.jpeg_quality)
-        return RecordedImage(encoded, image.shape[1], image.shape[0], 1000 * (time.perf_counter() - t0))
-
-    def log_frame(self, frame_index: int, time_s: float, image: RecordedImage | np.ndarray, raw: Pose,
-                  filtered: Pose | None, truth: Pose | None, errors: dict[str, float],
-                  intrinsics: Intrinsics | None) -> None:
-        """One processed frame: camera pose + image (RGB, or already ``encode``-d), trajectory segments, errors."""
+    def log_frame(self, frame_index: int, time_s: float, rgb: np.ndarray, raw: Pose, filtered: Pose | None,
+                  truth: Pose | None, errors: dict[str, float], intrinsics: Intrinsics | None) -> None:
+        """One processed frame: camera pose + image, trajectory segments, errors."""
         self._set_time(frame_index, time_s)
         log = self.rec.log
         self.check_output(frame_index)
-        if not isinstance(image, RecordedImage):
-            image = self.encode(image)
-        w, h = image.width, image.height
+        image = fit_long_side(rgb, self.record_size)
+        h, w = image.shape[:2]
         if self._pinhole_size != (w, h):  # once, or when the frame size changes
             plane = 0.05 * self.scene.extent
             k = intrinsics or self.scene.intrinsics
@@ -296,8 +275,9 @@ class Recorder:
             log(TRUTH_CAMERA, pinhole(k, w, h, plane, color=COLORS["ground_truth"]))
             self._pinhole_size = (w, h)
         log(CAMERA, transform(filtered or raw))
-        self._recent_bytes = [*self._recent_bytes[-self._frames_per_second + 1:], len(image.jpeg)]
-        log(IMAGE, rr.EncodedImage(contents=image.jpeg, media_type="image/jpeg"))
+        encoded = jpeg(image, self.jpeg_quality)
+        self._recent_bytes = [*self._recent_bytes[-self._frames_per_second + 1:], len(encoded)]
+        log(IMAGE, rr.EncodedImage(contents=encoded, media_type="image/jpeg"))
         for kind, pose in {"raw": raw, "filtered": filtered, "ground_truth": truth}.items():
             if pose is not None:
                 self._segment(kind, pose.position)

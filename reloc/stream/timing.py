@@ -11,11 +11,10 @@ from contextlib import contextmanager
 import numpy as np
 
 # The pipeline's stages, in data-flow order. Offline, "total" is one frame's wall time in the main thread's
-# loop, the wait for the reader included; "decode", "preprocess", "model" and "encode" (the recording's
-# JPEG) run in the reader thread (one frame ahead), overlapping "refine", "filter" and "record". Live,
-# "total" is the latency a user sees: from the frame's arrival to its pose's output (the model runs in
-# the main thread then, and the JPEG is made in "record").
-STAGES = ("decode", "preprocess", "model", "encode", "refine", "filter", "record", "total")
+# loop, the wait for the reader included; "decode", "preprocess" and "model" run in the reader thread (one
+# frame ahead), overlapping "refine", "filter" and "record". Live, "total" is the latency a user sees: from
+# the frame's arrival to its pose's output (the model runs in the main thread then).
+STAGES = ("decode", "preprocess", "model", "refine", "filter", "record", "total")
 
 
 class StageTimer:

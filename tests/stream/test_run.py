@@ -98,7 +98,7 @@ def test_video_with_ground_truth_end_to_end(scene, model, tmp_path, capsys):
     assert s["frames"] == 30 and s["dropped"] == 0 and s["fps"] > 0
     assert s["refine"] == "map" and sum(s["source_share"].values()) == pytest.approx(1.0)
     assert s["position_median_posenet_filtered"] is not None and s["position_median_refined"] is not None
-    assert set(s["latency_ms"]) == {"decode", "preprocess", "model", "encode", "refine", "filter", "record", "total"}
+    assert set(s["latency_ms"]) == {"decode", "preprocess", "model", "refine", "filter", "record", "total"}
     assert all(set(v) == {"p50", "p95", "p99", "max"} for v in s["latency_ms"].values())
     assert s["live"] is False and s["frames_late_dropped"] == 0
     assert s["map_fix_age_ms"] is None or s["map_fix_age_ms"]["p50"] >= 0
