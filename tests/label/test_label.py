@@ -245,6 +245,35 @@ def test_an_overlay_that_stays_still_is_told_from_a_pan_across_a_far_skyline():
     assert overlay_fraction(np.zeros((0, 2)), np.zeros((0, 2)), size, size) == 0
 
 
+def test_a_pair_whose_matches_are_a_still_overlay_is_marked_and_the_others_are_not(small_walk, tmp_path):
+    """In a copy of a real database, one pair's matched keypoints are moved onto the same pixels along the
+    top border in both frames (a burned-in caption): that pair alone becomes a watermark."""
+    import pycolmap
+
+    from reloc.label.sfm.match import mark_overlays
+
+    out, _ = small_walk
+    database = shutil.copy(out / "database.db", tmp_path / "database.db")
+    with pycolmap.Database.open(str(database)) as db:
+        names = {im.image_id: im.name for im in db.read_all_images()}
+        pair_ids, geometries = db.read_two_view_geometries()
+        verified = [(pycolmap.pair_id_to_image_pair(p), g) for p, g in zip(pair_ids, geometries)
+                    if len(g.inlier_matches) >= 15]
+        (a, b), geometry = verified[0]
+        m = np.asarray(geometry.inlier_matches)
+        caption = np.c_[np.linspace(5, 300, len(m)), np.full(len(m), 3.0)]
+        for image_id, column in ((a, 0), (b, 1)):
+            keypoints = np.array(db.read_keypoints(image_id))
+            keypoints[m[:, column], :2] = caption
+            db.update_keypoints(image_id, keypoints)
+    pairs = [(names[i], names[j]) for (i, j), _ in verified]
+    mark_overlays(database, pairs)
+    with pycolmap.Database.open(str(database)) as db:
+        marked = [(i, j) for (i, j), _ in verified
+                  if db.read_two_view_geometry(i, j).config == pycolmap.TwoViewGeometryConfiguration.WATERMARK]
+    assert marked == [(a, b)]
+
+
 def test_sharpest_frame_of_each_window_is_kept(rooftop):
     sharp = cv2.cvtColor(cv2.imread(str(rooftop / "images" / "frame_00050.png")), cv2.COLOR_BGR2RGB)
     blurred = cv2.GaussianBlur(sharp, (9, 9), 3)

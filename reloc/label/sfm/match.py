@@ -76,6 +76,14 @@ def mark_overlays(database: Path, pairs: Sequence[tuple[str, str]]) -> None:
     watermark = pycolmap.TwoViewGeometryConfiguration.WATERMARK
     with pycolmap.Database.open(str(database)) as db:
         images = {im.name: im for im in db.read_all_images()}
+        seen: dict[int, tuple[np.ndarray, tuple[int, int]]] = {}  # a frame is in many pairs of a chunk
+
+        def keypoints_and_size(image) -> tuple[np.ndarray, tuple[int, int]]:
+            if image.image_id not in seen:
+                camera = db.read_camera(image.camera_id)
+                seen[image.image_id] = db.read_keypoints(image.image_id)[:, :2], (camera.width, camera.height)
+            return seen[image.image_id]
+
         for a, b in pairs:
             ia, ib = images[a], images[b]
             if not db.exists_two_view_geometry(ia.image_id, ib.image_id):
@@ -84,10 +92,8 @@ def mark_overlays(database: Path, pairs: Sequence[tuple[str, str]]) -> None:
             m = np.asarray(geometry.inlier_matches)
             if len(m) == 0:
                 continue
-            ca, cb = db.read_camera(ia.camera_id), db.read_camera(ib.camera_id)
-            xy_a = db.read_keypoints(ia.image_id)[m[:, 0], :2]
-            xy_b = db.read_keypoints(ib.image_id)[m[:, 1], :2]
-            if overlay_fraction(xy_a, xy_b, (ca.width, ca.height), (cb.width, cb.height)) >= OVERLAY_RATIO:
+            (xy_a, size_a), (xy_b, size_b) = keypoints_and_size(ia), keypoints_and_size(ib)
+            if overlay_fraction(xy_a[m[:, 0]], xy_b[m[:, 1]], size_a, size_b) >= OVERLAY_RATIO:
                 geometry.config = watermark
                 db.update_two_view_geometry(ia.image_id, ib.image_id, geometry)
 
