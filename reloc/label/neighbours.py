@@ -1,7 +1,8 @@
 """What the matches of frames near in time say about a model, on time-ordered input (``reloc.label``):
 
     chain model (pairs of frames <= window apart) ──verify_long_range_pairs──► loop closures and other
-        long-range pairs whose relative pose contradicts the chain are deleted from the database
+        long-range pairs whose relative pose contradicts the chain are deleted from the database, unless
+        the full model confirms them (rotation_gaps: its rotation against the pair's own matches)
     mapped model ──disagreements_with_neighbours──► consecutive frames whose relative rotation
         contradicts the one their own matches give: a fold (then mapped again, see ``reloc.label``)
     mapped model ──confirmed_steps──► steps beyond a walking camera's bounds that the two frames' own
@@ -27,11 +28,11 @@ from reloc.label.sequence import Step, ordered_poses
 from reloc.label.sfm.match import verified_name_pairs
 
 
-def _pose_from_pair(chain, source, target_camera, keypoints: np.ndarray, matches: np.ndarray,
+def _pose_from_pair(chain, observed: np.ndarray, target_camera, keypoints: np.ndarray, matches: np.ndarray,
                     min_inliers: int) -> Pose | None:
     """The target frame's pose in the chain model from one pair's matches: the target keypoints matched
-    to source keypoints that observe chain points, by PnP. None when too few support it."""
-    observed = observed_point_ids(source)
+    to source keypoints that observe chain points (``observed``: the source's ``observed_point_ids``),
+    by PnP. None when too few support it."""
     ids = observed[matches[:, 0]]
     keep = ids >= 0
     if keep.sum() < min_inliers:
@@ -50,6 +51,12 @@ def _pose_from_pair(chain, source, target_camera, keypoints: np.ndarray, matches
 # between 20 and 45°), below the look-alikes of a symmetric object (a quarter turn apart on the orbit)
 CHAIN_CONTRADICTION_DEG = 45.0
 
+# ... but such pairs stay when the full model, plausible at every step, turns between the two frames within
+# this of the rotation the pair's own matches give: rooftop's right pairs 45-61° off the chain were
+# 0.2-5.3° off the full model; fox's look-alike 31.3° (a full model that did not follow it). One that
+# followed Beer.mp4's look-alikes (0.2-42°) broke steps, and is refused for them (pipeline.full_model_confirms)
+LONG_RANGE_CONFIRM_DEG = 10.0
+
 
 def verify_long_range_pairs(database: Path, chains: Sequence, order: Sequence[str], window: int,
                             max_rotation_deg: float = CHAIN_CONTRADICTION_DEG, min_inliers: int = 15) -> dict:
@@ -66,6 +73,7 @@ def verify_long_range_pairs(database: Path, chains: Sequence, order: Sequence[st
     position = {n: k for k, n in enumerate(order)}
     piece = {im.name: (c, im) for c, chain in enumerate(chains) for im in chain.images.values() if im.has_pose}
     checked, removed, unverifiable, between = 0, [], [], 0
+    observed = {}  # name -> observed_point_ids: each frame is the source of many pairs
     with pycolmap.Database.open(str(database)) as db:
         names = {im.image_id: im.name for im in db.read_all_images()}
         pair_ids, geometries = db.read_two_view_geometries()
@@ -85,7 +93,9 @@ def verify_long_range_pairs(database: Path, chains: Sequence, order: Sequence[st
             for src, dst, m in ((na, nb, matches), (nb, na, matches[:, ::-1])):
                 target = piece[dst][1]
                 keypoints = np.asarray(db.read_keypoints(target.image_id))
-                placed = _pose_from_pair(chain, piece[src][1], chain.cameras[target.camera_id], keypoints, m,
+                if src not in observed:
+                    observed[src] = observed_point_ids(piece[src][1])
+                placed = _pose_from_pair(chain, observed[src], chain.cameras[target.camera_id], keypoints, m,
                                          min_inliers)
                 if placed is None:
                     continue
@@ -100,7 +110,7 @@ def verify_long_range_pairs(database: Path, chains: Sequence, order: Sequence[st
                 removed.append({"pair": [na, nb], "rotation_deg": round(worst[0], 1),
                                 "offset": round(worst[1], 4)})
     return {"window": window, "checked": checked, "contradicted": len(removed),
-            "unverifiable_kept": len(unverifiable), "between_pieces_kept": between, "removed_pairs": removed,
+            "unverifiable_kept": len(unverifiable), "between_pieces_kept": between, "contradicted_pairs": removed,
             "unverifiable_pairs": unverifiable,
             "chain_pieces": [c.num_reg_images() for c in chains]}
 
@@ -138,26 +148,32 @@ def neighbour_pairs(database: Path, rec, order: Sequence[str], min_inliers: int,
     from camera a to camera b (cam_b_from_cam_a: rotation matrix, unit translation) from the pair's own
     matches alone (essential matrix, or the homography where the pair is planar or a pure rotation) with
     the model's calibrated cameras; None when no pose is found."""
+    registered = [n for n in order if (im := rec.find_image_with_name(n)) is not None and im.has_pose]
+    pairs = [p for p in pairwise(registered) if only is None or p in only]
+    return pair_measures(database, rec, pairs, min_inliers)
+
+
+def pair_measures(database: Path, rec, pairs: Sequence[tuple[str, str]], min_inliers: int):
+    """``(a, b, measure)`` as :func:`neighbour_pairs` gives, for any ``pairs`` of frames registered in
+    ``rec`` with ``min_inliers`` verified matches (the others are skipped)."""
     pycolmap = load_pycolmap()
-    ordered = [(n, rec.find_image_with_name(n)) for n in order]
-    ordered = [(n, im) for n, im in ordered if im is not None and im.has_pose]
-    last = {}  # the keypoints of the previous pair's second frame, this pair's first
+    last = {}  # the keypoints of the previous pair's frames: consecutive pairs share one
     with pycolmap.Database.open(str(database)) as db:
         ids = {im.name: im.image_id for im in db.read_all_images()}
-        for (a, image_a), (b, image_b) in pairwise(ordered):
-            if only is not None and (a, b) not in only:
+        for a, b in pairs:
+            image_a, image_b = rec.find_image_with_name(a), rec.find_image_with_name(b)
+            if image_a is None or image_b is None or not (image_a.has_pose and image_b.has_pose):
                 continue
             if not db.exists_two_view_geometry(ids[a], ids[b]):
                 continue
             matches = db.read_two_view_geometry(ids[a], ids[b]).inlier_matches
             if matches is None or len(matches) < min_inliers:
                 continue
-            xy_a, xy_b = (last[n] if n in last else
-                          np.ascontiguousarray(db.read_keypoints(ids[n])[:, :2], dtype=np.float64)
-                          for n in (a, b))
-            last = {b: xy_b}
+            xy = {n: last[n] if n in last else
+                  np.ascontiguousarray(db.read_keypoints(ids[n])[:, :2], dtype=np.float64) for n in (a, b)}
+            last = xy
             cameras = rec.cameras[image_a.camera_id], rec.cameras[image_b.camera_id]
-            yield a, b, _motion_measure(cameras, xy_a, xy_b, np.ascontiguousarray(matches, dtype=np.uint32))
+            yield a, b, _motion_measure(cameras, xy[a], xy[b], np.ascontiguousarray(matches, dtype=np.uint32))
 
 
 def _motion_measure(cameras, xy_a: np.ndarray, xy_b: np.ndarray, matches: np.ndarray):
@@ -232,6 +248,23 @@ CONFIRM_ROTATION_DEG = 5.0
 CONFIRM_DIRECTION_DEG = 20.0
 
 
+def rotation_gaps(database: Path, rec, pairs: Sequence[tuple[str, str]], min_inliers: int,
+                  tries: int = ROTATION_TRIES) -> dict[tuple[str, str], float]:
+    """For each of ``pairs`` that ``rec`` registers both frames of: the angle between the model's
+    relative rotation and the one the pair's own matches give (the smallest over ``tries`` estimates);
+    pairs with no estimate are left out."""
+    poses = {im.name: camera_pose(im) for im in rec.images.values() if im.has_pose}
+    out = {}
+    for a, b, measure in pair_measures(database, rec, pairs, min_inliers):
+        ours, _ = model_motion(poses[a], poses[b])
+        for seed in range(tries):
+            measured = measure(seed)
+            if measured is not None:
+                angle = _angle_deg(ours, measured[0])
+                out[a, b] = min(out.get((a, b), angle), angle)
+    return out
+
+
 def confirmed_steps(database: Path, rec, order: Sequence[str], steps: Sequence[Step], min_inliers: int,
                     tries: int = ROTATION_TRIES) -> set[tuple[str, str]]:
     """The ``steps`` (between consecutive registered frames of ``order``) whose motion in ``rec`` agrees
@@ -257,4 +290,4 @@ def confirmed_steps(database: Path, rec, order: Sequence[str], steps: Sequence[S
 def contradicted_pairs(verdict: dict) -> list[tuple[str, str]]:
     """The pairs (image names) a verdict of :func:`verify_long_range_pairs` found contradicted: to delete
     from the database before mapping (``database.delete_pairs``)."""
-    return [tuple(r["pair"]) for r in verdict["removed_pairs"]]
+    return [tuple(r["pair"]) for r in verdict["contradicted_pairs"]]

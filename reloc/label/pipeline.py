@@ -7,7 +7,7 @@ poses become a dataset folder that ``reloc.train`` and ``reloc.evaluate`` open d
     loop closures by retrieval on the scene's own visual words; a folder of <= 50 photos: every pair)
     ─► matching
     [time-ordered: the chain model (frames <= chain_window apart mapped alone) ─► the long-range pairs
-     it contradicts deleted]
+     it contradicts deleted, unless the full model (mapped beside it) is plausible and confirms them]
     ─► focal length from the view graph ─► global mapping (largest model kept; smaller ones joined to it
     where the points they share agree on a similarity)
     [time-ordered: stretched runs and frames that jump away from their neighbours dropped ─► grown back
@@ -322,6 +322,11 @@ class Checks:
     implausible_steps: list[dict] = field(default_factory=list)
     consistent: bool = True
 
+    def forget_repair(self, tag: str) -> None:
+        """Drop what the repair of pass ``tag`` found: its model was not kept."""
+        self.pieces_merged.pop(tag, None)
+        self.stretched_runs_regrown.pop(tag, None)
+
     def as_report(self) -> dict:
         report = {"time_ordered": self.time_ordered, "order": self.order}
         optional = {"consecutive_overlap": self.consecutive_overlap,
@@ -507,8 +512,9 @@ def refold(run: Labelling, db: Path, chain: ChainModel, folds: list) -> tuple[Ma
 def map_with_checks(run: Labelling, db: Path, tag: str = "") -> tuple[Mapped, list]:
     """Map and repair. On time-ordered input the chain model (the near neighbours alone) is mapped and
     judges the long-range pairs in one process while the full model is mapped in another, on a copy of
-    the database: where the chain contradicts no pair (rooftop: none of 1,181) that model stands, else it
-    is stopped and the full model mapped without the contradicted pairs. Where the model folds, it is
+    the database. Where the chain contradicts no pair (rooftop: none of 1,181) that model stands; where
+    it does, the full model stands only if it confirms them (:func:`confirmed_full_model`: then the chain
+    drifted, not the pairs), else the full model is mapped without them. Where the model folds, it is
     mapped once more from the checked pairs. Returns the pass and the folds left."""
     if not run.checks.time_ordered:
         return map_and_repair(run, db, run.work / "models", tag), []
@@ -527,23 +533,25 @@ def map_with_checks(run: Labelling, db: Path, tag: str = "") -> tuple[Mapped, li
             verdict = pool.submit(chain_verdict, snapshot, chain_db, run.images, run.work / "chain", o,
                                   run.names, run.cfg.chain_window).result()
             pool.shutdown()
-        if verdict["contradicted"]:  # the guess mapped pairs that must go: stop it, map without them
+        contradicted = neighbours.contradicted_pairs(verdict)
+        try:
+            models = full_model(run, guess, answer, guess_db, tag)
+        except SfmError:
+            if not contradicted:
+                raise
+            models = None  # mapped again without the contradicted pairs below
+        if models is None:
+            mapped = None
+        elif contradicted:
+            mapped = confirmed_full_model(run, guess_db, models, verdict, tag)
+        else:
+            mapped = Mapped(models[0], models, repair(run, guess_db, models[0], models, tag))
+        if mapped is not None:  # the guess is the model; its database (calibrated by the mapping) the database
+            os.replace(guess_db, db)
+        else:  # the guess mapped pairs that must go: map without them
             guess.kill()  # SIGKILL: glog would print a stack trace on SIGTERM; its database is a copy
-            database.delete_pairs(db, neighbours.contradicted_pairs(verdict))
+            database.delete_pairs(db, contradicted)
             mapped = map_and_repair(run, db, run.work / "models_screened", f"{tag}/screened")
-        else:  # the guess is the model: its database (calibrated by the mapping) becomes the database
-            with run.stages.stage(f"mapping{tag}", len(run.names), "image") as bar:
-                while not answer.poll(1.0):
-                    if not guess.is_alive():
-                        raise SfmError(f"global mapping stopped (exit code {guess.exitcode})")
-                failure = answer.recv()
-                guess.join()
-                if failure:
-                    raise SfmError(failure)
-                os.replace(guess_db, db)
-                models = read_models(run.work / "models", db)
-                bar.update(models[0].num_reg_images())
-            mapped = Mapped(models[0], models, repair(run, db, models[0], models, tag))
     finally:
         pool.shutdown(cancel_futures=True)
         if guess.is_alive():
@@ -551,12 +559,56 @@ def map_with_checks(run: Labelling, db: Path, tag: str = "") -> tuple[Mapped, li
         guess.join()
     unverifiable = verdict.pop("unverifiable_pairs")  # too many names for label.json
     run.checks.long_range_pairs = verdict
+    if verdict.get("kept_by_full_model"):
+        return mapped, []  # no fold: confirmed_full_model checked every step
     chain = ChainModel(read_models(run.work / "chain", chain_db), chain_db, unverifiable)
     with run.stages.stage(f"checks{tag}", None, "model"):
         folds = neighbours.disagreements_with_neighbours(db, mapped.model, run.names, o.min_num_matches)
     if folds and chain.models[0].num_reg_images() >= mapped.model.num_reg_images():
         return refold(run, db, chain, folds)
     return mapped, []
+
+
+def full_model(run: Labelling, guess, answer, guess_db: Path, tag: str) -> list:
+    """The models (largest first) the process ``guess`` maps from ``guess_db`` (``answer``: its pipe), once
+    it is done. SfmError where the mapping failed."""
+    with run.stages.stage(f"mapping{tag}", len(run.names), "image") as bar:
+        while not answer.poll(1.0):
+            if not guess.is_alive():
+                raise SfmError(f"global mapping stopped (exit code {guess.exitcode})")
+        failure = answer.recv()
+        guess.join()
+        if failure:
+            raise SfmError(failure)
+        models = read_models(run.work / "models", guess_db)
+        bar.update(models[0].num_reg_images())
+    return models
+
+
+def confirmed_full_model(run: Labelling, guess_db: Path, models: list, verdict: dict, tag: str) -> Mapped | None:
+    """The full model (mapped with every pair), repaired, where it confirms the long-range pairs the chain
+    contradicts: it turns between the two frames of each pair within neighbours.LONG_RANGE_CONFIRM_DEG of
+    the rotation the pair's own matches give, and, repaired, every step of it is plausible and in accord
+    with the neighbours' own matches. Then the chain drifted (rooftop: right pairs 45-61° off the chain);
+    a look-alike the model did not follow is far from its own rotation (fox: 31°), and one it followed
+    breaks steps (Beer.mp4). Else None (not repaired where the rotations disagree). ``verdict`` records each
+    pair's angle and whether the pairs were kept."""
+    pairs = neighbours.contradicted_pairs(verdict)
+    gaps = neighbours.rotation_gaps(guess_db, models[0], pairs, run.cfg.sfm.min_num_matches)
+    for record, pair in zip(verdict["contradicted_pairs"], pairs):
+        record["full_model_against_own_deg"] = round(gaps[pair], 1) if pair in gaps else None
+    verdict["kept_by_full_model"] = False
+    if not all(gaps.get(p, float("inf")) <= neighbours.LONG_RANGE_CONFIRM_DEG for p in pairs):
+        return None
+    mapped = Mapped(models[0], models, repair(run, guess_db, models[0], models, tag))
+    with run.stages.stage(f"checks{tag}/full", None, "model"):
+        steps = steps_left(run, guess_db, mapped.model)
+    verdict["full_model_steps_left"] = len(steps)
+    if steps:
+        run.checks.forget_repair(tag)
+        return None
+    verdict["kept_by_full_model"] = True
+    return mapped
 
 
 def steps_left(run: Labelling, db: Path, model) -> list:

@@ -27,12 +27,24 @@ from reloc.label.__main__ import main
 from reloc.label.densify import Stretch, frame_ranges_between, time_between, troubled_stretches
 from reloc.label.keyframes import count_distinct, sharpest_per_window, sharpness, thumbnail, video_keyframes
 from reloc.label.neighbours import (
+    LONG_RANGE_CONFIRM_DEG,
     confirmed_steps,
     contradicted_pairs,
     disagreements_with_neighbours,
+    rotation_gaps,
     verify_long_range_pairs,
 )
-from reloc.label.pipeline import LabelConfig, LabelError, block_split, estimated_up, label
+from reloc.label.pipeline import (
+    Checks,
+    LabelConfig,
+    LabelError,
+    Labelling,
+    Stages,
+    block_split,
+    confirmed_full_model,
+    estimated_up,
+    label,
+)
 from reloc.label.sequence import (
     Step,
     consistent_chain,
@@ -47,6 +59,7 @@ from reloc.label.sequence import (
 from reloc.label.sfm import SfmOptions
 from reloc.label.sfm.database import chain_database, delete_pairs, with_every_verified_pair
 from reloc.label.sfm.mapping import merge_pieces, refine_lens, register_missing
+from reloc.label.sfm.match import verified_name_pairs
 from reloc.label.sfm.pairs import sequential_pairs, unique_pairs
 from reloc.stream.sources import SourceFrame
 
@@ -615,7 +628,7 @@ def test_long_range_pairs_that_contradict_the_chain_are_removed(small_walk, tmp_
     chain = pycolmap.Reconstruction(str(out / "sparse" / "0"))
     order = sorted(n for n in camera_poses(chain) if not n.startswith("test/"))
     before = verify_long_range_pairs(database, [chain], order, window=6)
-    assert before["removed_pairs"] == [] and before["checked"] >= 5  # the true pairs agree with the chain
+    assert before["contradicted_pairs"] == [] and before["checked"] >= 5  # the true pairs agree with the chain
     with pycolmap.Database.open(str(database)) as db:
         ids = {im.name: im.image_id for im in db.read_all_images()}
         far = [pycolmap.pair_id_to_image_pair(p) for p in db.read_two_view_geometries()[0]]
@@ -627,9 +640,9 @@ def test_long_range_pairs_that_contradict_the_chain_are_removed(small_walk, tmp_
     turned_in_place(chain, b, 90.0)
     result = verify_long_range_pairs(database, [chain], order, window=6)
     delete_pairs(database, contradicted_pairs(result))  # as labelling does before mapping again
-    removed = [r["pair"] for r in result["removed_pairs"]]
+    removed = [r["pair"] for r in result["contradicted_pairs"]]
     assert removed and all(b in pair for pair in removed)
-    assert all(r["rotation_deg"] == pytest.approx(90, abs=5) for r in result["removed_pairs"])
+    assert all(r["rotation_deg"] == pytest.approx(90, abs=5) for r in result["contradicted_pairs"])
     with pycolmap.Database.open(str(database)) as db:
         for a, c in removed:
             assert not db.exists_two_view_geometry(ids[a], ids[c])
@@ -653,6 +666,68 @@ def test_a_frame_turned_against_its_neighbours_own_matches_is_named(small_walk):
     assert {(s.first, s.second) for s in steps} == {(order[k - 1], b), (b, order[k + 1])}
     assert all(s.rotation_deg == pytest.approx(30, abs=3) for s in steps)
     assert "its own matches" in steps[0].describe()
+
+
+def long_range_pairs_of_the_walk(small_walk):
+    """The walk's database and model, its frames in order, its verified pairs more than 6 frames apart,
+    and the frame with most of them."""
+    import pycolmap
+
+    out, _ = small_walk
+    db = out / "database.db"
+    model = pycolmap.Reconstruction(str(out / "sparse" / "0"))
+    order = sorted(n for n in camera_poses(model) if not n.startswith("test/"))
+    position = {n: k for k, n in enumerate(order)}
+    far = [p for p in verified_name_pairs(db, 15)
+           if p[0] in position and p[1] in position and abs(position[p[0]] - position[p[1]]) > 6]
+    return db, model, order, far, max(order, key=lambda n: sum(n in pair for pair in far))
+
+
+def test_the_rotation_gap_of_a_pair_is_how_far_the_model_turns_from_the_pairs_own_matches(small_walk):
+    """A full model that keeps a long-range pair the chain contradicts must turn between its two frames as
+    the pair's own matches do: the walk's model does, for most pairs of the frame with most long-range
+    pairs (a pair that sees a plane may give a wrong rotation of its own); that frame turned 30° in place
+    is 30° further off on each of them, and the other pairs stay as they were."""
+    db, model, _, far, b = long_range_pairs_of_the_walk(small_walk)
+    before = rotation_gaps(db, model, far, min_inliers=15)
+    with_b = [p for p in before if b in p]
+    agree = [p for p in with_b if before[p] <= LONG_RANGE_CONFIRM_DEG]
+    assert len(agree) >= 3 and len(agree) >= 0.75 * len(with_b), before
+    turned_in_place(model, b, 30.0)
+    after = rotation_gaps(db, model, far, min_inliers=15)
+    assert all(after[p] == pytest.approx(30, abs=LONG_RANGE_CONFIRM_DEG) for p in agree), after
+    assert all(after[p] == pytest.approx(before[p], abs=1e-6) for p in before if b not in p)
+
+
+def test_the_full_model_keeps_the_pairs_the_chain_contradicts_only_where_it_confirms_them(small_walk, tmp_path):
+    """The chain contradicted long-range pairs: the walk's own model, plausible at every step, turns
+    between their frames as their matches do, so it stands with them. With one frame turned 30° in place
+    (as a look-alike would turn it) its pairs are ~30° off and the model is refused before any repair;
+    turned 24° (a fold, not a jump the repair takes out), the pairs of another frame still agree, but
+    the steps of the turned one break, and it is refused for them."""
+    db, model, order, far, b = long_range_pairs_of_the_walk(small_walk)
+    run = Labelling(db.parent / "images", tmp_path, order, LabelConfig(sfm=WALK_OPTIONS), Stages(),
+                    Checks(time_ordered=True, order="video"))
+
+    def agreeing_pairs_of(frame: str) -> dict:  # a verdict that contradicts them (others: see the test above)
+        gaps = rotation_gaps(db, model, [p for p in far if frame in p], min_inliers=15)
+        return {"contradicted_pairs": [{"pair": list(p)} for p, g in gaps.items() if g <= LONG_RANGE_CONFIRM_DEG]}
+
+    kept = agreeing_pairs_of(b)
+    assert len(kept["contradicted_pairs"]) >= 3
+    assert confirmed_full_model(run, db, [model], kept, "") is not None
+    assert kept["kept_by_full_model"] and kept["full_model_steps_left"] == 0
+    refused = {"contradicted_pairs": [dict(r) for r in kept["contradicted_pairs"]]}
+    turned_in_place(model, b, 30.0)
+    assert confirmed_full_model(run, db, [model], refused, "") is None
+    assert not refused["kept_by_full_model"] and "full_model_steps_left" not in refused  # not repaired
+    assert all(r["full_model_against_own_deg"] == pytest.approx(30, abs=LONG_RANGE_CONFIRM_DEG)
+               for r in refused["contradicted_pairs"])
+    turned_in_place(model, b, -6.0)
+    other = agreeing_pairs_of(next(n for n in order[::-1] if abs(order.index(n) - order.index(b)) > 2))
+    assert other["contradicted_pairs"] and all(b not in r["pair"] for r in other["contradicted_pairs"])
+    assert confirmed_full_model(run, db, [model], other, "") is None
+    assert other["full_model_steps_left"] >= 2  # the turned frame against both neighbours' own matches
 
 
 def moved(rec, name: str, offset: np.ndarray) -> None:
