@@ -54,7 +54,7 @@ CHAIN_CONTRADICTION_DEG = 45.0
 # ... but such pairs stay when the full model, plausible at every step, turns between the two frames within
 # this of the rotation the pair's own matches give: rooftop's right pairs 45-61° off the chain were
 # 0.2-5.3° off the full model; fox's look-alike 31.3° (a full model that did not follow it). One that
-# followed Beer.mp4's look-alikes (0.2-42°) broke steps, and is refused for them (pipeline.full_model_confirms)
+# followed Beer.mp4's look-alikes (0.2-42°) broke steps, and is refused for them (pipeline.confirmed_full_model)
 LONG_RANGE_CONFIRM_DEG = 10.0
 
 
@@ -148,9 +148,14 @@ def neighbour_pairs(database: Path, rec, order: Sequence[str], min_inliers: int,
     from camera a to camera b (cam_b_from_cam_a: rotation matrix, unit translation) from the pair's own
     matches alone (essential matrix, or the homography where the pair is planar or a pure rotation) with
     the model's calibrated cameras; None when no pose is found."""
-    registered = [n for n in order if (im := rec.find_image_with_name(n)) is not None and im.has_pose]
-    pairs = [p for p in pairwise(registered) if only is None or p in only]
+    pairs = [p for p in consecutive_registered(rec, order) if only is None or p in only]
     return pair_measures(database, rec, pairs, min_inliers)
+
+
+def consecutive_registered(rec, order: Sequence[str]) -> list[tuple[str, str]]:
+    """Each two frames of ``order`` that ``rec`` registers, with no registered frame between them."""
+    registered = [n for n in order if (im := rec.find_image_with_name(n)) is not None and im.has_pose]
+    return list(pairwise(registered))
 
 
 def pair_measures(database: Path, rec, pairs: Sequence[tuple[str, str]], min_inliers: int):
@@ -218,24 +223,12 @@ def disagreements_with_neighbours(database: Path, rec, order: Sequence[str], min
     truth has 19°), but not the neighbours' own rotation, which a pair of frames fixes even without
     parallax. (A chain model mapped from the neighbours alone was the referee before; on the rooftop walk
     it drifted by up to 20° and raised false alarms: docs/experiments.md.)"""
-    poses = {n: p for _, n, p in ordered_poses(rec, order)}
     position = {n: k for k, n in enumerate(order)}
-    out = []
-    for a, b, measure in neighbour_pairs(database, rec, order, min_inliers):
-        ours, _ = model_motion(poses[a], poses[b])
-        diff = None
-        for seed in range(tries):
-            measured = measure(seed)
-            if measured is None:
-                continue
-            angle = _angle_deg(ours, measured[0])
-            diff = angle if diff is None else min(diff, angle)
-            if diff <= max_rotation_deg:
-                break
-        if diff is not None and diff > max_rotation_deg:
-            out.append(Step(a, b, position[b] - position[a], diff, 0.0, max_rotation_deg, float("inf"),
-                            "differs from the rotation its own matches give by"))
-    return out
+    gaps = rotation_gaps(database, rec, consecutive_registered(rec, order), min_inliers, tries,
+                         enough=max_rotation_deg)
+    return [Step(a, b, position[b] - position[a], gap, 0.0, max_rotation_deg, float("inf"),
+                 "differs from the rotation its own matches give by")
+            for (a, b), gap in gaps.items() if gap > max_rotation_deg]
 
 
 # a step is confirmed by its own matches when the model's motion between the two frames is the one the
@@ -249,10 +242,10 @@ CONFIRM_DIRECTION_DEG = 20.0
 
 
 def rotation_gaps(database: Path, rec, pairs: Sequence[tuple[str, str]], min_inliers: int,
-                  tries: int = ROTATION_TRIES) -> dict[tuple[str, str], float]:
+                  tries: int = ROTATION_TRIES, enough: float = 0.0) -> dict[tuple[str, str], float]:
     """For each of ``pairs`` that ``rec`` registers both frames of: the angle between the model's
-    relative rotation and the one the pair's own matches give (the smallest over ``tries`` estimates);
-    pairs with no estimate are left out."""
+    relative rotation and the one the pair's own matches give (the smallest over ``tries`` estimates,
+    stopping at the first within ``enough``); pairs with no estimate are left out."""
     poses = {im.name: camera_pose(im) for im in rec.images.values() if im.has_pose}
     out = {}
     for a, b, measure in pair_measures(database, rec, pairs, min_inliers):
@@ -262,6 +255,8 @@ def rotation_gaps(database: Path, rec, pairs: Sequence[tuple[str, str]], min_inl
             if measured is not None:
                 angle = _angle_deg(ours, measured[0])
                 out[a, b] = min(out.get((a, b), angle), angle)
+                if out[a, b] <= enough:
+                    break
     return out
 
 
