@@ -309,30 +309,35 @@ def test_video_keyframes_are_numbered_by_video_frame(tmp_path, rooftop, make_vid
 
 
 # ----------------------------------------------------------------------------- SfM on real frames
-def test_features_and_matches_are_the_same_on_one_worker_and_on_two(rooftop, tmp_path):
+def test_features_and_matches_are_the_same_on_one_worker_and_on_two(rooftop, tmp_path, monkeypatch):
     """Each chunk of images or pairs is one single-threaded COLMAP call in some worker process; the
-    database comes out the same whatever the number of workers (and so does everything after it)."""
+    database comes out the same whatever the number of workers and however the pairs are chunked (and so
+    does everything after it)."""
     from reloc.colmap import load_pycolmap
+    from reloc.label.sfm import match
     from reloc.label.sfm.extract import extract_features
     from reloc.label.sfm.match import match_pairs
 
     names = STRETCH[:20]
     pairs = sequential_pairs(names, 3)
     contents = []
-    for workers in (1, 2):
-        work = tmp_path / f"workers_{workers}"
+    for workers, chunk in ((1, 64), (2, 64), (2, 8)):
+        work = tmp_path / f"workers_{workers}_{chunk}"
         work.mkdir()
         opts = SfmOptions(workers=workers)
+        monkeypatch.setattr(match, "MIN_CHUNK_PAIRS", chunk)
         extract_features(work / "database.db", rooftop / "images", names, opts)  # 2 chunks of 16 and 4
-        match_pairs(work / "database.db", pairs * 2, work, opts)  # 2 chunks, the second already done
+        # 2 chunks, the second already done; or 8 chunks of 14, the last four already done
+        match_pairs(work / "database.db", pairs * 2, work, opts)
         with load_pycolmap().Database.open(str(work / "database.db")) as db:
             ids = {im.name: im.image_id for im in db.read_all_images()}
             contents.append(([db.read_keypoints(ids[n]) for n in names],
                              [db.read_descriptors(ids[n]).data for n in names],
                              [db.read_two_view_geometry(ids[a], ids[b]).inlier_matches for a, b in pairs]))
         assert not list(work.rglob("worker_*.db"))
-    for one, two in zip(*contents):
-        assert len(one) == len(two) and all(np.array_equal(a, b) for a, b in zip(one, two))
+    for one, *others in zip(*contents):
+        for other in others:
+            assert len(one) == len(other) and all(np.array_equal(a, b) for a, b in zip(one, other))
     assert sum(len(m) for m in contents[0][2]) > 1000
 
 

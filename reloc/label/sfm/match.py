@@ -24,11 +24,22 @@ def _matching_options(opts: SfmOptions):
     return matching, verification
 
 
+# Each chunk of pairs is one COLMAP call, which builds a search index for every image the call touches;
+# a frame's pairs reach 10 neighbours and 16-256 frames on, so a chunk of 64 touched 31 images on average.
+# The rooftop walk's 3,979 pairs, one process (AMD EPYC): 203 s of CPU in chunks of 64, 157 s in eight,
+# 137 s in one call, every match and geometry the same (docs/experiments.md). Eight chunks still move the
+# progress bar and leave the two workers one short last chunk each.
+MATCH_CHUNKS = 8
+MIN_CHUNK_PAIRS = 64
+
+
 def match_pairs(database: Path, pairs: Sequence[tuple[str, str]], work_dir: Path, opts: SfmOptions,
                 progress: Callable[[int], None] | None = None) -> None:
-    """SIFT matching + geometric verification of the given pairs, in chunks of 64 (for ``progress``), on
-    ``opts.workers`` processes (``reloc.label.sfm.workers``: the same matches for any number)."""
-    groups = list(chunks(list(pairs), 64))
+    """SIFT matching + geometric verification of the given pairs, in MATCH_CHUNKS chunks (of at least
+    MIN_CHUNK_PAIRS), on ``opts.workers`` processes (``reloc.label.sfm.workers``: the same matches for any
+    number)."""
+    pairs = list(pairs)
+    groups = list(chunks(pairs, max(MIN_CHUNK_PAIRS, -(-len(pairs) // MATCH_CHUNKS))))
     run_chunks(_match, groups, database, Path(work_dir) / "match_workers", worker_count(opts.workers, len(groups)),
                _copy_matches, (Path(work_dir), opts), progress)
 

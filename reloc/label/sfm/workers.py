@@ -2,9 +2,10 @@
 
 COLMAP's own threads make its results depend on which thread finishes first (with two, the same input gave
 poses 1e-3 units apart under load: docs/experiments.md), so each stage runs in worker processes of one
-thread each instead. A stage is cut into the same chunks whatever the number of workers (16 images, 64
-pairs); each chunk is one COLMAP call on a copy of the database that the worker keeps, and every call
-starts from the same seeds, so a chunk gives the same keypoints and matches in any worker. The parent then
+thread each instead. A stage is cut into the same chunks whatever the number of workers (16 images, or
+the pairs in eight); each chunk is one COLMAP call on a copy of the database that the worker keeps, and
+every call starts from the same seeds, so a chunk gives the same keypoints and matches in any worker (and
+a pair the same matches in any chunk: tests/label/test_label.py). The parent then
 copies each chunk's results into the database in chunk order:
 
     database ──copy per worker──► worker 1: chunks 1, 3, ...   worker 2: chunks 2, 4, ...
