@@ -73,7 +73,7 @@ def verify_long_range_pairs(database: Path, chains: Sequence, order: Sequence[st
     position = {n: k for k, n in enumerate(order)}
     piece = {im.name: (c, im) for c, chain in enumerate(chains) for im in chain.images.values() if im.has_pose}
     checked, removed, unverifiable, between = 0, [], [], 0
-    observed = {}  # name -> observed_point_ids: each frame is the source of many pairs
+    observed, keypoints = {}, {}  # name -> observed_point_ids, keypoints: each frame is in many pairs
     with pycolmap.Database.open(str(database)) as db:
         names = {im.image_id: im.name for im in db.read_all_images()}
         pair_ids, geometries = db.read_two_view_geometries()
@@ -92,11 +92,12 @@ def verify_long_range_pairs(database: Path, chains: Sequence, order: Sequence[st
             worst = None
             for src, dst, m in ((na, nb, matches), (nb, na, matches[:, ::-1])):
                 target = piece[dst][1]
-                keypoints = np.asarray(db.read_keypoints(target.image_id))
+                if dst not in keypoints:
+                    keypoints[dst] = np.asarray(db.read_keypoints(target.image_id))
                 if src not in observed:
                     observed[src] = observed_point_ids(piece[src][1])
-                placed = _pose_from_pair(chain, observed[src], chain.cameras[target.camera_id], keypoints, m,
-                                         min_inliers)
+                placed = _pose_from_pair(chain, observed[src], chain.cameras[target.camera_id], keypoints[dst],
+                                         m, min_inliers)
                 if placed is None:
                     continue
                 pose = camera_pose(target)
