@@ -401,15 +401,19 @@ class ConstantVelocity:
         self.last: tuple[np.ndarray, np.ndarray] | None = None  # world-to-camera (R, t) of the last frame
         self.step: tuple[np.ndarray, np.ndarray] | None = None  # its motion from the frame before
 
-    def update(self, solution: PnPSolution | None) -> None:
-        """After each frame: its pose, or None (a frame without one breaks the chain of frames)."""
+    def update(self, solution: PnPSolution | None, frames: int = 1) -> None:
+        """After each frame: its pose, or None (a frame without one breaks the chain of frames).
+        ``frames`` > 1: the pose is that many frames after the last one (the step is split evenly)."""
         if solution is None:
             self.reset()
             return
         R, t = cv2.Rodrigues(solution.rvec)[0], solution.tvec.reshape(3, 1)
         if self.last is not None:
             R0, t0 = self.last
-            self.step = (R @ R0.T, t - R @ R0.T @ t0)
+            Rd, td = R @ R0.T, t - R @ R0.T @ t0
+            if frames > 1:  # small steps: a fraction of the rotation's angle, of the translation
+                Rd, td = cv2.Rodrigues(cv2.Rodrigues(Rd)[0] / frames)[0], td / frames
+            self.step = (Rd, td)
         self.last = (R, t)
 
     def last_pose(self) -> tuple[np.ndarray, np.ndarray]:
@@ -417,12 +421,14 @@ class ConstantVelocity:
         R, t = self.last
         return cv2.Rodrigues(R)[0], t
 
-    def predict(self) -> tuple[np.ndarray, np.ndarray] | None:
-        """(rvec, tvec) of the next frame, or None without two consecutive poses."""
+    def predict(self, frames: int = 1) -> tuple[np.ndarray, np.ndarray] | None:
+        """(rvec, tvec) of the frame ``frames`` after the last, or None without two consecutive poses."""
         if self.step is None:
             return None
         (Rd, td), (R, t) = self.step, self.last
-        return cv2.Rodrigues(Rd @ R)[0], Rd @ t + td
+        for _ in range(frames):
+            R, t = Rd @ R, Rd @ t + td
+        return cv2.Rodrigues(R)[0], t
 
 
 @dataclass
@@ -447,7 +453,8 @@ class Carried:
     """Live: the worker's answer, tracked by the worker through the frames that came meanwhile."""
 
     fix: PnPSolution  # at the job's frame
-    tracker: Tracker | None  # at ``images[upto]``; None when the track broke on the way
+    tracker: Tracker | None  # at ``images[upto]``; None when the track broke on the way or was not carried
+    motion: ConstantVelocity  # the carried poses' motion, up to ``images[upto]``
     upto: int
     camera: Camera
 
@@ -461,9 +468,10 @@ class Refiner:
         goes on; the answer is taken up exactly N frames later (waiting for it if need be) and carried to
         the current frame by tracking through the frames in between, so the poses do not depend on the
         machine's speed;
-      * live (``reloc.run --live``): in a worker thread, never waited for; the worker also tracks its
-        answer through the frames that came meanwhile, and the first frame that finds it done takes the
-        track over. The answer itself comes back as a ``LateFix``, for the filter to fuse at its own time.
+      * live (``reloc.run --live``): in a worker thread, never waited for; when the frame that asked had
+        no pose, the worker also carries its answer through the frames that came meanwhile (by projection,
+        :meth:`carry`), and the first frame that finds it done takes the track over. The answer itself
+        comes back as a ``LateFix``, for the filter to fuse at its own time.
     """
 
     def __init__(self, the_map: Map, extent: float, config: RefineConfig = RefineConfig()):
@@ -512,12 +520,13 @@ class Refiner:
         if new_segment:
             self.reset()
         solution = source = late = None  # source is only read once there is a solution
+        taken_over = False  # the worker's carried track (and its motion, this frame's pose in it) is ours
         if self.job is not None:
             self.job.images.append(image)
             if self.config.live:
                 if self.job.result.done():
                     solution, late = self.take_over(camera)
-                    source = "map" if solution is not None else None
+                    source, taken_over = "map", solution is not None
             elif len(self.job.images) > self.config.latency_frames:
                 solution, source = self.take_up(camera), "map"
         if solution is None and self.config.project_images and self.motion.last is not None:
@@ -530,12 +539,13 @@ class Refiner:
         due = self.since_map >= self.config.keyframe_every - 1 or turned
         if self.job is None and (solution is None or due or self.disagrees(solution.pose, posenet)):
             images = [image]  # the worker reads what the main thread appends (live)
-            self.job = MapJob(self.submit(images, camera, feature, posenet), images, time_s)
+            self.job = MapJob(self.submit(images, camera, feature, posenet, carry=solution is None), images, time_s)
             if self.worker is None:
                 mapped = self.take_up(camera)
                 if mapped is not None:
                     solution, source = mapped, "map"
-        self.motion.update(solution)
+        if not taken_over:
+            self.motion.update(solution)
         if solution is None:
             return Refined(posenet, "posenet", fix_time_s=self.fix_time_s if self.tracker.active else None,
                            late=late, map_failure=self.map_failure)
@@ -548,24 +558,37 @@ class Refiner:
     def projected(self, image: np.ndarray, camera: Camera, time_s: float) -> PnPSolution | None:
         """The frame tracked against the map by projection from the predicted pose (the last frame's when
         there is no velocity yet); a map fix of its own, so the track restarts from it."""
-        predicted = self.motion.predict() or self.motion.last_pose()
-        xy, xyz = self.projector.follow(image, camera, *predicted)
+        found = self.project(self.projector, image, camera, self.motion.predict() or self.motion.last_pose())
+        if found is None:
+            return None
+        solution, xy, xyz = found
+        self.tracker.start(image, xy, xyz, solution)
+        self.since_map, self.fix_time_s, self.fix_pose = 0, time_s, solution.pose
+        return solution
+
+    def project(self, projector: ProjectionTracker, image: np.ndarray, camera: Camera,
+                predicted: tuple[np.ndarray, np.ndarray]) -> tuple | None:
+        """(solution, its inlier pixels, their 3D points) of the map points projected at ``predicted``
+        (rvec, tvec) and followed into ``image``, PnP on them; None if that fails or lands off the map."""
+        xy, xyz = projector.follow(image, camera, *predicted)
         solution = solve_pnp(xy, xyz, camera, self.projection_pnp, predicted)
         if solution is None or not self.localizer.near_the_map(solution.pose):
             return None
-        self.tracker.start(image, xy[solution.inliers], xyz[solution.inliers], solution)
-        self.since_map, self.fix_time_s, self.fix_pose = 0, time_s, solution.pose
-        return solution
+        return solution, xy[solution.inliers], xyz[solution.inliers]
 
     def failed(self, cause: str) -> None:
         """A map localisation answered in this frame failed: counted for the summary, named for the frame."""
         self.failures[cause] += 1
         self.map_failure = cause
 
-    def submit(self, images: list[np.ndarray], camera: Camera, feature: np.ndarray, posenet: Pose) -> Future:
+    def submit(self, images: list[np.ndarray], camera: Camera, feature: np.ndarray, posenet: Pose,
+               carry: bool = True) -> Future:
+        """The map localisation of ``images[0]``: done at once, or a job for the worker. Live, the worker also
+        carries its answer to the newest frame when ``carry`` (this frame had no pose: the answer is needed;
+        else the main thread's own track goes on and the answer goes to the filter only)."""
         args = (images[0], camera, feature, self.last_pose or posenet, self.last_pose)
         if self.config.live:
-            return self.worker.submit(self.localize_and_carry, images, *args)
+            return self.worker.submit(self.localize_and_carry, images, *args, carry=carry)
         if self.worker is not None:
             return self.worker.submit(self.map_localize, *args)
         done: Future = Future()
@@ -592,31 +615,45 @@ class Refiner:
         first = solve_pnp(xy, xyz, camera, self.projection_pnp)
         if first is None:
             return NOT_LOCALISED
-        xy, xyz = self.seeder.follow(image, camera, first.rvec, first.tvec)
-        solution = solve_pnp(xy, xyz, camera, self.projection_pnp, (first.rvec, first.tvec))
-        if solution is None or not self.localizer.near_the_map(solution.pose):
-            return NOT_LOCALISED
-        return solution, xy[solution.inliers], xyz[solution.inliers]
+        return self.project(self.seeder, image, camera, (first.rvec, first.tvec)) or NOT_LOCALISED
 
     def localize_and_carry(self, images: list[np.ndarray], image: np.ndarray, camera: Camera,
-                           feature: np.ndarray, near: Pose, prior: Pose | None) -> Carried | None:
-        """Live, in the worker: localise ``images[0]``, then track the answer through the frames the main
-        thread appended meanwhile, in at most two rounds (on a loaded CPU tracking may not outpace the
-        camera: the worker would chase the newest frame for ever)."""
+                           feature: np.ndarray, near: Pose, prior: Pose | None, carry: bool = True) -> Carried | None:
+        """Live, in the worker: localise ``images[0]``, then (``carry``) carry the answer through the frames
+        the main thread appended meanwhile (:meth:`carry`), in at most two rounds (on a loaded CPU the carry
+        may not outpace the camera: the worker would chase the newest frame for ever)."""
         solution, xy, xyz = self.map_localize(image, camera, feature, near, prior)
         if solution is None:
             return None
         camera = solution.camera or camera
-        tracker = Tracker(self.config)
+        tracker, motion = Tracker(self.config), ConstantVelocity()
         tracker.start(images[0], xy, xyz, solution)
+        motion.update(solution)
+        if not carry:
+            return Carried(solution, None, motion, 0, camera)
         upto = 0
         for _ in range(2):
             end = len(images)
             while upto + 1 < end:
-                if tracker.track(images[upto + 1], camera) is None:
-                    return Carried(solution, None, upto, camera)
+                if self.carry(self.seeder, tracker, motion, images[upto + 1], camera) is None:
+                    return Carried(solution, None, motion, upto, camera)
                 upto += 1
-        return Carried(solution, tracker, upto, camera)
+        return Carried(solution, tracker, motion, upto, camera)
+
+    def carry(self, projector: ProjectionTracker, tracker: Tracker, motion: ConstantVelocity, image: np.ndarray,
+              camera: Camera, frames: int = 1) -> PnPSolution | None:
+        """A late answer's pose ``frames`` frames on, into ``image``: by projection from the pose the motion
+        predicts (the frames came at the camera's rate, so steps are as long as the camera's: rooftop's test
+        frames ~47 px, too far for Lucas-Kanade alone), else by the tracker from the last image; the tracker
+        and the motion move on with it."""
+        found = self.project(projector, image, camera, motion.predict(frames) or motion.last_pose())
+        if found is None:
+            solution = tracker.track(image, camera, motion.predict(frames)) if tracker.active else None
+        else:
+            solution = found[0]
+            tracker.start(image, found[1], found[2], solution)
+        motion.update(solution, frames)
+        return solution
 
     def take_over(self, camera: Camera) -> tuple[PnPSolution | None, LateFix | None]:
         """Live: the worker's finished answer. Its track is carried to the current frame (the last of the
@@ -633,15 +670,15 @@ class Refiner:
             self.lens = carried.camera
         if carried.tracker is None:
             return None, late
-        solution = None
-        rest = job.images[carried.upto + 1:]
-        for later in rest if len(rest) <= 2 else rest[-1:]:  # many left: one step to the newest, not all
-            solution = carried.tracker.track(later, carried.camera)
+        rest = len(job.images) - 1 - carried.upto  # frames since the worker's last
+        solution = carried.tracker.solution  # the worker carried it up to this very frame
+        if rest:  # one step to the newest frame (each costs a projection in this frame's time)
+            solution = self.carry(self.projector, carried.tracker, carried.motion, job.images[-1], carried.camera,
+                                  rest)
             if solution is None:
                 return None, late
-        if solution is None:  # the worker tracked up to this very frame
-            solution = carried.tracker.solution
-        self.tracker, self.since_map, self.fix_time_s, self.fix_pose = carried.tracker, 0, job.time_s, fix.pose
+        self.tracker, self.motion = carried.tracker, carried.motion
+        self.since_map, self.fix_time_s, self.fix_pose = 0, job.time_s, fix.pose
         return solution, late
 
     def take_up(self, camera: Camera) -> PnPSolution | None:

@@ -535,3 +535,36 @@ def test_a_track_that_turns_away_from_its_map_fix_goes_back_to_the_map(plane_map
         assert all(position_error(o.pose, p) < 0.02 for o, p in zip(outs, poses))
     assert sources == {float("inf"): ["map", "tracked", "tracked", "tracked"],
                        RefineConfig().track_turn_deg: ["map", "tracked", "tracked", "map"]}
+
+
+def test_a_live_answer_is_carried_by_projection_across_steps_lucas_kanade_cannot_follow(plane_map, monkeypatch):
+    """Live, the camera turns 12 degrees a frame (~55 px, beyond Lucas-Kanade's reach from where the points
+    were) while the map localisation of frame 0 is under way: the worker carries its answer through the
+    frames that came meanwhile by projection from the constant-velocity prediction, and the frame that
+    takes it over is placed as precisely as the map gives, with the track going on from there."""
+    import threading
+
+    tex = texture()
+    poses = [camera_pose(-0.2 + 0.04 * k, 0.0, -18.0 + 12.0 * k) for k in range(5)]
+    feature = np.eye(1, 16, 3, dtype=np.float32)[0]
+    refiner = Refiner(plane_map, extent=10.0, config=RefineConfig(live=True))
+    localize, go = refiner.map_localize, threading.Event()
+
+    def held_localize(*args, **kwargs):
+        go.wait(30)  # the answer comes once frames 1-3 have arrived
+        return localize(*args, **kwargs)
+
+    monkeypatch.setattr(refiner, "map_localize", held_localize)
+    outs = []
+    try:
+        for k, p in enumerate(poses):
+            if k == 4:
+                go.set()
+                refiner.job.result.result(timeout=60)  # done before frame 4 arrives
+            outs.append(refiner.step(render(tex, p), Pose(p.position + 0.5, p.quaternion), feature, k == 0, K,
+                                     time_s=k / 30))
+    finally:
+        refiner.close()
+    assert [o.source for o in outs] == ["posenet"] * 4 + ["map"]
+    assert outs[4].late is not None and outs[4].late.time_s == 0.0
+    assert position_error(outs[4].pose, poses[4]) < 0.02 and rotation_error_deg(outs[4].pose, poses[4]) < 0.2
