@@ -526,7 +526,8 @@ class Refiner:
             if self.config.live:
                 if self.job.result.done():
                     solution, late = self.take_over(camera)
-                    source, taken_over = "map", solution is not None
+                    taken_over = solution is not None
+                    source = "map" if taken_over else None
             elif len(self.job.images) > self.config.latency_frames:
                 solution, source = self.take_up(camera), "map"
         if solution is None and self.config.project_images and self.motion.last is not None:
@@ -626,11 +627,12 @@ class Refiner:
         if solution is None:
             return None
         camera = solution.camera or camera
-        tracker, motion = Tracker(self.config), ConstantVelocity()
-        tracker.start(images[0], xy, xyz, solution)
+        motion = ConstantVelocity()
         motion.update(solution)
-        if not carry:
+        if not carry:  # the main thread's own track goes on: the answer is for the filter only
             return Carried(solution, None, motion, 0, camera)
+        tracker = Tracker(self.config)
+        tracker.start(images[0], xy, xyz, solution)
         upto = 0
         for _ in range(2):
             end = len(images)

@@ -541,7 +541,7 @@ def test_a_live_answer_is_carried_by_projection_across_steps_lucas_kanade_cannot
     """Live, the camera turns 12 degrees a frame (~55 px, beyond Lucas-Kanade's reach from where the points
     were) while the map localisation of frame 0 is under way: the worker carries its answer through the
     frames that came meanwhile by projection from the constant-velocity prediction, and the frame that
-    takes it over is placed as precisely as the map gives, with the track going on from there."""
+    takes it over is placed as precisely as the map gives."""
     import threading
 
     tex = texture()
