@@ -5,8 +5,9 @@ outside the package.
    video and its ground truth (TUM);
 2. reloc.train fits a small PoseNet on the train views (about two minutes on two CPU cores);
    both are cached under the user's cache directory, so the second run starts streaming at once;
-3. the test video is streamed, refined against the model's map (built beside it by reloc.train) and
-   filtered, into recordings/demo.rrd, errors against the truth.
+3. ``python -m reloc.run`` (reloc.run) streams the test video as any source, with its truth: refined against
+   the model's map (built beside it by reloc.train), filtered, into recordings/demo.rrd (DEMO_RECORDING);
+   every stream option (--live, --spawn, --summary, ...) applies.
 """
 
 from __future__ import annotations
@@ -20,8 +21,6 @@ from reloc.log import logger
 from reloc.posenet.checkpoint import CheckpointError, load_checkpoint
 from reloc.posenet.trainer import TrainConfig, train
 from reloc.stream.map_store import build_map_for_model, is_current_map, map_folder_for
-from reloc.stream.sources import VideoSource
-from reloc.stream.tum import WithGroundTruth, read_tum
 from reloc.synthetic import scene as synth
 
 # Small inputs and a frozen first half of the backbone: the model trains in minutes on a laptop CPU.
@@ -74,17 +73,3 @@ def _usable(model: Path) -> bool:
     except CheckpointError:
         return False
     return ckpt.train_features is not None  # written only when training finished
-
-
-def run_demo() -> int:
-    from reloc.stream.relocalize import RunOptions, load_map, run_and_report
-
-    scene, model = prepare()
-    source = WithGroundTruth(VideoSource(scene / "test.mp4"), *read_tum(scene / "test_groundtruth.txt"))
-    log.info(f"streaming {scene / 'test.mp4'} through {model} ...")
-    options = RunOptions(out=DEMO_RECORDING, map=load_map(str(model), None, None))
-    code = run_and_report(load_checkpoint(model), source, options, str(model))
-    if code == 0:
-        log.info(f"(demo inputs cached in {demo_dir()}; try also: python -m reloc.run {scene}:test "
-                 f"--model {model} --filter none)")
-    return code

@@ -2,8 +2,8 @@
 
     python -m reloc.run SOURCE --model runs/NAME/model.pt [--filter kalman|none] [--save recordings/NAME.rrd]
                         [--spawn | --connect [--url URL] | --serve] [--trajectory out.txt] [--summary out.json]
-    python -m reloc.run                 the demo: a synthetic scene, a model trained on it (cached), its test
-                                        video streamed to recordings/demo.rrd
+    python -m reloc.run [OPTIONS]       the demo: a synthetic scene, a model trained on it (cached), its test
+                                        video streamed to recordings/demo.rrd (with --live, --spawn, ... too)
 
 SOURCE is a video file (mp4, avi, mov, mkv, ...), an image file, folder or glob ("frames/*.png"), a dataset
 split (DATASET:test, whose poses are the ground truth), or use --camera N. Open the recording with
@@ -21,6 +21,7 @@ import rerun as rr
 
 from reloc.cli import add_quiet, int_range, non_negative_int, parse, positive_float, positive_int, run_main
 from reloc.errors import ConfigError
+from reloc.log import logger
 from reloc.posenet.checkpoint import load_checkpoint
 from reloc.posenet.device import DEVICE_HELP, device_name
 from reloc.posenet.predict import BACKEND_HELP, BACKENDS
@@ -29,6 +30,8 @@ from reloc.stream.recording import RECORD_SIZE, VIEWERS
 from reloc.stream.relocalize import RunOptions, load_map, run_and_report
 from reloc.stream.sources import open_source
 from reloc.stream.tum import WithGroundTruth, read_tum
+
+log = logger(__name__)
 
 
 def default_output(spec: str | None, camera: int | None) -> Path:
@@ -103,13 +106,12 @@ def filter_overrides(args: argparse.Namespace) -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     args = parse(build_parser(), argv)
-    if args.source is None and args.camera is None:
-        if args.model:
-            print("error: --model needs a SOURCE (or --camera N)", file=sys.stderr)
+    demo = args.source is None and args.camera is None
+    if demo:
+        refused = the_demo_as_source(args)
+        if refused:
+            print(f"error: {refused}", file=sys.stderr)
             return 2
-        from reloc.demo import run_demo
-
-        return run_demo()
     if not args.model:
         print("error: --model is required with a SOURCE (python -m reloc.run alone runs the demo)", file=sys.stderr)
         return 2
@@ -129,7 +131,28 @@ def main(argv: list[str] | None = None) -> int:
                       jpeg_quality=args.jpeg_quality, filter_overrides=filter_overrides(args),
                       threads=args.threads, backend=args.backend, device=args.device, record_size=args.record_size,
                       map=relocalization_map, live=live, latency_frames=args.latency_frames)
-    return run_and_report(ckpt, source, opts, args.model)
+    code = run_and_report(ckpt, source, opts, args.model)
+    if demo and code == 0:
+        scene = Path(args.source).parent
+        log.info(f"(demo inputs cached in {scene.parent}; try also: python -m reloc.run {scene}:test "
+                 f"--model {args.model} --filter none)")
+    return code
+
+
+def the_demo_as_source(args: argparse.Namespace) -> str | None:
+    """No SOURCE and no camera: the demo's test video, its truth and its model (made once, then cached)
+    become the source, ground truth and model, so that every other option applies to the demo too. Returns
+    why not when a flag asks for inputs of its own."""
+    for flag, given in (("--model", args.model), ("--map", args.map), ("--ground-truth", args.ground_truth)):
+        if given:
+            return f"{flag} needs a SOURCE (or --camera N); the demo brings its own"
+    from reloc.demo import DEMO_RECORDING, prepare
+
+    scene, model = prepare()
+    args.source, args.ground_truth, args.model = str(scene / "test.mp4"), str(scene / "test_groundtruth.txt"), str(model)
+    args.save = args.save or str(DEMO_RECORDING)
+    log.info(f"streaming the demo's test video {args.source} through {model} ...")
+    return None
 
 
 def live_viewer(args: argparse.Namespace) -> str | None:

@@ -215,7 +215,8 @@ def test_ctrl_c_leaves_a_complete_verifiable_recording(model, tmp_path, make_vid
 
 def test_demo_with_no_arguments_uses_its_cache(tmp_path, monkeypatch, capsys):
     """`python -m reloc.run` alone: renders the scene, trains, streams; here on a tiny scene and model
-    prepared in the cache first, as a second run finds them."""
+    prepared in the cache first, as a second run finds them. Stream options (--live, --no-recording,
+    --summary) apply to it; a flag that brings inputs of its own (--model) needs a SOURCE."""
     monkeypatch.setenv("RELOC_CACHE_DIR", str(tmp_path / "cache"))
     monkeypatch.chdir(tmp_path)
     scene_dir, model_path = demo.prepare(config=TINY_TRAIN, scene_step=8, scene_size=(64, 48))
@@ -225,6 +226,14 @@ def test_demo_with_no_arguments_uses_its_cache(tmp_path, monkeypatch, capsys):
     assert "rerun recordings/demo.rrd" in out and "median error fused (output)" in out  # refined: it has a map
     verify(tmp_path / "recordings" / "demo.rrd")
     assert len(read_back(tmp_path / "recordings" / "demo.rrd")["/world/camera/image"]) == 30
+    # the stream's options apply to the demo as to any source
+    (tmp_path / "recordings" / "demo.rrd").unlink()
+    assert run.main(["--live", "--no-recording", "--summary", "s.json"]) == 0
+    s = json.loads((tmp_path / "s.json").read_text())
+    assert s["live"] and s["frames"] + s["frames_late_dropped"] == 30 and s["recording"] is None
+    assert not (tmp_path / "recordings" / "demo.rrd").exists()
+    assert run.main(["--model", str(model_path)]) == 2
+    assert "--model needs a SOURCE" in capsys.readouterr().err
 
 
 def test_default_output_name():
