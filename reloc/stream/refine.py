@@ -26,9 +26,10 @@ keeps PoseNet's pose: no frame is dropped.
 
 from __future__ import annotations
 
+import threading
 from collections import Counter
 from concurrent.futures import Future, ThreadPoolExecutor
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
@@ -443,9 +444,16 @@ class LateFix:
 class MapJob:
     """A map localisation under way (in the worker, or done at once), and the frames seen since its own."""
 
-    result: Future
+    result: Future | None  # set once submitted
     images: list[np.ndarray]  # grey working images from the job's frame on (the main thread appends)
     time_s: float = 0.0  # the job's frame
+    stale: threading.Event = field(default_factory=threading.Event)  # its answer will not be used
+
+    def abandon(self) -> None:
+        """The stream has moved on (a new segment): the worker drops the job at its next check, so that
+        the next segment's job does not queue behind it."""
+        self.stale.set()
+        self.result.cancel()
 
 
 @dataclass
@@ -471,7 +479,8 @@ class Refiner:
       * live (``reloc.run --live``): in a worker thread, never waited for; when the frame that asked had
         no pose, the worker also carries its answer through the frames that came meanwhile (by projection,
         :meth:`carry`), and the first frame that finds it done takes the track over. The answer itself
-        comes back as a ``LateFix``, for the filter to fuse at its own time.
+        comes back as a ``LateFix``, for the filter to fuse at its own time. A job whose segment the stream
+        has left (a gap) is abandoned, so that the worker turns to the new segment's frame at once.
     """
 
     def __init__(self, the_map: Map, extent: float, config: RefineConfig = RefineConfig()):
@@ -501,7 +510,9 @@ class Refiner:
     def reset(self) -> None:
         self.tracker.reset()
         self.motion.reset()
-        self.job = None  # a localisation of the previous segment is not used
+        if self.job is not None:  # a localisation of the previous segment is not used
+            self.job.abandon()
+            self.job = None
         self.last_pose = self.fix_time_s = self.fix_pose = None
 
     def frame_camera(self, intrinsics: Intrinsics | None, distortion: np.ndarray | None = None) -> Camera:
@@ -539,8 +550,8 @@ class Refiner:
             rotation_error_deg(solution.pose, self.fix_pose) > self.config.track_turn_deg
         due = self.since_map >= self.config.keyframe_every - 1 or turned
         if self.job is None and (solution is None or due or self.disagrees(solution.pose, posenet)):
-            images = [image]  # the worker reads what the main thread appends (live)
-            self.job = MapJob(self.submit(images, camera, feature, posenet, carry=solution is None), images, time_s)
+            self.job = MapJob(None, [image], time_s)  # the worker reads the images the main thread appends
+            self.job.result = self.submit(self.job, camera, feature, posenet, carry=solution is None)
             if self.worker is None:
                 mapped = self.take_up(camera)
                 if mapped is not None:
@@ -582,14 +593,13 @@ class Refiner:
         self.failures[cause] += 1
         self.map_failure = cause
 
-    def submit(self, images: list[np.ndarray], camera: Camera, feature: np.ndarray, posenet: Pose,
-               carry: bool = True) -> Future:
-        """The map localisation of ``images[0]``: done at once, or a job for the worker. Live, the worker also
-        carries its answer to the newest frame when ``carry`` (this frame had no pose: the answer is needed;
-        else the main thread's own track goes on and the answer goes to the filter only)."""
-        args = (images[0], camera, feature, self.last_pose or posenet, self.last_pose)
+    def submit(self, job: MapJob, camera: Camera, feature: np.ndarray, posenet: Pose, carry: bool = True) -> Future:
+        """The map localisation of the job's frame: done at once, or a job for the worker. Live, the worker
+        also carries its answer to the newest frame when ``carry`` (this frame had no pose: the answer is
+        needed; else the main thread's own track goes on and the answer goes to the filter only)."""
+        args = (job.images[0], camera, feature, self.last_pose or posenet, self.last_pose)
         if self.config.live:
-            return self.worker.submit(self.localize_and_carry, images, *args, carry=carry)
+            return self.worker.submit(self.localize_and_carry, job, *args, carry=carry)
         if self.worker is not None:
             return self.worker.submit(self.map_localize, *args)
         done: Future = Future()
@@ -597,11 +607,15 @@ class Refiner:
         return done
 
     def map_localize(self, image: np.ndarray, camera: Camera, feature: np.ndarray, near: Pose,
-                     prior: Pose | None) -> tuple[PnPSolution | None, np.ndarray, np.ndarray]:
+                     prior: Pose | None, stale: threading.Event | None = None
+                     ) -> tuple[PnPSolution | None, np.ndarray, np.ndarray]:
         """The frame against the map: the map images nearest to ``near`` seeded by ORB (``seeded``), else
-        SIFT (``MapLocalizer.localize``, retrieval by ``feature`` and near ``prior``)."""
+        SIFT (``MapLocalizer.localize``, retrieval by ``feature`` and near ``prior``), unless the job has
+        gone ``stale`` by then."""
         found = self.seeded(image, camera, near)
-        return found if found[0] is not None else self.localizer.localize(image, camera, feature, prior)
+        if found[0] is not None or (stale is not None and stale.is_set()):
+            return found
+        return self.localizer.localize(image, camera, feature, prior)
 
     def seeded(self, image: np.ndarray, camera: Camera, near: Pose) -> tuple:
         """Map localisation without SIFT (~30 ms where SIFT takes ~75, rooftop's test frames, AMD EPYC):
@@ -618,14 +632,16 @@ class Refiner:
             return NOT_LOCALISED
         return self.project(self.seeder, image, camera, (first.rvec, first.tvec)) or NOT_LOCALISED
 
-    def localize_and_carry(self, images: list[np.ndarray], image: np.ndarray, camera: Camera,
-                           feature: np.ndarray, near: Pose, prior: Pose | None, carry: bool = True) -> Carried | None:
-        """Live, in the worker: localise ``images[0]``, then (``carry``) carry the answer through the frames
+    def localize_and_carry(self, job: MapJob, image: np.ndarray, camera: Camera, feature: np.ndarray, near: Pose,
+                           prior: Pose | None, carry: bool = True) -> Carried | None:
+        """Live, in the worker: localise the job's frame, then (``carry``) carry the answer through the frames
         the main thread appended meanwhile (:meth:`carry`), in at most two rounds (on a loaded CPU the carry
-        may not outpace the camera: the worker would chase the newest frame for ever)."""
-        solution, xy, xyz = self.map_localize(image, camera, feature, near, prior)
-        if solution is None:
+        may not outpace the camera: the worker would chase the newest frame for ever). A job gone stale
+        stops at the next step."""
+        solution, xy, xyz = self.map_localize(image, camera, feature, near, prior, job.stale)
+        if solution is None or job.stale.is_set():
             return None
+        images = job.images
         camera = solution.camera or camera
         motion = ConstantVelocity()
         motion.update(solution)
@@ -636,7 +652,7 @@ class Refiner:
         upto = 0
         for _ in range(2):
             end = len(images)
-            while upto + 1 < end:
+            while upto + 1 < end and not job.stale.is_set():
                 if self.carry(self.seeder, tracker, motion, images[upto + 1], camera) is None:
                     return Carried(solution, None, motion, upto, camera)
                 upto += 1

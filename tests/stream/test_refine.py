@@ -568,3 +568,42 @@ def test_a_live_answer_is_carried_by_projection_across_steps_lucas_kanade_cannot
     assert [o.source for o in outs] == ["posenet"] * 4 + ["map"]
     assert outs[4].late is not None and outs[4].late.time_s == 0.0
     assert position_error(outs[4].pose, poses[4]) < 0.02 and rotation_error_deg(outs[4].pose, poses[4]) < 0.2
+
+
+def test_a_new_segment_abandons_the_last_segments_map_job_so_its_own_is_not_queued_behind(plane_map, monkeypatch):
+    """Live, a gap in the stream (a new segment) while the worker localises the last segment's frame: that
+    job stops at its next step (no SIFT after its ORB seeding failed, no carry), so the worker turns to the
+    new segment's frame, and only that frame is matched by SIFT."""
+    import threading
+
+    tex = texture()
+    feature = np.eye(1, 16, 3, dtype=np.float32)[0]
+    refiner = Refiner(plane_map, extent=10.0, config=RefineConfig(live=True))
+    seeding, go = threading.Event(), threading.Event()
+
+    def held_seeding_that_fails(*args, **kwargs):
+        seeding.set()
+        go.wait(30)
+        return None, np.zeros((0, 2)), np.zeros((0, 3))
+
+    sift = []
+    localize = refiner.localizer.localize
+    monkeypatch.setattr(refiner, "seeded", held_seeding_that_fails)
+    monkeypatch.setattr(refiner.localizer, "localize", lambda image, *a, **k: sift.append(image) or localize(image, *a, **k))
+    poses = [camera_pose(-0.2, 0.0, 0.0), camera_pose(0.1, 0.0, 5.0)]
+    try:
+        refiner.step(render(tex, poses[0]), poses[0], feature, True, K, time_s=0.0)
+        old = refiner.job
+        assert seeding.wait(30)  # the worker is on the old segment's frame
+        refiner.step(render(tex, poses[1]), poses[1], feature, True, K, time_s=10.0)  # after a gap
+        assert old.stale.is_set() and refiner.job is not old
+        go.set()
+        assert old.result.result(timeout=30) is None
+        answer = refiner.job.result.result(timeout=60)
+    finally:
+        refiner.close()
+    assert len(sift) == 1 and answer is not None
+    image, _ = refiner.localizer.working_view(render(tex, poses[1]), Camera(K))
+    assert np.array_equal(sift[0], image)  # the new segment's frame only
+    assert position_error(answer.fix.pose, poses[1]) < 0.02
+
