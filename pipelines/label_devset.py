@@ -12,7 +12,9 @@ camera-centre RMSE in % of the extent (largest side of the reference centres' bo
 2 % of it, rotation difference median / max, and wall time; a refusal is reported with its reason. The
 video (``beer_video``: ``Beer.mp4`` of the beer capture's repository, 30 fps, whose reference images are its
 frames 0, 10, 20, ...) is compared at each keyframe's frame number, the reference interpolated between its
-two nearest images (a third of a second apart). Acceptance (issue 31): >= 95 % registered, RMSE <= 1 %,
+two nearest images (a third of a second apart), and also at the keyframes that are reference images
+themselves (the interpolation's own error: the reference interpolated across 20 frames misses its own
+middle image by 0.96° (median) on beer). Acceptance (issue 31): >= 95 % registered, RMSE <= 1 %,
 rotation median <= 1°.
 """
 
@@ -131,9 +133,11 @@ def frames_between(piece: list[str], step: int) -> set[str]:
 
 
 def compare(ours: dict[str, Pose], reference: dict[str, Pose], frames: int,
-            pieces: list[list[str]] | None = None, extent: float | None = None) -> dict:
+            pieces: list[list[str]] | None = None, extent: float | None = None,
+            exact: set[str] | None = None) -> dict:
     """Our poses against the reference after a similarity over the frames both have (one per piece of a
-    reference that folds, pieces with fewer than 3 common frames left out)."""
+    reference that folds, pieces with fewer than 3 common frames left out). ``exact``: the frames whose
+    reference pose is a reference image's own (a video's others are interpolated), also reported alone."""
     err, rot, names = [], [], []
     for piece in pieces or [sorted(reference)]:
         common = sorted(set(ours) & set(piece))
@@ -155,6 +159,10 @@ def compare(ours: dict[str, Pose], reference: dict[str, Pose], frames: int,
            "rotation_median_deg": float(np.median(rot)), "rotation_max_deg": float(rot.max())}
     out["pass"] = bool(out["registered_pct"] >= 95 and out["rmse_pct_extent"] <= 1
                        and out["rotation_median_deg"] <= 1)
+    if exact is not None:
+        at = [r for r, n in zip(rot, names) if n in exact]
+        out["at_reference_images"] = len(at)
+        out["rotation_median_at_reference_images_deg"] = float(np.median(at)) if at else None
     return out
 
 
@@ -168,6 +176,7 @@ def label_capture(root: Path, name: str, out: Path, cfg: LabelConfig) -> dict:
     ours = {Path(f.name).name: f.pose for f in open_dataset(out, "all").frames}
     reference = reference_poses(root, capture)
     pieces, extent = None, float(np.ptp(np.array([p.position for p in reference.values()]), axis=0).max())
+    exact = None
     if capture.reference_frame_step or name == "beer":
         pieces = reference_pieces(reference)
     if capture.reference_frame_step:
@@ -175,8 +184,9 @@ def label_capture(root: Path, name: str, out: Path, cfg: LabelConfig) -> dict:
         step = capture.reference_frame_step
         pieces = [sorted(video_reference(reference, step, keyframes).keys() & frames_between(piece, step))
                   for piece in pieces]
+        exact = {n for n in keyframes if int(re.search(r"frame_(\d+)", n).group(1)) % step == 0}
         reference = video_reference(reference, step, keyframes)
-    result = compare(ours, reference, report["frames"], pieces, extent)
+    result = compare(ours, reference, report["frames"], pieces, extent, exact)
     return {"name": name, **result, "seconds": time.perf_counter() - t0, "stages": report["seconds"],
             "checks": {k: report["checks"].get(k) for k in ("consistent", "stretched_runs_regrown",
                                                             "chain_model_used", "densified")
@@ -221,7 +231,15 @@ def row(r: dict) -> str:
         return f"| {r['name']} | refused: {why} | | | | | {r['seconds']:.0f} |"
     return (f"| {r['name']} | {r['registered']} / {r['frames']} ({r['registered_pct']:.0f} %) | "
             f"{r['rmse_pct_extent']:.2f} % | {r['within_2pct']} | {r['rotation_median_deg']:.2f}° / "
-            f"{r['rotation_max_deg']:.1f}° | {'pass' if r['pass'] else 'FAIL'} | {r['seconds']:.0f} |")
+            f"{r['rotation_max_deg']:.1f}°{at_reference_images(r)} | {'pass' if r['pass'] else 'FAIL'} | "
+            f"{r['seconds']:.0f} |")
+
+
+def at_reference_images(r: dict) -> str:
+    """A video's rotation median over the keyframes that are reference images themselves (no interpolation)."""
+    if r.get("rotation_median_at_reference_images_deg") is None:
+        return ""
+    return f" ({r['rotation_median_at_reference_images_deg']:.2f}° at the {r['at_reference_images']} reference images)"
 
 
 def main() -> int:
