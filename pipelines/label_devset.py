@@ -55,7 +55,8 @@ CAPTURES = {
     "fox": Capture("fox/images", "fox", "orbit of stills (video frames), 1080x1920"),
     "desk_bottle": Capture("desk_bottle/images", "desk_bottle", "arc of stills (video frames), 946x532"),
     "beer": Capture("beer/images", "beer", "orbit of stills (every 10th video frame), 720x1280"),
-    "lab_room": Capture("lab_room/images", "lab_room", "indoor walk in bursts of stills, ~745x1000"),
+    # the 170 photos as taken (input/): the reference's 128 undistorted copies (images/) differ in size
+    "lab_room": Capture("lab_room/input", "lab_room", "indoor walk in bursts of stills, 1109x1479"),
     # Middlebury multi-view stereo rings (Seitz et al. 2006; /work/devdata/RING_SOURCES.md): a gantry's
     # photos on a ring around a small object, 640x480; the sparse rings are 16 of the full rings' photos
     "temple_ring": Capture("temple_ring", "temple_ring", "ring of 47 stills of a plaster temple, 640x480",

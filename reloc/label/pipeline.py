@@ -169,10 +169,11 @@ def write_frames(source: Path, images_dir: Path, prefix: str, cfg: LabelConfig, 
             for frame in frames:
                 rgb = resize_longest(frame.rgb, cfg.max_size)
                 name = f"{prefix}frame_{frame.index:06d}.jpg" if from_video else prefix + frame.source_name
-                if thumbs and rgb.shape != first_shape:  # one camera per video: one image size
+                if thumbs and rgb.shape != first_shape:  # one camera per input: one image size
                     raise LabelError(f"{source}: {name} is {rgb.shape[1]}x{rgb.shape[0]}, the first frame "
-                                     f"{first_shape[1]}x{first_shape[0]}; all frames of one video must "
-                                     "have the same size")
+                                     f"{first_shape[1]}x{first_shape[0]}; the frames of one input share one "
+                                     "camera and so one size: label the photos as the camera took them (not "
+                                     "undistorted or cropped copies), one camera per folder")
                 first_shape = rgb.shape
                 write_image(images_dir / name, rgb)
                 names.append(name)

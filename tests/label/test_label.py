@@ -872,6 +872,21 @@ def test_unrelated_images_are_refused(tmp_path, sevenscenes, capsys):
     assert not out.exists() and not leftovers(out.parent)
 
 
+def test_a_folder_of_photos_of_two_sizes_is_refused_naming_the_first_odd_one(tmp_path, rooftop, capsys):
+    """Photos undistorted one by one (a reference's copies: 741-750 px wide) are not one camera's: refused
+    at once, naming the photo and what to label instead, nothing written."""
+    folder = tmp_path / "photos"
+    folder.mkdir()
+    for i in range(4):
+        rgb = cv2.imread(str(rooftop / "images" / f"frame_{i + 1:05d}.png"))
+        cv2.imwrite(str(folder / f"{i}.png"), rgb if i != 2 else cv2.resize(rgb, (478, 270)))
+    out = tmp_path / "datasets" / "photos"
+    assert run_main(main, [str(folder), "--out", str(out), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error:") and "2.png is 478x270" in err and "as the camera took them" in err
+    assert err.count("\n") == 1 and not out.exists() and not leftovers(out.parent)
+
+
 def test_existing_output_is_not_overwritten(tmp_path, rooftop):
     out = tmp_path / "exists"
     out.mkdir()
