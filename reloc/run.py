@@ -106,6 +106,12 @@ def filter_overrides(args: argparse.Namespace) -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     args = parse(build_parser(), argv)
+    # the flags first, before the demo is made (minutes on a first run) or a model loaded: a wrong one is
+    # said at once
+    viewer = live_viewer(args)
+    live = args.camera is not None if args.live is None else args.live
+    if live and args.latency_frames:
+        raise ConfigError("--latency-frames is the deterministic offline mode: use it without --live")
     demo = args.source is None and args.camera is None
     if demo:
         refused = the_demo_as_source(args)
@@ -115,16 +121,12 @@ def main(argv: list[str] | None = None) -> int:
     if not args.model:
         print("error: --model is required with a SOURCE (python -m reloc.run alone runs the demo)", file=sys.stderr)
         return 2
-    viewer = live_viewer(args)  # before the slow loading: a wrong flag is said at once
     ckpt = load_checkpoint(args.model)
     relocalization_map = load_map(args.model, args.map, args.refine)
     source = open_source(args.source, args.camera, args.every, args.max_frames, args.fps)
     if args.ground_truth:
         source = WithGroundTruth(source, *read_tum(args.ground_truth))
     out = None if args.no_recording else Path(args.save) if args.save else default_output(args.source, args.camera)
-    live = args.camera is not None if args.live is None else args.live
-    if live and args.latency_frames:
-        raise ConfigError("--latency-frames is the deterministic offline mode: use it without --live")
     opts = RunOptions(filter=args.filter, out=out, viewer=viewer, viewer_url=args.url,
                       trajectory=Path(args.trajectory) if args.trajectory else None,
                       summary=Path(args.summary) if args.summary else None, every=args.every, bf16=args.bf16,

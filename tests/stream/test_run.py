@@ -291,6 +291,17 @@ def test_connect_streams_into_a_viewer_that_is_already_running(scene, model, tmp
     assert len(read_back(received)["/world/camera/image"]) == 30
 
 
+def test_the_demo_refuses_wrong_flags_before_it_is_made(monkeypatch, capsys):
+    """A first demo renders and trains for minutes: a flag it cannot take is said before that, not after."""
+    def prepare(*args, **kwargs):
+        raise AssertionError("the demo was made before its flags were checked")
+    monkeypatch.setattr(demo, "prepare", prepare)
+    assert run_main(run.main, ["--connect", "--serve"]) == 2
+    assert "choose one live viewer" in capsys.readouterr().err
+    assert run_main(run.main, ["--live", "--latency-frames", "3"]) == 2
+    assert "--latency-frames is the deterministic offline mode" in capsys.readouterr().err
+
+
 def test_one_live_viewer_at_a_time(scene, model, capsys):
     code = run_main(run.main, [f"{scene}:test", "--model", str(model), "--connect", "--serve", "--no-recording"])
     assert code == 2 and "choose one live viewer" in capsys.readouterr().err
