@@ -597,9 +597,10 @@ class Refiner:
         """The map localisation of the job's frame: done at once, or a job for the worker. Live, the worker
         also carries its answer to the newest frame when ``carry`` (this frame had no pose: the answer is
         needed; else the main thread's own track goes on and the answer goes to the filter only)."""
-        args = (job.images[0], camera, feature, self.last_pose or posenet, self.last_pose)
+        near, prior = self.last_pose or posenet, self.last_pose
         if self.config.live:
-            return self.worker.submit(self.localize_and_carry, job, *args, carry=carry)
+            return self.worker.submit(self.localize_and_carry, job, camera, feature, near, prior, carry=carry)
+        args = (job.images[0], camera, feature, near, prior)
         if self.worker is not None:
             return self.worker.submit(self.map_localize, *args)
         done: Future = Future()
@@ -632,13 +633,13 @@ class Refiner:
             return NOT_LOCALISED
         return self.project(self.seeder, image, camera, (first.rvec, first.tvec)) or NOT_LOCALISED
 
-    def localize_and_carry(self, job: MapJob, image: np.ndarray, camera: Camera, feature: np.ndarray, near: Pose,
+    def localize_and_carry(self, job: MapJob, camera: Camera, feature: np.ndarray, near: Pose,
                            prior: Pose | None, carry: bool = True) -> Carried | None:
-        """Live, in the worker: localise the job's frame, then (``carry``) carry the answer through the frames
+        """Live, in the worker: localise the job's frame (its first image), then (``carry``) carry the answer through the frames
         the main thread appended meanwhile (:meth:`carry`), in at most two rounds (on a loaded CPU the carry
         may not outpace the camera: the worker would chase the newest frame for ever). A job gone stale
         stops at the next step."""
-        solution, xy, xyz = self.map_localize(image, camera, feature, near, prior, job.stale)
+        solution, xy, xyz = self.map_localize(job.images[0], camera, feature, near, prior, job.stale)
         if solution is None or job.stale.is_set():
             return None
         images = job.images
