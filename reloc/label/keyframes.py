@@ -30,7 +30,7 @@ class Keyframe:
     index: int  # frame number in the video (or position in the folder)
     sharpness: float
     rgb: np.ndarray
-    source_name: str = ""  # the file name, for image folders
+    source_name: str = ""  # for image folders: the image's name in the dataset (``dataset_names``)
 
 
 def sharpness(rgb: np.ndarray) -> float:
@@ -97,13 +97,45 @@ def natural_key(name: str) -> list:
     return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", name)]
 
 
+def dataset_names(images: list[Path]) -> list[str]:
+    """The name each photo gets in the dataset: its file name, with each run of white space made one "_",
+    and "_2", "_3", ... added where another photo has that name already. COLMAP's pair lists and the
+    dataset's pose lists separate their fields by spaces: "IMG (1).jpg" would be cut in two there, and
+    COLMAP drops such a pair with a log line only (lab_room's nine "6_21 (k).jpg" were never matched)."""
+    taken = {p.name for p in images if not re.search(r"\s", p.name)}
+    names = []
+    for path in images:
+        name = path.name
+        if re.search(r"\s", name):
+            stem, suffix = re.sub(r"\s+", "_", path.stem), re.sub(r"\s+", "_", path.suffix)
+            name, k = stem + suffix, 1
+            while name in taken:
+                k += 1
+                name = f"{stem}_{k}{suffix}"
+            taken.add(name)
+        names.append(name)
+    return names
+
+
+def renamed(folder: Path) -> dict[str, str]:
+    """{file name: dataset name} for the photos of ``folder`` whose names ``dataset_names`` changes."""
+    images = folder_images(folder)
+    return {p.name: n for p, n in zip(images, dataset_names(images)) if p.name != n}
+
+
+def folder_images(folder: Path) -> list[Path]:
+    """The images of a folder, in natural name order (an image folder is taken as already sampled)."""
+    return sorted((p for p in Path(folder).iterdir() if p.suffix.lower() in IMAGE_SUFFIXES),
+                  key=lambda p: natural_key(p.name))
+
+
 def folder_keyframes(images: list[Path]) -> Iterator[Keyframe]:
-    for i, path in enumerate(images):
+    for i, (path, name) in enumerate(zip(images, dataset_names(images))):
         bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
         if bgr is None:
             raise KeyframeError(f"cannot decode image: {path}")
         rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
-        yield Keyframe(i, sharpness(rgb), rgb, path.name)
+        yield Keyframe(i, sharpness(rgb), rgb, name)
 
 
 def video_keyframes(path: Path, fps: float) -> tuple[Iterator[Keyframe], int | None]:
@@ -133,8 +165,7 @@ def keyframes(path: Path, fps: float) -> tuple[Iterator[Keyframe], int | None]:
     path = Path(path)
     if not path.is_dir():
         return video_keyframes(path, fps)
-    images = sorted((p for p in path.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES),
-                    key=lambda p: natural_key(p.name))
+    images = folder_images(path)
     if not images:
         raise KeyframeError(f"{path}: no images ({', '.join(sorted(IMAGE_SUFFIXES))})")
     return folder_keyframes(images), len(images)

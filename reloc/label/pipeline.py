@@ -61,7 +61,14 @@ from reloc.colmap import (
 from reloc.errors import RelocError, output_error
 from reloc.geometry import Pose, rotation_taking
 from reloc.label import densify, neighbours, sequence
-from reloc.label.keyframes import KeyframeError, count_distinct, keyframes, sharpest_in_ranges, thumbnail
+from reloc.label.keyframes import (
+    KeyframeError,
+    count_distinct,
+    keyframes,
+    renamed,
+    sharpest_in_ranges,
+    thumbnail,
+)
 from reloc.label.sfm import SfmError, SfmOptions, database
 from reloc.label.sfm.extract import camera_of, extract_features
 from reloc.label.sfm.mapping import (
@@ -779,6 +786,7 @@ def build_dataset(source: Path, tmp: Path, cfg: LabelConfig, test_source: Path |
             "models_found": [r.num_reg_images() for r in models],
             "cameras": camera_records(model), "intrinsics": "given" if o.camera_params else "estimated",
             "matching": matching, "checks": checks.as_report(), "unregistered": reasons,
+            "renamed": photos_renamed(source, test_source),
             "options": {k: v for k, v in asdict(cfg).items() if k != "sfm"} | {"sfm": asdict(o)},
         }
         if cfg.rrd:
@@ -793,6 +801,15 @@ def build_dataset(source: Path, tmp: Path, cfg: LabelConfig, test_source: Path |
         shutil.move(str(db), str(tmp / "database.db"))
     shutil.rmtree(work)
     return report
+
+
+def photos_renamed(source: Path, test_source: Path | None) -> dict[str, str]:
+    """{file name: name in the dataset} of the photos whose names held white space (keyframes.dataset_names)."""
+    out = {}
+    for folder, prefix in ((source, ""), (test_source, f"{TEST_FOLDER}/")):
+        if folder is not None and folder.is_dir():
+            out |= {prefix + name: prefix + new for name, new in renamed(folder).items()}
+    return out
 
 
 def label(source: str | Path, out: str | Path, cfg: LabelConfig | None = None,
@@ -888,6 +905,10 @@ def format_report(r: dict, out: Path) -> str:
                      f"  {len(steps)} implausible step(s) left (--allow-inconsistent)")
     else:
         lines.append("  time order: not used (an image folder is not assumed to be a walk)")
+    if r.get("renamed"):
+        first, new = next(iter(r["renamed"].items()))
+        lines.append(f"  {len(r['renamed'])} photo(s) renamed, white space in a name made \"_\" (COLMAP's and the "
+                     f"pose lists' fields are separated by spaces), e.g. \"{first}\" -> {new}: label.json -> renamed")
     reasons = r["unregistered"]
     if reasons:
         lines.append(f"  not registered ({len(reasons)}):")

@@ -25,7 +25,16 @@ from reloc.geometry import (
 )
 from reloc.label.__main__ import main
 from reloc.label.densify import Stretch, frame_ranges_between, time_between, troubled_stretches
-from reloc.label.keyframes import count_distinct, sharpest_per_window, sharpness, thumbnail, video_keyframes
+from reloc.label.keyframes import (
+    count_distinct,
+    dataset_names,
+    keyframes,
+    renamed,
+    sharpest_per_window,
+    sharpness,
+    thumbnail,
+    video_keyframes,
+)
 from reloc.label.neighbours import (
     LONG_RANGE_CONFIRM_DEG,
     confirmed_steps,
@@ -56,7 +65,7 @@ from reloc.label.sequence import (
     steps_beyond_bounds,
     stretched_runs,
 )
-from reloc.label.sfm import SfmOptions
+from reloc.label.sfm import SfmError, SfmOptions
 from reloc.label.sfm.database import chain_database, delete_pairs, with_every_verified_pair
 from reloc.label.sfm.mapping import merge_pieces, refine_lens, register_missing
 from reloc.label.sfm.match import verified_name_pairs
@@ -339,6 +348,39 @@ def test_features_and_matches_are_the_same_on_one_worker_and_on_two(rooftop, tmp
         for other in others:
             assert len(one) == len(other) and all(np.array_equal(a, b) for a, b in zip(one, other))
     assert sum(len(m) for m in contents[0][2]) > 1000
+
+
+def test_photo_names_with_white_space_get_names_colmap_can_pair():
+    images = [Path(n) for n in ("IMG (1).jpg", "IMG_(1).jpg", "a  b.png", "plain.jpg", "c\td.JPG")]
+    assert dataset_names(images) == ["IMG_(1)_2.jpg", "IMG_(1).jpg", "a_b.png", "plain.jpg", "c_d.JPG"]
+
+
+def test_photos_named_with_spaces_are_matched(rooftop, tmp_path):
+    """COLMAP reads a pair list split at spaces: "frame (2).png" would be cut in two and its pairs dropped
+    with a log line only. The photos are renamed for the dataset, and a name it cannot pair is refused."""
+    from reloc.label.sfm.extract import extract_features
+    from reloc.label.sfm.match import match_pairs
+
+    folder = tmp_path / "photos"
+    folder.mkdir()
+    for k, n in enumerate(STRETCH[:5]):
+        shutil.copy(rooftop / "images" / n, folder / f"frame ({k + 1}).png")
+    frames, _ = keyframes(folder, 2.0)
+    images = tmp_path / "images"
+    images.mkdir()
+    names = []
+    for frame in frames:
+        cv2.imwrite(str(images / frame.source_name), cv2.cvtColor(frame.rgb, cv2.COLOR_RGB2BGR))
+        names.append(frame.source_name)
+    assert names == [f"frame_({k}).png" for k in range(1, 6)]
+    assert renamed(folder) == {f"frame ({k}).png": f"frame_({k}).png" for k in range(1, 6)}
+    db, opts = tmp_path / "database.db", SfmOptions(workers=1)
+    extract_features(db, images, names, opts)
+    pairs = list(pairwise(names))
+    match_pairs(db, pairs, tmp_path, opts)
+    assert {tuple(sorted(p)) for p in verified_name_pairs(db, opts.min_num_matches)} >= set(pairs)
+    with pytest.raises(SfmError, match="white space"):
+        match_pairs(db, [("frame (1).png", names[1])], tmp_path, opts)
 
 
 WALK_OPTIONS = SfmOptions(overlap=6, loop_candidates=4)  # a short walk: fewer neighbours and loop candidates

@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import os
+import re
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
 
 from reloc.colmap import load_pycolmap
-from reloc.label.sfm import SfmOptions, chunks
+from reloc.label.sfm import SfmError, SfmOptions, chunks
 from reloc.label.sfm.workers import run_chunks, worker_count
 
 
@@ -39,6 +40,10 @@ def match_pairs(database: Path, pairs: Sequence[tuple[str, str]], work_dir: Path
     MIN_CHUNK_PAIRS), on ``opts.workers`` processes (``reloc.label.sfm.workers``: the same matches for any
     number)."""
     pairs = list(pairs)
+    spaced = next((name for pair in pairs for name in pair if re.search(r"\s", name)), None)
+    if spaced is not None:  # COLMAP would cut it in two and drop the pair with a log line only
+        raise SfmError(f"image name {spaced!r} holds white space, which COLMAP's pair list cannot hold "
+                       "(reloc.label renames such photos: keyframes.dataset_names)")
     groups = list(chunks(pairs, max(MIN_CHUNK_PAIRS, -(-len(pairs) // MATCH_CHUNKS))))
     run_chunks(_match, groups, database, Path(work_dir) / "match_workers", worker_count(opts.workers, len(groups)),
                _copy_matches, (Path(work_dir), opts), progress)
