@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import re
 import shutil
 import tempfile
 import time
@@ -34,6 +33,7 @@ from common import ROOT, cpu_model
 
 from reloc.datasets import open_dataset
 from reloc.geometry import Pose, pose_from_world_to_camera, rotation_error_deg, umeyama_sim3
+from reloc.label.densify import frame_number
 from reloc.label.keyframes import IMAGE_SUFFIXES, natural_key
 from reloc.label.pipeline import LabelConfig, LabelError, label
 
@@ -105,7 +105,7 @@ def video_reference(reference: dict[str, Pose], step: int, names: list[str]) -> 
     by_frame = {int(Path(n).stem) * step: p for n, p in reference.items()}
     out = {}
     for name in names:
-        f = int(re.search(r"frame_(\d+)", name).group(1))
+        f = frame_number(name)
         before, after = f - f % step, f - f % step + step
         if f in by_frame:
             out[name] = by_frame[f]
@@ -174,7 +174,11 @@ def label_capture(root: Path, name: str, out: Path, cfg: LabelConfig) -> dict:
         report = label(root / capture.source, out, cfg)
     except LabelError as e:
         return {"name": name, "refused": str(e), "seconds": time.perf_counter() - t0}
-    ours = {Path(f.name).name: f.pose for f in open_dataset(out, "all").frames}
+    original = {new: old for old, new in report.get("renamed", {}).items()}  # back to the reference's names
+    ours = {}
+    for frame in open_dataset(out, "all").frames:
+        name = Path(frame.name).name
+        ours[original.get(name, name)] = frame.pose
     reference = reference_poses(root, capture)
     pieces, extent = None, float(np.ptp(np.array([p.position for p in reference.values()]), axis=0).max())
     exact = None
@@ -185,7 +189,7 @@ def label_capture(root: Path, name: str, out: Path, cfg: LabelConfig) -> dict:
         step = capture.reference_frame_step
         pieces = [sorted(video_reference(reference, step, keyframes).keys() & frames_between(piece, step))
                   for piece in pieces]
-        exact = {n for n in keyframes if int(re.search(r"frame_(\d+)", n).group(1)) % step == 0}
+        exact = {n for n in keyframes if frame_number(n) % step == 0}
         reference = video_reference(reference, step, keyframes)
     result = compare(ours, reference, report["frames"], pieces, extent, exact)
     return {"name": name, **result, "seconds": time.perf_counter() - t0, "stages": report["seconds"],
