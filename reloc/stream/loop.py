@@ -36,26 +36,31 @@ from reloc.stream.refine import Refiner
 from reloc.stream.sources import Source, SourceFrame, paced
 from reloc.stream.timing import StageTimer
 
+# the signals that stop a stream, and what a second one does: interrupt at once
+STOP_SIGNALS = {signal.SIGINT: signal.default_int_handler, signal.SIGTERM: signal.SIG_DFL}
+
 
 class DeferredInterrupt:
-    """Ctrl-C takes effect between frames, so that every frame is either fully recorded and counted or
-    not at all (an interrupt between logging a frame's image and counting it left them out of step).
-    A second Ctrl-C interrupts at once."""
+    """Ctrl-C, and SIGTERM (``kill``, ``docker stop``, systemd stopping a camera service), take effect
+    between frames, so that every frame is either fully recorded and counted or not at all (an interrupt
+    between logging a frame's image and counting it left them out of step) and the stream ends as at the
+    end of its input: recording closed, summary and trajectory written. A second signal interrupts at once."""
 
     def __enter__(self) -> Self:
         self.requested = False
-        self._previous = None
+        self._previous = {}
         if threading.current_thread() is threading.main_thread():
-            self._previous = signal.signal(signal.SIGINT, self._request)
+            self._previous = {s: signal.signal(s, self._request) for s in STOP_SIGNALS}
         return self
 
     def _request(self, signum, frame) -> None:
         self.requested = True
-        signal.signal(signal.SIGINT, signal.default_int_handler)
+        for s, handler in STOP_SIGNALS.items():
+            signal.signal(s, handler)
 
     def __exit__(self, *exc) -> None:
-        if self._previous is not None:
-            signal.signal(signal.SIGINT, self._previous)
+        for s, handler in self._previous.items():
+            signal.signal(s, handler)
 
 
 class FrameRecord:

@@ -191,7 +191,8 @@ def test_exception_mid_stream_still_leaves_a_complete_recording(scene, model, tm
     assert len(read_back(rrd)["/world/camera/image"]) == 7
 
 
-def test_ctrl_c_leaves_a_complete_verifiable_recording(model, tmp_path, make_video):
+@pytest.mark.parametrize("stop", [signal.SIGINT, signal.SIGTERM], ids=["ctrl-c", "sigterm"])
+def test_ctrl_c_or_sigterm_leaves_a_complete_verifiable_recording(model, tmp_path, make_video, stop):
     video = make_video(tmp_path / "long.mp4", grey_frames(3000, (64, 48), step=1), fps=30, codec="mpeg4")
     rrd, summary = tmp_path / "r.rrd", tmp_path / "s.json"
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
@@ -203,7 +204,7 @@ def test_ctrl_c_leaves_a_complete_verifiable_recording(model, tmp_path, make_vid
     while not (partial.exists() and partial.stat().st_size > 100_000) and time.time() < deadline:  # ~50 frames
         time.sleep(0.2)
     assert proc.poll() is None, proc.communicate()
-    proc.send_signal(signal.SIGINT)
+    proc.send_signal(stop)
     stdout, stderr = proc.communicate(timeout=60)
     assert proc.returncode == 130, stderr
     assert "Traceback" not in stderr and "(interrupted)" in stdout
