@@ -20,6 +20,7 @@ import signal
 import sys
 import tempfile
 import threading
+import time
 import traceback
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -155,6 +156,63 @@ def run_main(main: Callable[[list[str] | None], int], argv: list[str] | None = N
         log = write_error_log(traceback.format_exc(), _option_value(args, OUTPUT_OPTIONS))
         print(f"error: unexpected {type(e).__name__}: {e}{notes(e)} (full traceback in {log})", file=sys.stderr)
         return 1
+
+
+# ----------------------------------------------------------------------------- SIGTERM with worker processes
+def end_on_sigterm() -> None:
+    """SIGTERM (``kill``, ``timeout``, a cluster's or a container's stop) ends the command as Ctrl-C does,
+    its worker processes with it. Ctrl-C in a terminal reaches a labelling's SfM processes through their
+    process group; a SIGTERM to this process alone did not: they ran on as orphans, and its half-written
+    output stayed behind. Call it in ``__main__``."""
+    signal.signal(signal.SIGTERM, _interrupt_workers_then_self)
+
+
+WORKERS_GRACE_S = 5.0  # a worker inside a long COLMAP call sees no Ctrl-C until it returns: then killed
+
+
+def _interrupt_workers_then_self(signum, frame) -> None:
+    import multiprocessing  # the workers this process started (not multiprocessing's resource tracker)
+
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)  # a second SIGTERM ends at once
+    workers = [c.pid for c in multiprocessing.active_children() if c.pid is not None]
+    tree = [p for w in workers for p in (w, *descendants(w))]
+    _signal_all(tree, signal.SIGINT)  # what Ctrl-C sends them: each ends as it would then
+    deadline = time.monotonic() + WORKERS_GRACE_S
+    while time.monotonic() < deadline and any(map(_running, tree)):
+        time.sleep(0.05)
+    _signal_all([p for p in tree if _running(p)], signal.SIGKILL)  # their work is in a temporary folder
+    raise KeyboardInterrupt
+
+
+def _signal_all(pids: list[int], signum: int) -> None:
+    for pid in pids:
+        try:
+            os.kill(pid, signum)
+        except ProcessLookupError:
+            pass
+
+
+def _running(pid: int) -> bool:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+def descendants(pid: int) -> list[int]:
+    """The processes below ``pid``, nearest first (from /proc: none where there is no /proc)."""
+    children: dict[int, list[int]] = {}
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:  # "pid (name) state ppid ...": the name may hold spaces and parentheses
+            parent = int(stat.read_text().rsplit(")", 1)[1].split()[1])
+        except (OSError, ValueError, IndexError):
+            continue  # gone meanwhile
+        children.setdefault(parent, []).append(int(stat.parent.name))
+    found, todo = [], list(children.get(pid, []))
+    while todo:
+        found.append(todo.pop(0))
+        todo += children.get(found[-1], [])
+    return found
 
 
 # ----------------------------------------------------------------------------- Ctrl-C during start-up

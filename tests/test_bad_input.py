@@ -297,6 +297,45 @@ def test_ctrl_c_during_start_up_is_quiet(module, tmp_path):
     assert list(tmp_path.iterdir()) == []
 
 
+WORKER_IGNORING_CTRL_C = """
+import multiprocessing, signal, sys, time
+from reloc import cli
+
+def stubborn():  # as a worker inside a long COLMAP call: Ctrl-C does not reach its Python
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    time.sleep(120)
+
+if __name__ == "__main__":
+    cli.end_on_sigterm()
+    worker = multiprocessing.get_context("spawn").Process(target=stubborn)
+    worker.start()
+    print(worker.pid, flush=True)
+    try:
+        worker.join()
+    except KeyboardInterrupt:
+        print("interrupted", flush=True)
+        sys.exit(130)
+"""
+
+
+def test_sigterm_ends_the_workers_of_a_command_even_one_that_ignores_ctrl_c(tmp_path):
+    script = tmp_path / "command.py"
+    script.write_text(WORKER_IGNORING_CTRL_C)
+    proc = subprocess.Popen([sys.executable, str(script)], cwd=ROOT, stdout=subprocess.PIPE, text=True,
+                            env={**os.environ, "PYTHONPATH": str(ROOT)})
+    worker = int(proc.stdout.readline())
+    time.sleep(0.5)
+    t0 = time.monotonic()
+    proc.send_signal(signal.SIGTERM)
+    out, _ = proc.communicate(timeout=60)
+    assert proc.returncode == 130 and "interrupted" in out
+    assert time.monotonic() - t0 < cli.WORKERS_GRACE_S + 5  # killed after the grace, not after 120 s
+    deadline = time.monotonic() + 10  # orphaned, it is reaped by init
+    while Path(f"/proc/{worker}").exists() and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not Path(f"/proc/{worker}").exists()
+
+
 def test_ctrl_c_mid_stream_closes_the_recording(tiny_model, tiny_scene, tmp_path, capsys, monkeypatch):
     from reloc.posenet.predict import Predictor
 

@@ -107,4 +107,5 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
+    cli.end_on_sigterm()  # as Ctrl-C: its SfM processes end, the temporary output is removed
     sys.exit(cli.run_main(main))

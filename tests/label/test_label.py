@@ -4,6 +4,10 @@ from __future__ import annotations
 
 import json
 import shutil
+import signal
+import subprocess
+import sys
+import time
 from dataclasses import replace
 from itertools import pairwise
 from pathlib import Path
@@ -12,7 +16,7 @@ import cv2
 import numpy as np
 import pytest
 
-from reloc.cli import run_main
+from reloc.cli import descendants, run_main
 from reloc.colmap import camera_poses
 from reloc.datasets import open_dataset
 from reloc.geometry import (
@@ -73,6 +77,7 @@ from reloc.label.sfm.pairs import sequential_pairs, unique_pairs
 from reloc.stream.sources import SourceFrame
 
 # 32 consecutive frames up the staircase: every fourth is held out as a separate "test walk".
+ROOT = Path(__file__).resolve().parents[2]
 STRETCH = [f"frame_{i:05d}.png" for i in range(19, 51)]
 TEST_SUBSET = STRETCH[3::4]  # 8 frames
 SUBSET = [n for n in STRETCH if n not in TEST_SUBSET]  # 24 frames
@@ -887,6 +892,35 @@ def test_missing_input_is_one_clear_error(tmp_path, capsys):
     err = capsys.readouterr().err
     assert err.startswith("error:") and "not found" in err and "Traceback" not in err
     assert not (tmp_path / "out").exists()
+
+
+def test_sigterm_ends_a_labelling_with_its_workers_and_leaves_nothing(tmp_path, rooftop):
+    """`kill` or `timeout` signal the command only, not the SfM processes it started (a terminal's Ctrl-C
+    reaches those through their process group): they are killed, and the temporary output removed."""
+    folder = tmp_path / "photos"
+    folder.mkdir()
+    for n in STRETCH:
+        shutil.copy(rooftop / "images" / n, folder / n)
+    out = tmp_path / "datasets" / "walk"
+    proc = subprocess.Popen([sys.executable, "-m", "reloc.label", str(folder), "--out", str(out), "--quiet"],
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline, workers = time.time() + 120, []
+    while time.time() < deadline and proc.poll() is None:  # until its SfM workers extract features
+        workers = descendants(proc.pid)
+        if len(workers) >= 2 and list(out.parent.glob(".walk.*.partial/work/database.db")):
+            break
+        time.sleep(0.1)
+    assert proc.poll() is None and len(workers) >= 2, proc.communicate()
+    proc.send_signal(signal.SIGTERM)
+    _, stderr = proc.communicate(timeout=60)
+    assert proc.returncode == 130 and "interrupted; nothing was written" in stderr, stderr
+    assert "Traceback" not in stderr
+    assert not out.exists() and not leftovers(out.parent)
+    deadline = time.time() + 20  # multiprocessing's resource trackers end once their processes have
+    while time.time() < deadline and [pid for pid in workers if Path(f"/proc/{pid}").exists()]:
+        time.sleep(0.2)
+    alive = [pid for pid in workers if Path(f"/proc/{pid}").exists()]
+    assert not alive, [Path(f"/proc/{pid}/cmdline").read_bytes() for pid in alive]
 
 
 def test_video_of_one_repeated_frame_is_refused(tmp_path, rooftop, capsys, make_video):
