@@ -40,8 +40,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scale", type=cli.positive_float, default=d.scale,
                    help="multiply all positions by this factor")
     p.add_argument("--known-distance", nargs=3, metavar=("FRAME_A", "FRAME_B", "DISTANCE"),
-                   help="metric scale from the distance between two frames' camera centres (frame names "
-                        "as written to OUT/images, e.g. frame_000010.jpg); units default to m")
+                   help="metric scale from the distance between two frames' camera centres (a video's "
+                        "frames as written to OUT/images, e.g. frame_000010.jpg; photos by their file "
+                        "names); units default to m")
     p.add_argument("--units", help="name of the position units "
                    "(default: 'units', or 'm' with --known-distance)")
     p.add_argument("--no-up", dest="align_up", action="store_false",

@@ -64,6 +64,8 @@ from reloc.label import densify, neighbours, sequence
 from reloc.label.keyframes import (
     KeyframeError,
     count_distinct,
+    dataset_names,
+    folder_images,
     keyframes,
     renamed,
     sharpest_in_ranges,
@@ -812,6 +814,25 @@ def photos_renamed(source: Path, test_source: Path | None) -> dict[str, str]:
     return out
 
 
+def known_frames_named_as_in_the_dataset(cfg: LabelConfig, source: Path, test_source: Path | None) -> LabelConfig:
+    """``--known-distance`` may name a photo by its file name or by its name in the dataset (renamed where
+    it held white space): both become the dataset's. A name the folder does not hold is refused before
+    any work (a video's keyframe names are only known once it is sampled)."""
+    if not cfg.known_distance or not source.is_dir():
+        return cfg
+    photos = {}
+    for folder, prefix in ((source, ""), (test_source, f"{TEST_FOLDER}/")):
+        if folder is not None and folder.is_dir():
+            photos |= {prefix + n: prefix + n for n in dataset_names(folder_images(folder))}
+    photos |= photos_renamed(source, test_source)
+    a, b, metres = cfg.known_distance
+    for name in (a, b):
+        if name not in photos:
+            raise LabelError(f"--known-distance: {name} is not a photo of {source} (its photos are named "
+                             f"like {next(iter(photos), '?')})")
+    return replace(cfg, known_distance=(photos[a], photos[b], metres))
+
+
 def label(source: str | Path, out: str | Path, cfg: LabelConfig | None = None,
           test_source: str | Path | None = None) -> dict:
     """Build the dataset folder ``out`` from a video or image folder; returns the report (also written to
@@ -825,6 +846,7 @@ def label(source: str | Path, out: str | Path, cfg: LabelConfig | None = None,
         raise LabelError(f"{out} already exists (use --overwrite to replace it)")
     if cfg.fps <= 0:
         raise LabelError(f"--fps must be positive, got {cfg.fps:g}")
+    cfg = known_frames_named_as_in_the_dataset(cfg, source, Path(test_source) if test_source else None)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".partial", dir=out.parent))
     try:

@@ -56,6 +56,7 @@ from reloc.label.pipeline import (
     block_split,
     confirmed_full_model,
     estimated_up,
+    known_frames_named_as_in_the_dataset,
     label,
 )
 from reloc.label.sequence import (
@@ -921,6 +922,20 @@ def test_sigterm_ends_a_labelling_with_its_workers_and_leaves_nothing(tmp_path, 
         time.sleep(0.2)
     alive = [pid for pid in workers if Path(f"/proc/{pid}").exists()]
     assert not alive, [Path(f"/proc/{pid}/cmdline").read_bytes() for pid in alive]
+
+
+def test_known_distance_names_photos_by_their_file_names_and_a_wrong_one_is_refused_at_once(tmp_path, rooftop):
+    folder = tmp_path / "photos"
+    folder.mkdir()
+    for k, n in enumerate(STRETCH[:4]):
+        shutil.copy(rooftop / "images" / n, folder / (f"IMG ({k}).png" if k < 2 else n))
+    cfg = LabelConfig(known_distance=("IMG (0).png", STRETCH[2], 2.5))
+    assert known_frames_named_as_in_the_dataset(cfg, folder, None).known_distance == ("IMG_(0).png", STRETCH[2], 2.5)
+    out = tmp_path / "datasets" / "photos"
+    t0 = time.monotonic()
+    with pytest.raises(LabelError, match=r"IMG \(9\).png is not a photo of"):
+        label(folder, out, replace(cfg, known_distance=("IMG (9).png", STRETCH[2], 2.5)))
+    assert time.monotonic() - t0 < 5 and not out.parent.exists()  # refused before anything was made
 
 
 def test_video_of_one_repeated_frame_is_refused(tmp_path, rooftop, capsys, make_video):
