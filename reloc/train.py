@@ -13,7 +13,7 @@ import time
 from dataclasses import fields
 from pathlib import Path
 
-from reloc.cli import add_quiet, parse, run_main
+from reloc.cli import add_quiet, end_on_sigterm, parse, run_main
 from reloc.posenet.distributed import Ranks
 from reloc.posenet.trainer import TrainConfig, train
 
@@ -59,4 +59,5 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
+    end_on_sigterm()  # a preemption or `kill` keeps the last finished epoch, as Ctrl-C does
     sys.exit(run_main(main))

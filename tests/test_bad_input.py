@@ -357,6 +357,27 @@ def test_ctrl_c_mid_stream_closes_the_recording(tiny_model, tiny_scene, tmp_path
     assert '"interrupted": true' in summary.read_text()
 
 
+def test_sigterm_mid_training_keeps_the_last_finished_epoch(tiny_scene, tmp_path):
+    """A cluster's preemption or `kill` ends training as Ctrl-C does: the epoch under way is dropped, the
+    checkpoint of the last finished one stays loadable."""
+    from reloc.posenet.checkpoint import load_checkpoint
+
+    out = tmp_path / "run"
+    proc = subprocess.Popen([sys.executable, "-m", "reloc.train", str(tiny_scene), "--out", str(out),
+                             "--epochs", "1000", "--batch-size", "4", "--short-side", "64", "--crop-size", "56",
+                             "--freeze", "12", "--no-map", "--quiet"], cwd=ROOT, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 180
+    while not (out / "model.pt").exists() and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.2)
+    assert proc.poll() is None and (out / "model.pt").exists(), proc.communicate()
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130 and "the last finished epoch is saved" in err, err
+    assert "Traceback" not in err
+    load_checkpoint(out / "model.pt")
+
+
 def test_ctrl_c_mid_label_leaves_nothing(tmp_path, capsys, monkeypatch, make_video):
     def interrupted(source, tmp, *args, **kwargs):
         (tmp / "half_written.txt").write_text("x")
