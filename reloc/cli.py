@@ -192,22 +192,28 @@ def _signal_all(pids: list[int], signum: int) -> None:
             pass
 
 
-def _running(pid: int) -> bool:
+def _state_and_parent(stat: Path) -> tuple[str, int] | None:
+    """A process's state letter and parent pid from its /proc/PID/stat, "pid (name) state ppid ..." (the
+    name may hold spaces and parentheses); None when it is gone."""
     try:
-        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
-    except OSError:
-        return False
+        fields = stat.read_text().rsplit(")", 1)[1].split()
+        return fields[0], int(fields[1])
+    except (OSError, ValueError, IndexError):
+        return None
+
+
+def _running(pid: int) -> bool:
+    found = _state_and_parent(Path(f"/proc/{pid}/stat"))
+    return found is not None and found[0] != "Z"
 
 
 def descendants(pid: int) -> list[int]:
     """The processes below ``pid``, nearest first (from /proc: none where there is no /proc)."""
     children: dict[int, list[int]] = {}
     for stat in Path("/proc").glob("[0-9]*/stat"):
-        try:  # "pid (name) state ppid ...": the name may hold spaces and parentheses
-            parent = int(stat.read_text().rsplit(")", 1)[1].split()[1])
-        except (OSError, ValueError, IndexError):
-            continue  # gone meanwhile
-        children.setdefault(parent, []).append(int(stat.parent.name))
+        found = _state_and_parent(stat)
+        if found is not None:
+            children.setdefault(found[1], []).append(int(stat.parent.name))
     found, todo = [], list(children.get(pid, []))
     while todo:
         found.append(todo.pop(0))

@@ -117,10 +117,10 @@ def dataset_names(images: list[Path]) -> list[str]:
     return names
 
 
-def renamed(folder: Path) -> dict[str, str]:
-    """{file name: dataset name} for the photos of ``folder`` whose names ``dataset_names`` changes."""
+def names_in_dataset(folder: Path) -> dict[str, str]:
+    """{file name: name in the dataset} of every photo of ``folder`` (``dataset_names``)."""
     images = folder_images(folder)
-    return {p.name: n for p, n in zip(images, dataset_names(images)) if p.name != n}
+    return {p.name: n for p, n in zip(images, dataset_names(images))}
 
 
 def folder_images(folder: Path) -> list[Path]:

@@ -64,10 +64,8 @@ from reloc.label import densify, neighbours, sequence
 from reloc.label.keyframes import (
     KeyframeError,
     count_distinct,
-    dataset_names,
-    folder_images,
     keyframes,
-    renamed,
+    names_in_dataset,
     sharpest_in_ranges,
     thumbnail,
 )
@@ -788,7 +786,7 @@ def build_dataset(source: Path, tmp: Path, cfg: LabelConfig, test_source: Path |
             "models_found": [r.num_reg_images() for r in models],
             "cameras": camera_records(model), "intrinsics": "given" if o.camera_params else "estimated",
             "matching": matching, "checks": checks.as_report(), "unregistered": reasons,
-            "renamed": photos_renamed(source, test_source),
+            "renamed": {name: new for name, new in photo_names(source, test_source).items() if name != new},
             "options": {k: v for k, v in asdict(cfg).items() if k != "sfm"} | {"sfm": asdict(o)},
         }
         if cfg.rrd:
@@ -805,12 +803,13 @@ def build_dataset(source: Path, tmp: Path, cfg: LabelConfig, test_source: Path |
     return report
 
 
-def photos_renamed(source: Path, test_source: Path | None) -> dict[str, str]:
-    """{file name: name in the dataset} of the photos whose names held white space (keyframes.dataset_names)."""
+def photo_names(source: Path, test_source: Path | None) -> dict[str, str]:
+    """{file name: name in the dataset} of every photo of the input folders (a test folder's under test/);
+    the two differ where a name held white space (keyframes.dataset_names)."""
     out = {}
     for folder, prefix in ((source, ""), (test_source, f"{TEST_FOLDER}/")):
         if folder is not None and folder.is_dir():
-            out |= {prefix + name: prefix + new for name, new in renamed(folder).items()}
+            out |= {prefix + name: prefix + new for name, new in names_in_dataset(folder).items()}
     return out
 
 
@@ -820,11 +819,8 @@ def known_frames_named_as_in_the_dataset(cfg: LabelConfig, source: Path, test_so
     any work (a video's keyframe names are only known once it is sampled)."""
     if not cfg.known_distance or not source.is_dir():
         return cfg
-    photos = {}
-    for folder, prefix in ((source, ""), (test_source, f"{TEST_FOLDER}/")):
-        if folder is not None and folder.is_dir():
-            photos |= {prefix + n: prefix + n for n in dataset_names(folder_images(folder))}
-    photos |= photos_renamed(source, test_source)
+    names = photo_names(source, test_source)
+    photos = {new: new for new in names.values()} | names
     a, b, metres = cfg.known_distance
     for name in (a, b):
         if name not in photos:

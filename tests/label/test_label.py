@@ -33,7 +33,7 @@ from reloc.label.keyframes import (
     count_distinct,
     dataset_names,
     keyframes,
-    renamed,
+    names_in_dataset,
     sharpest_per_window,
     sharpness,
     thumbnail,
@@ -379,7 +379,7 @@ def test_photos_named_with_spaces_are_matched(rooftop, tmp_path):
         cv2.imwrite(str(images / frame.source_name), cv2.cvtColor(frame.rgb, cv2.COLOR_RGB2BGR))
         names.append(frame.source_name)
     assert names == [f"frame_({k}).png" for k in range(1, 6)]
-    assert renamed(folder) == {f"frame ({k}).png": f"frame_({k}).png" for k in range(1, 6)}
+    assert names_in_dataset(folder) == {f"frame ({k}).png": f"frame_({k}).png" for k in range(1, 6)}
     db, opts = tmp_path / "database.db", SfmOptions(workers=1)
     extract_features(db, images, names, opts)
     pairs = list(pairwise(names))
