@@ -13,13 +13,16 @@ poses become a dataset folder that ``reloc.train`` and ``reloc.evaluate`` open d
     [time-ordered: stretched runs and frames that jump away from their neighbours dropped ─► grown back
      from their neighbours (PnP) ─► bundle adjustment; a model that folds (neighbours turn against
      their own matches) ─► mapped again with the checked pairs only, else the chain model kept]
+    [photos in no order: COLMAP's incremental mapper on the same pairs beside it; photos the two
+     models place apart dropped]
     ─► the lens (OPENCV: k1, k2, p1, p2) refined in a last bundle adjustment
     [--test-video ─► its frames registered into the same model, train poses fixed]
     ─► implausible steps left: refused (unless --allow-inconsistent)
     ─► world frame (up = +z, optional metric scale) ─► OUT/ (COLMAP model, images, poses, split)
 
 The checks of the time order live in ``reloc.label.sequence`` (poses) and ``reloc.label.neighbours``
-(poses against matches); what they found is ``Checks``.
+(poses against matches), the second opinion on photos in no order in ``reloc.label.second_opinion``; what
+they found is ``Checks``.
 
 Output (written to a temporary folder beside OUT and renamed at the end, so a failure leaves nothing):
     OUT/sparse/0/{cameras,images,points3D,...}.bin  the COLMAP model (COLMAP, pycolmap, nerfstudio read it)
@@ -60,7 +63,7 @@ from reloc.colmap import (
 )
 from reloc.errors import RelocError, output_error
 from reloc.geometry import Pose, rotation_taking
-from reloc.label import densify, neighbours, sequence
+from reloc.label import densify, neighbours, second_opinion, sequence
 from reloc.label.keyframes import (
     KeyframeError,
     count_distinct,
@@ -73,6 +76,8 @@ from reloc.label.sfm import SfmError, SfmOptions, database
 from reloc.label.sfm.extract import camera_of, extract_features
 from reloc.label.sfm.mapping import (
     add_unregistered_images,
+    calibrate_focal_lengths,
+    incremental_models,
     merge_pieces,
     reconstruct,
     refine_lens,
@@ -327,6 +332,7 @@ class Checks:
     checked_pairs_model_used: dict | None = None  # the full model folded; the checked pairs' did not
     chain_model_used: dict | None = None  # every model with loop closures folded; the chain was kept
     densified: list[dict] = field(default_factory=list)  # a video's stretches that got more frames, by round
+    second_opinion: dict[str, dict] = field(default_factory=dict)  # photos in no order: the incremental mapper's
     implausible_steps: list[dict] = field(default_factory=list)
     consistent: bool = True
 
@@ -344,6 +350,7 @@ class Checks:
         report |= {k: v for k, v in optional.items() if v is not None}
         report |= {f"pieces_merged{tag}": joined for tag, joined in self.pieces_merged.items()}
         report |= {f"stretched_runs_regrown{tag}": runs for tag, runs in self.stretched_runs_regrown.items()}
+        report |= {f"second_opinion{tag}": verdict for tag, verdict in self.second_opinion.items()}
         return report | {"implausible_steps": self.implausible_steps, "consistent": self.consistent}
 
 
@@ -464,12 +471,19 @@ def chain_verdict(snapshot: Path, chain_db: Path, images: Path, out_dir: Path, o
     return neighbours.verify_long_range_pairs(snapshot, chains, names, window)
 
 
-def map_to_disk(db: Path, images: Path, out_dir: Path, opts: SfmOptions, names: list[str], answer) -> None:
-    """In a process of its own: global mapping of ``db``, its models written to ``out_dir/0, 1, ...``
-    (largest first); ``answer`` (a pipe) gets None, or the SfmError's message."""
+def map_to_disk(db: Path, images: Path, out_dir: Path, opts: SfmOptions, names: list[str], answer,
+                incremental: bool = False) -> None:
+    """In a process of its own: global mapping of ``db`` (``incremental``: COLMAP's incremental mapper on
+    its pairs as they are), its models written to ``out_dir/0, 1, ...`` (largest first); ``answer`` (a
+    pipe) gets None, or the SfmError's message."""
     set_colmap_logging(False)
     try:
-        _, models = reconstruct(db, images, out_dir / "mapping", opts, names)
+        if incremental:
+            models = incremental_models(db, images, out_dir / "mapping", opts, names)
+            if not models:
+                raise SfmError("the incremental mapper found no initial pair")
+        else:
+            _, models = reconstruct(db, images, out_dir / "mapping", opts, names)
     except SfmError as e:
         answer.send(str(e))
         return
@@ -517,6 +531,52 @@ def refold(run: Labelling, db: Path, chain: ChainModel, folds: list) -> tuple[Ma
     return Mapped(chain.models[0], chain.models, rejected), [replace(f, turn_words=words) for f in folds]
 
 
+def map_with_second_opinion(run: Labelling, db: Path, tag: str = "") -> Mapped:
+    """Photos in no order: global mapping and repair, while COLMAP's incremental mapper maps the same
+    calibrated pairs in a process beside it; the photos the two place apart are dropped, with the reason
+    (``reloc.label.second_opinion``). Where the second mapper fails or covers too few photos, the
+    global model stands unchecked."""
+    o = run.cfg.sfm
+    if not o.camera_params:
+        calibrate_focal_lengths(db, o)  # once, for both mappers
+    second_db, second_dir = run.work / "second.db", run.work / "second"
+    shutil.copy(db, second_db)
+    context = multiprocessing.get_context("spawn")  # a fork would inherit this process's COLMAP state
+    answer, sender = context.Pipe(duplex=False)
+    second = context.Process(target=map_to_disk, args=(second_db, run.images, second_dir, o, run.names, sender,
+                                                       True))
+    second.start()
+    try:
+        mapped = map_and_repair(run, db, run.work / "models", tag, calibrate=False)
+        with run.stages.stage(f"second_opinion{tag}", None, "model"):
+            other = second_model(second, answer, second_dir, second_db)
+    finally:
+        if second.is_alive():
+            second.kill()
+        second.join()
+    verdict = None if other is None else second_opinion.disputed(camera_poses(mapped.model), camera_poses(other))
+    run.checks.second_opinion[tag] = {"registered": 0 if other is None else other.num_reg_images(),
+                                      "judged": verdict is not None, "disputed": len(verdict or {})}
+    if verdict:
+        sequence.deregister(mapped.model, list(verdict))
+        mapped.rejected |= {name: f"global and incremental mapping place it {pct:g} % of the extent and {deg:g}° "
+                                  "apart (photos in no order: nothing says which is right)"
+                            for name, (pct, deg) in verdict.items()}
+    return mapped
+
+
+def second_model(process, answer, folder: Path, database: Path):
+    """The largest model the mapping ``process`` writes to ``folder`` once it is done, or None where it
+    failed or stopped."""
+    while not answer.poll(1.0):
+        if not process.is_alive():
+            return None
+    if answer.recv() is not None:
+        return None
+    process.join()
+    return read_models(folder, database)[0]
+
+
 def map_with_checks(run: Labelling, db: Path, tag: str = "") -> tuple[Mapped, list]:
     """Map and repair. On time-ordered input the chain model (the near neighbours alone) is mapped and
     judges the long-range pairs in one process while the full model is mapped in another, on a copy of
@@ -525,7 +585,7 @@ def map_with_checks(run: Labelling, db: Path, tag: str = "") -> tuple[Mapped, li
     drifted, not the pairs), else the full model is mapped without them. Where the model folds, it is
     mapped once more from the checked pairs. Returns the pass and the folds left."""
     if not run.checks.time_ordered:
-        return map_and_repair(run, db, run.work / "models", tag), []
+        return map_with_second_opinion(run, db, tag), []
     o = run.cfg.sfm
     snapshot, chain_db, guess_db = (run.work / n for n in ("screen.db", "chain.db", "guess.db"))
     shutil.copy(db, snapshot)  # as matched: the chain judges the long-range pairs on this one

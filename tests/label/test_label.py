@@ -21,6 +21,8 @@ from reloc.colmap import camera_poses
 from reloc.datasets import open_dataset
 from reloc.geometry import (
     Pose,
+    Sim3,
+    quat_multiply,
     quat_to_rotmat,
     rotation_error_deg,
     rotation_taking,
@@ -59,6 +61,7 @@ from reloc.label.pipeline import (
     known_frames_named_as_in_the_dataset,
     label,
 )
+from reloc.label.second_opinion import disputed
 from reloc.label.sequence import (
     Step,
     consistent_chain,
@@ -151,6 +154,28 @@ def walk(centres, yaws_deg=None) -> list[Pose]:
     """Cameras at ``centres`` turned about z by ``yaws_deg``."""
     yaws = np.zeros(len(centres)) if yaws_deg is None else np.radians(yaws_deg)
     return [Pose(np.asarray(c, float), rotvec_to_quat([0, 0, y])) for c, y in zip(centres, yaws)]
+
+
+def test_photos_two_mappers_place_apart_are_disputed_after_the_similarity_of_the_rest():
+    """Photos in no order: a second model (another scale, rotation and origin) that agrees on most photos
+    but puts a burst of five elsewhere and turns one photo round disputes exactly those six; the same
+    model agrees everywhere; one sharing too few photos gives no verdict."""
+    angles = np.radians(np.arange(30) * 12.0)
+    ours = dict(zip([f"{k}.jpg" for k in range(30)],
+                    walk(np.c_[np.cos(angles), np.sin(angles), 0.1 * np.arange(30) / 30], np.arange(30) * 12.0 + 180)))
+    sim = Sim3(2.5, quat_to_rotmat(rotvec_to_quat([0.3, -0.2, 1.0])), np.array([4.0, -1.0, 2.0]))
+    other = {n: sim.apply_pose(p) for n, p in ours.items()}
+    assert disputed(ours, other) == {}
+    for k in range(10, 15):  # the burst: 0.6 units (30 % of the ring's 2-unit extent) away
+        p = ours[f"{k}.jpg"]
+        other[f"{k}.jpg"] = sim.apply_pose(Pose(p.position + [0.6, 0, 0], p.quaternion))
+    p = ours["20.jpg"]
+    other["20.jpg"] = sim.apply_pose(Pose(p.position, quat_multiply(p.quaternion, rotvec_to_quat([0, np.pi / 2, 0]))))
+    verdict = disputed(ours, other)
+    assert sorted(verdict, key=lambda n: int(n[:-4])) == [f"{k}.jpg" for k in (10, 11, 12, 13, 14, 20)]
+    assert all(pct > 25 for pct, _ in (verdict[f"{k}.jpg"] for k in range(10, 15)))
+    assert verdict["20.jpg"][1] == pytest.approx(90, abs=0.5) and verdict["20.jpg"][0] < 1
+    assert disputed(ours, {n: other[n] for n in list(other)[:10]}) is None  # 10 of 30 shared: no verdict
 
 
 def test_a_piece_of_the_walk_placed_far_away_is_not_joined_over_a_short_gap():

@@ -96,6 +96,20 @@ def reconstruct(database: Path, image_dir: Path, out_dir: Path, opts: SfmOptions
     return ranked[0], ranked
 
 
+def incremental_models(database: Path, image_dir: Path, out_dir: Path, opts: SfmOptions,
+                       names: Sequence[str] | None = None) -> list:
+    """COLMAP's incremental mapper on ``database`` as matched (and calibrated): the models it found,
+    largest first (none where no initial pair holds). Photos in no order get it as a second opinion
+    (``reloc.label.second_opinion``): it registers by PnP on triangulated points, where global mapping
+    places every camera at once from the pairs' directions."""
+    pycolmap = load_pycolmap()
+    out_dir.mkdir(parents=True, exist_ok=True)
+    reset_random_state(opts.seed)
+    models = pycolmap.incremental_mapping(str(database), str(image_dir), str(out_dir),
+                                          options=_pipeline_options(opts, names))
+    return sorted(models.values(), key=lambda r: r.num_reg_images(), reverse=True)
+
+
 def add_unregistered_images(model, database: Path) -> None:
     """Give ``model`` every image of ``database`` it lacks, unregistered, with its keypoints: a model
     written to disk holds its registered images only, and growing or joining frames needs the others
