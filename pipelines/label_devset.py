@@ -177,8 +177,8 @@ def label_capture(root: Path, name: str, out: Path, cfg: LabelConfig) -> dict:
     original = {new: old for old, new in report.get("renamed", {}).items()}  # back to the reference's names
     ours = {}
     for frame in open_dataset(out, "all").frames:
-        name = Path(frame.name).name
-        ours[original.get(name, name)] = frame.pose
+        photo = Path(frame.name).name
+        ours[original.get(photo, photo)] = frame.pose
     reference = reference_poses(root, capture)
     pieces, extent = None, float(np.ptp(np.array([p.position for p in reference.values()]), axis=0).max())
     exact = None
@@ -194,7 +194,7 @@ def label_capture(root: Path, name: str, out: Path, cfg: LabelConfig) -> dict:
     result = compare(ours, reference, report["frames"], pieces, extent, exact)
     return {"name": name, **result, "seconds": time.perf_counter() - t0, "stages": report["seconds"],
             "checks": {k: report["checks"].get(k) for k in ("consistent", "stretched_runs_regrown",
-                                                            "chain_model_used", "densified")
+                                                            "chain_model_used", "densified", "second_opinion")
                        if k in report["checks"]}}
 
 
