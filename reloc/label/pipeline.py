@@ -76,7 +76,6 @@ from reloc.label.sfm import SfmError, SfmOptions, database
 from reloc.label.sfm.extract import camera_of, extract_features
 from reloc.label.sfm.mapping import (
     add_unregistered_images,
-    calibrate_focal_lengths,
     incremental_models,
     merge_pieces,
     reconstruct,
@@ -533,13 +532,15 @@ def refold(run: Labelling, db: Path, chain: ChainModel, folds: list) -> tuple[Ma
 
 def map_with_second_opinion(run: Labelling, db: Path, tag: str = "") -> Mapped:
     """Photos in no order: global mapping and repair, while COLMAP's incremental mapper maps the same
-    calibrated pairs in a process beside it; the photos the two place apart are dropped, with the reason
-    (``reloc.label.second_opinion``). Where the second mapper fails or covers too few photos, the
-    global model stands unchecked."""
+    pairs in a process beside it; the photos the two place apart are dropped, with the reason
+    (``reloc.label.second_opinion``). Where they agree and the second holds more photos, it is the model
+    (repaired as the first, its database the database). Where the second mapper fails or covers too few
+    photos, the global model stands unchecked."""
     o = run.cfg.sfm
-    if not o.camera_params:
-        calibrate_focal_lengths(db, o)  # once, for both mappers
     second_db, second_dir = run.work / "second.db", run.work / "second"
+    # as matched, before the view-graph calibration: the incremental mapper refines the lens itself, as plain
+    # COLMAP does (the temple sparse ring: 13 of 16 photos so, 8 on the calibrated pairs, which the
+    # calibration's wrong focal length had marked degenerate)
     shutil.copy(db, second_db)
     context = multiprocessing.get_context("spawn")  # a fork would inherit this process's COLMAP state
     answer, sender = context.Pipe(duplex=False)
@@ -547,17 +548,23 @@ def map_with_second_opinion(run: Labelling, db: Path, tag: str = "") -> Mapped:
                                                        True))
     second.start()
     try:
-        mapped = map_and_repair(run, db, run.work / "models", tag, calibrate=False)
+        mapped = map_and_repair(run, db, run.work / "models", tag)
         with run.stages.stage(f"second_opinion{tag}", None, "model"):
-            other = second_model(second, answer, second_dir, second_db)
+            others = second_models(second, answer, second_dir, second_db)
     finally:
         if second.is_alive():
             second.kill()
         second.join()
+    other = others[0] if others else None
     verdict = None if other is None else second_opinion.disputed(camera_poses(mapped.model), camera_poses(other))
+    larger = verdict == {} and other.num_reg_images() > mapped.model.num_reg_images()
     run.checks.second_opinion[tag] = {"registered": 0 if other is None else other.num_reg_images(),
-                                      "judged": verdict is not None, "disputed": len(verdict or {})}
-    if verdict:
+                                      "judged": verdict is not None, "disputed": len(verdict or {}),
+                                      "kept": "incremental" if larger else "global"}
+    if larger:
+        mapped = Mapped(other, others, repair(run, second_db, other, others, tag))
+        os.replace(second_db, db)
+    elif verdict:
         sequence.deregister(mapped.model, list(verdict))
         mapped.rejected |= {name: f"global and incremental mapping place it {pct:g} % of the extent and {deg:g}° "
                                   "apart (photos in no order: nothing says which is right)"
@@ -565,16 +572,16 @@ def map_with_second_opinion(run: Labelling, db: Path, tag: str = "") -> Mapped:
     return mapped
 
 
-def second_model(process, answer, folder: Path, database: Path):
-    """The largest model the mapping ``process`` writes to ``folder`` once it is done, or None where it
-    failed or stopped."""
+def second_models(process, answer, folder: Path, database: Path) -> list:
+    """The models (largest first) the mapping ``process`` writes to ``folder`` once it is done; none
+    where it failed or stopped."""
     while not answer.poll(1.0):
         if not process.is_alive():
-            return None
+            return []
     if answer.recv() is not None:
-        return None
+        return []
     process.join()
-    return read_models(folder, database)[0]
+    return read_models(folder, database)
 
 
 def map_with_checks(run: Labelling, db: Path, tag: str = "") -> tuple[Mapped, list]:
