@@ -627,6 +627,28 @@ def test_the_lens_pass_recovers_a_phone_lens_that_mapping_modelled_with_one_term
     assert abs(k1 - 0.088) < 0.005 and abs(k2 + 0.181) < 0.01 and max(abs(p1), abs(p2)) < 1e-3
 
 
+def test_the_lens_pass_gives_one_focal_length_where_its_two_come_apart():
+    """Two focal lengths 20 % apart (beyond FOCAL_ASPECT_GAP: what a narrow-angle ring's model gives, not
+    a real lens): the camera is given RADIAL, one focal length between the two, and adjusted again."""
+    import pycolmap
+
+    pycolmap.set_random_seed(0)
+    o = pycolmap.SyntheticDatasetOptions()
+    o.num_rigs, o.num_frames_per_rig, o.num_points3D = 1, 12, 400
+    o.camera_width, o.camera_height = 480, 270
+    o.camera_model_id = pycolmap.CameraModelId.PINHOLE
+    o.camera_params = [400.0, 480.0, 240.0, 135.0]
+    model = pycolmap.synthesize_dataset(o)
+    camera = next(iter(model.cameras.values()))
+    camera.model, camera.params = pycolmap.CameraModelId.SIMPLE_RADIAL, [440.0, 240.0, 135.0, 0.0]
+    model.cameras[camera.camera_id] = camera
+    refine_lens(model, SfmOptions())
+    camera = next(iter(model.cameras.values()))
+    assert camera.model.name == "RADIAL"
+    f, cx, cy, _, _ = camera.params
+    assert 400 < f < 480 and (cx, cy) == (240, 135)
+
+
 @pytest.mark.parametrize("seed", REPAIR_SEEDS)
 def test_frames_whose_points_are_gone_grow_back_from_low_parallax_points(walk_models, seed):
     """The first six frames taken out with every 3D point they saw: no point is left for them, and new

@@ -98,8 +98,8 @@ def reconstruct(database: Path, image_dir: Path, out_dir: Path, opts: SfmOptions
 
 def incremental_models(database: Path, image_dir: Path, out_dir: Path, opts: SfmOptions,
                        names: Sequence[str] | None = None) -> list:
-    """COLMAP's incremental mapper on ``database`` as matched (and calibrated): the models it found,
-    largest first (none where no initial pair holds). Photos in no order get it as a second opinion
+    """COLMAP's incremental mapper on ``database``: the models it found, largest first (none where no
+    initial pair holds). Photos in no order get it as a second opinion
     (``reloc.label.second_opinion``): it registers by PnP on triangulated points, where global mapping
     places every camera at once from the pairs' directions."""
     pycolmap = load_pycolmap()
@@ -126,28 +126,48 @@ def add_unregistered_images(model, database: Path) -> None:
                                                               camera_id=image.camera_id, image_id=image.image_id))
 
 
+# The two focal lengths of the OPENCV lens may differ this much: resized frames' pixels are not square
+# (desk_bottle: 813 / 848 px, its reference 813 / 857), but a narrow-angle ring does not fix the two
+# apart (the temple rings: 1,279 / 1,533 and 1,180 / 1,534 px, truth 1,520 / 1,526): then one focal length
+FOCAL_ASPECT_GAP = 0.10
+
+
 def refine_lens(model, opts: SfmOptions) -> None:
     """Give each camera of ``model`` the OPENCV lens (two focal lengths, k1, k2, p1, p2; the principal
     point stays at the centre) and bundle-adjust the model with it, in place. Global mapping is steadier
     with SIMPLE_RADIAL's one distortion term, but one term cannot take up a phone lens: on rooftop
     (true k1 0.088, k2 -0.181) the estimated-intrinsics models kept k 0.02 and were bent by ~1.1 % of the
     extent; this pass recovers the lens (k1 0.089, k2 -0.187) and straightens them to 0.74 / 0.68 %
-    (folder / video, docs/experiments.md)."""
+    (folder / video, docs/experiments.md). A camera whose two focal lengths come apart by more than
+    ``FOCAL_ASPECT_GAP`` gets RADIAL (one focal length, k1, k2) and a second adjustment instead."""
     pycolmap = load_pycolmap()
-    for camera in model.cameras.values():
-        convert = TO_OPENCV.get(camera.model.name)
-        if convert is None:  # a lens family of its own (chosen with --camera-model)
-            continue
-        params = convert(*camera.params)
-        camera.model = pycolmap.CameraModelId.OPENCV
-        camera.params = params
-        model.cameras[camera.camera_id] = camera
-    options = pycolmap.BundleAdjustmentOptions()
+    converted = [camera for camera in model.cameras.values() if TO_OPENCV.get(camera.model.name)]
+    for camera in converted:  # other lens families were chosen with --camera-model: kept
+        set_lens(model, camera, pycolmap.CameraModelId.OPENCV, TO_OPENCV[camera.model.name](*camera.params))
+    lens_adjustment(model)
+    apart = [camera for camera in (model.cameras[c.camera_id] for c in converted)
+             if abs(camera.params[0] / camera.params[1] - 1) > FOCAL_ASPECT_GAP]
+    for camera in apart:
+        fx, fy, cx, cy, k1, k2 = camera.params[:6]
+        set_lens(model, camera, pycolmap.CameraModelId.RADIAL, [0.5 * (fx + fy), cx, cy, k1, k2])
+    if apart:
+        lens_adjustment(model)
+
+
+def set_lens(model, camera, family, params) -> None:
+    camera.model = family
+    camera.params = params
+    model.cameras[camera.camera_id] = camera
+
+
+def lens_adjustment(model) -> None:
+    """Bundle adjustment with the focal lengths and distortion refined, the principal point fixed."""
+    options = load_pycolmap().BundleAdjustmentOptions()
     options.refine_focal_length = options.refine_extra_params = True
     options.refine_principal_point = False
     options.print_summary = False
     options.ceres.solver_options.num_threads = MAPPING_THREADS
-    pycolmap.bundle_adjustment(model, options)
+    load_pycolmap().bundle_adjustment(model, options)
 
 
 def store_cameras(database: Path, model) -> None:
