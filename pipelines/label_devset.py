@@ -26,6 +26,7 @@ import shutil
 import tempfile
 import time
 from dataclasses import dataclass
+from itertools import pairwise
 from pathlib import Path
 
 import numpy as np
@@ -120,7 +121,7 @@ def reference_pieces(reference: dict[str, Pose], fold_deg: float = 90.0) -> list
     (the can looks the same from opposite sides), so its pieces are compared each on its own."""
     names = sorted(reference, key=natural_key)
     pieces = [[names[0]]]
-    for a, b in zip(names, names[1:]):
+    for a, b in pairwise(names):
         if rotation_error_deg(reference[a], reference[b]) > fold_deg:
             pieces.append([])
         pieces[-1].append(b)

@@ -604,23 +604,29 @@ def test_two_pieces_of_one_capture_are_joined_where_their_points_agree(walk_mode
     assert not any(model.find_image_with_name(n).has_pose for n in second)
 
 
-def test_the_lens_pass_recovers_a_phone_lens_that_mapping_modelled_with_one_term():
-    """A model seen through rooftop's lens (k1 0.088, k2 -0.181) but mapped with SIMPLE_RADIAL (the
-    mapping's f and k): the OPENCV bundle adjustment finds both distortion terms and the focal length."""
+def lens_refined(true_lens: str, true_params: list[float], mapped_params: list[float]):
+    """The camera after the lens pass of a synthetic 480x270 model seen through ``true_lens`` but
+    mapped with SIMPLE_RADIAL ``mapped_params`` (f, cx, cy, k)."""
     import pycolmap
 
     pycolmap.set_random_seed(0)
     o = pycolmap.SyntheticDatasetOptions()
     o.num_rigs, o.num_frames_per_rig, o.num_points3D = 1, 12, 400
     o.camera_width, o.camera_height = 480, 270
-    o.camera_model_id = pycolmap.CameraModelId.OPENCV
-    o.camera_params = [419.0, 419.0, 240.0, 135.0, 0.088, -0.181, 0.0, 0.0]
+    o.camera_model_id = getattr(pycolmap.CameraModelId, true_lens)
+    o.camera_params = true_params
     model = pycolmap.synthesize_dataset(o)
     camera = next(iter(model.cameras.values()))
-    camera.model, camera.params = pycolmap.CameraModelId.SIMPLE_RADIAL, [421.0, 240.0, 135.0, 0.02]
+    camera.model, camera.params = pycolmap.CameraModelId.SIMPLE_RADIAL, mapped_params
     model.cameras[camera.camera_id] = camera
     refine_lens(model, SfmOptions())
-    camera = next(iter(model.cameras.values()))
+    return next(iter(model.cameras.values()))
+
+
+def test_the_lens_pass_recovers_a_phone_lens_that_mapping_modelled_with_one_term():
+    """A model seen through rooftop's lens (k1 0.088, k2 -0.181) but mapped with SIMPLE_RADIAL (the
+    mapping's f and k): the OPENCV bundle adjustment finds both distortion terms and the focal length."""
+    camera = lens_refined("OPENCV", [419.0, 419.0, 240.0, 135.0, 0.088, -0.181, 0.0, 0.0], [421.0, 240.0, 135.0, 0.02])
     assert camera.model.name == "OPENCV"
     fx, fy, cx, cy, k1, k2, p1, p2 = camera.params
     assert abs(fx - 419) < 1 and abs(fy - 419) < 1 and (cx, cy) == (240, 135)
@@ -630,20 +636,7 @@ def test_the_lens_pass_recovers_a_phone_lens_that_mapping_modelled_with_one_term
 def test_the_lens_pass_gives_one_focal_length_where_its_two_come_apart():
     """Two focal lengths 20 % apart (beyond FOCAL_ASPECT_GAP: what a narrow-angle ring's model gives, not
     a real lens): the camera is given RADIAL, one focal length between the two, and adjusted again."""
-    import pycolmap
-
-    pycolmap.set_random_seed(0)
-    o = pycolmap.SyntheticDatasetOptions()
-    o.num_rigs, o.num_frames_per_rig, o.num_points3D = 1, 12, 400
-    o.camera_width, o.camera_height = 480, 270
-    o.camera_model_id = pycolmap.CameraModelId.PINHOLE
-    o.camera_params = [400.0, 480.0, 240.0, 135.0]
-    model = pycolmap.synthesize_dataset(o)
-    camera = next(iter(model.cameras.values()))
-    camera.model, camera.params = pycolmap.CameraModelId.SIMPLE_RADIAL, [440.0, 240.0, 135.0, 0.0]
-    model.cameras[camera.camera_id] = camera
-    refine_lens(model, SfmOptions())
-    camera = next(iter(model.cameras.values()))
+    camera = lens_refined("PINHOLE", [400.0, 480.0, 240.0, 135.0], [440.0, 240.0, 135.0, 0.0])
     assert camera.model.name == "RADIAL"
     f, cx, cy, _, _ = camera.params
     assert 400 < f < 480 and (cx, cy) == (240, 135)
