@@ -6,7 +6,8 @@ of the two is right.
 
 A held-out room of photo bursts (docs/labelling.md) showed why: global mapping registered all 170 photos
 with no check failing, one burst of 46 misplaced by 22 % of the extent; the incremental mapper on the
-same matches placed that burst within 1 % and disagreed with global mapping on 31 photos by 5-68 %.
+same matches placed that burst within 1 % and disagreed with global mapping on a fifth of the photos.
+Where the two agree and the second holds more photos, ``reloc.label.pipeline`` keeps the second.
 """
 
 from __future__ import annotations
