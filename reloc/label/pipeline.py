@@ -536,21 +536,19 @@ def map_with_second_opinion(run: Labelling, db: Path, tag: str = "") -> Mapped:
     (``reloc.label.second_opinion``). Where they agree and the second holds more photos, it is the model
     (repaired as the first, its database the database). Where the second mapper fails or covers too few
     photos, the global model stands unchecked."""
-    o = run.cfg.sfm
     second_db, second_dir = run.work / "second.db", run.work / "second"
     # as matched, before the view-graph calibration: the incremental mapper refines the lens itself, as plain
     # COLMAP does (the temple sparse ring: 13 of 16 photos so, 8 on the calibrated pairs, which the
     # calibration's wrong focal length had marked degenerate)
     shutil.copy(db, second_db)
-    context = multiprocessing.get_context("spawn")  # a fork would inherit this process's COLMAP state
-    answer, sender = context.Pipe(duplex=False)
-    second = context.Process(target=map_to_disk, args=(second_db, run.images, second_dir, o, run.names, sender,
-                                                       True))
-    second.start()
+    second, answer = start_mapping(run, second_db, second_dir, incremental=True)
     try:
         mapped = map_and_repair(run, db, run.work / "models", tag)
         with run.stages.stage(f"second_opinion{tag}", None, "model"):
-            others = second_models(second, answer, second_dir, second_db)
+            try:
+                others = mapped_models(second, answer, second_dir, second_db, "incremental mapping")
+            except SfmError:  # no second opinion: the global model stands
+                others = []
     finally:
         if second.is_alive():
             second.kill()
@@ -572,15 +570,27 @@ def map_with_second_opinion(run: Labelling, db: Path, tag: str = "") -> Mapped:
     return mapped
 
 
-def second_models(process, answer, folder: Path, database: Path) -> list:
-    """The models (largest first) the mapping ``process`` writes to ``folder`` once it is done; none
-    where it failed or stopped."""
+def start_mapping(run: Labelling, db: Path, out_dir: Path, incremental: bool = False):
+    """:func:`map_to_disk` of ``db`` into ``out_dir``, started in a process of its own: (the process, the
+    pipe its answer comes on)."""
+    context = multiprocessing.get_context("spawn")  # a fork would inherit this process's COLMAP state
+    answer, sender = context.Pipe(duplex=False)
+    process = context.Process(target=map_to_disk, args=(db, run.images, out_dir, run.cfg.sfm, run.names, sender,
+                                                        incremental))
+    process.start()
+    return process, answer
+
+
+def mapped_models(process, answer, folder: Path, database: Path, what: str) -> list:
+    """The models (largest first) the mapping ``process`` of :func:`start_mapping` wrote to ``folder``,
+    once it is done. SfmError where ``what`` failed or stopped."""
     while not answer.poll(1.0):
         if not process.is_alive():
-            return []
-    if answer.recv() is not None:
-        return []
+            raise SfmError(f"{what} stopped (exit code {process.exitcode})")
+    failure = answer.recv()
     process.join()
+    if failure:
+        raise SfmError(failure)
     return read_models(folder, database)
 
 
@@ -597,12 +607,8 @@ def map_with_checks(run: Labelling, db: Path, tag: str = "") -> tuple[Mapped, li
     snapshot, chain_db, guess_db = (run.work / n for n in ("screen.db", "chain.db", "guess.db"))
     shutil.copy(db, snapshot)  # as matched: the chain judges the long-range pairs on this one
     shutil.copy(db, guess_db)  # the full model, mapped before the verdict, on a copy of its own
-    context = multiprocessing.get_context("spawn")  # a fork would inherit this process's COLMAP state
-    answer, sender = context.Pipe(duplex=False)
-    guess = context.Process(target=map_to_disk, args=(guess_db, run.images, run.work / "models", o, run.names,
-                                                      sender))
-    guess.start()
-    pool = ProcessPoolExecutor(max_workers=1, mp_context=context)
+    guess, answer = start_mapping(run, guess_db, run.work / "models")
+    pool = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"))
     try:
         with run.stages.stage(f"chain{tag}", None, "model"):  # the chain and its verdict, beside the guess
             verdict = pool.submit(chain_verdict, snapshot, chain_db, run.images, run.work / "chain", o,
@@ -648,14 +654,7 @@ def full_model(run: Labelling, guess, answer, guess_db: Path, tag: str) -> list:
     """The models (largest first) the process ``guess`` maps from ``guess_db`` (``answer``: its pipe), once
     it is done. SfmError where the mapping failed."""
     with run.stages.stage(f"mapping{tag}", len(run.names), "image") as bar:
-        while not answer.poll(1.0):
-            if not guess.is_alive():
-                raise SfmError(f"global mapping stopped (exit code {guess.exitcode})")
-        failure = answer.recv()
-        guess.join()
-        if failure:
-            raise SfmError(failure)
-        models = read_models(run.work / "models", guess_db)
+        models = mapped_models(guess, answer, run.work / "models", guess_db, "global mapping")
         bar.update(models[0].num_reg_images())
     return models
 

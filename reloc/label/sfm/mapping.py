@@ -162,12 +162,13 @@ def set_lens(model, camera, family, params) -> None:
 
 def lens_adjustment(model) -> None:
     """Bundle adjustment with the focal lengths and distortion refined, the principal point fixed."""
-    options = load_pycolmap().BundleAdjustmentOptions()
+    pycolmap = load_pycolmap()
+    options = pycolmap.BundleAdjustmentOptions()
     options.refine_focal_length = options.refine_extra_params = True
     options.refine_principal_point = False
     options.print_summary = False
     options.ceres.solver_options.num_threads = MAPPING_THREADS
-    load_pycolmap().bundle_adjustment(model, options)
+    pycolmap.bundle_adjustment(model, options)
 
 
 def store_cameras(database: Path, model) -> None:
